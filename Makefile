@@ -1,0 +1,37 @@
+# `make train` and `make test` set themselves up: a local virtual environment in .venv with
+# a CPU build of torch (an unpinned torch would pull a multi-GB CUDA build) and d2sr.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+TORCH ?= torch==2.13.0
+STAMP := $(VENV)/.d2sr-installed
+ARGS ?=
+
+.PHONY: train test bench lint format proto clean
+
+$(STAMP): pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet "$(TORCH)"
+	$(PY) -m pip install --quiet -e ".[dev]"
+	touch $(STAMP)
+
+train: $(STAMP)  ## train D2SR on FetchPush-v4 on this machine (embedded Zenoh peers, no router)
+	$(VENV)/bin/d2sr train --profile cpu $(ARGS)
+
+test: $(STAMP)  ## lint, format check and the whole test suite
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+	$(PY) -m pytest -m "not bench" $(ARGS)
+
+bench: $(STAMP)  ## benchmarks: each prints what it measured
+	$(PY) -m pytest -m bench -s $(ARGS)
+
+format: $(STAMP)
+	$(PY) -m ruff format .
+	$(PY) -m ruff check --fix .
+
+proto: $(STAMP)  ## regenerate src/d2sr/v1 from proto/
+	$(PY) tools/gen_proto.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache

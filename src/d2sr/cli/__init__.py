@@ -1,0 +1,1 @@
+"""The umbrella `d2sr` command: local training, switch, status, MCAP tools, experiments."""

@@ -1,0 +1,449 @@
+"""One typed config per service, with the paper's defaults (DESIGN §1) and a `cpu` profile.
+
+Precedence, lowest first: the dataclass defaults (the paper), the profile, the config file
+(TOML or YAML), the command line. A config file may be flat (keys of one service) or hold
+tables `common`, `replay`, `actor`, `learner`, `train`; unknown tables and keys are errors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import socket
+import sys
+import tomllib
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, ClassVar, Literal, TypeVar, get_type_hints
+
+import tyro
+import yaml
+
+from d2sr.core.envs import UnknownEnvError, env_spec
+from d2sr.core.keys import KeyNameError, check_chunk
+from d2sr.core.methods import METHODS
+from d2sr.core.rewards import DENSE_REWARDS
+
+Profile = Literal["paper", "cpu"]
+MethodName = Literal["d2sr", "d2s", "d2s-recompute", "d2s-reset", "dense", "sparse"]
+DenseReward = Literal["r1", "r2", "r3", "r4"]
+EnvId = Literal["FetchPush-v4", "FetchPickAndPlace-v4", "FetchReach-v4"]
+LogLevel = Literal["debug", "info", "warning", "error"]
+
+assert set(MethodName.__args__) == set(METHODS)  # type: ignore[attr-defined]
+assert set(DenseReward.__args__) == set(DENSE_REWARDS)  # type: ignore[attr-defined]
+
+# Paper profile = the dataclass defaults. `cpu` sizes the update for a 2-core machine.
+# The replay's samples_per_insert is the paper's 40 updates of one batch per 50-step
+# episode, in sampled transitions per inserted transition: 40 * batch / 50.
+PROFILES: dict[str, dict[str, dict[str, Any]]] = {
+    "paper": {},
+    "cpu": {
+        "learner": {"batch_size": 256},
+        "replay": {"samples_per_insert": 40 * 256 / 50},
+        "train": {"actors": 2},
+    },
+}
+
+SECTIONS = ("common", "replay", "actor", "learner", "train")
+
+
+class ConfigError(ValueError):
+    pass
+
+
+@dataclass
+class ServiceConfig:
+    """Settings every service shares: run name, profile, config file, Zenoh transport."""
+
+    section: ClassVar[str] = "common"
+
+    run: str = "default"
+    """Run name: the `<run>` chunk of every key expression."""
+    profile: Profile = "paper"
+    """Preset: `paper` (the paper's settings) or `cpu` (batch 256, sized for a CPU)."""
+    config: Path | None = None
+    """TOML or YAML file of settings; command-line flags override it."""
+    zenoh_config: Path | None = None
+    """Zenoh JSON5 config file (routers, ACL credentials, TLS); flags below override it."""
+    mode: Literal["peer", "client"] | None = None
+    """Zenoh mode (default: the Zenoh config's, else peer)."""
+    connect: tuple[str, ...] = ()
+    """Zenoh endpoints to connect to, e.g. tcp/10.0.0.1:7447 (a router)."""
+    listen: tuple[str, ...] = ()
+    """Zenoh endpoints to listen on, e.g. tcp/127.0.0.1:7447."""
+    no_multicast: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
+    """Turn Zenoh multicast scouting off (tests, routed deployments); peers then need --connect."""
+    log_level: LogLevel = "info"
+    """Logging level."""
+
+    def validate(self) -> None:
+        """Raise ConfigError naming the first bad setting."""
+        try:
+            check_chunk(self.run, "run name")
+        except KeyNameError as err:
+            raise ConfigError(str(err)) from None
+        for path in (self.zenoh_config,):
+            if path is not None and not Path(path).is_file():
+                raise ConfigError(f"Zenoh config file not found: {path}")
+        for endpoint in (*self.connect, *self.listen):
+            if "/" not in endpoint:
+                raise ConfigError(f"invalid Zenoh endpoint {endpoint!r}: expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447")
+
+
+def _check_env(env: str | None) -> None:
+    if env is not None:
+        try:
+            env_spec(env)
+        except UnknownEnvError as err:
+            raise ConfigError(str(err)) from None
+
+
+def _positive(cfg: object, *names: str) -> None:
+    for name in names:
+        if not getattr(cfg, name) > 0:
+            raise ConfigError(f"{name} must be > 0, got {getattr(cfg, name)}")
+
+
+def _non_negative(cfg: object, *names: str) -> None:
+    for name in names:
+        if not getattr(cfg, name) >= 0:
+            raise ConfigError(f"{name} must be >= 0, got {getattr(cfg, name)}")
+
+
+@dataclass
+class ReplayConfig(ServiceConfig):
+    """d2sr-replay: stores raw episodes, computes rewards on read (HER), rate-limits, logs MCAP."""
+
+    section: ClassVar[str] = "replay"
+
+    env: EnvId | None = None
+    """Env of the run; default: taken from the first valid episode."""
+    method: MethodName = "d2sr"
+    """Method of the run (the paper's table): decides rewards across the switch."""
+    dense_reward: DenseReward = "r3"
+    """Dense reward before the switch: r1 -d2, r2 -d1-d2, r3 (1-tanh d1)+(1-tanh d2), r4 1-d1-d2."""
+    capacity: int = 1_000_000
+    """Capacity in transitions; whole episodes are evicted oldest first."""
+    her_k: int = 4
+    """HER 'future' ratio k: a goal is relabelled with probability 1 - 1/(1+k)."""
+    reward_noise: float = 0.0
+    """Noise experiment: uniform noise in [-x, x] added to every reward read."""
+    samples_per_insert: float = 40 * 2048 / 50
+    """Rate limiter target: sampled transitions per inserted transition (paper: 40 batches/episode)."""
+    min_size_to_sample: int = 1000
+    """Stored transitions before the first sample is served."""
+    error_buffer: float | None = None
+    """Rate limiter slack, in sampled transitions (default: 4 episodes' worth plus a batch)."""
+    rate_limit: bool = True
+    """Apply the samples-per-insert limiter (off: sample whenever min size is met)."""
+    max_batch_size: int = 8192
+    """Largest batch a sample request may ask for."""
+    max_payload_bytes: int = 16 * 1024 * 1024
+    """Larger payloads are rejected unread."""
+    record: Path | None = None
+    """Append every accepted episode to this MCAP file."""
+    load: tuple[Path, ...] = ()
+    """MCAP logs to preload at start (a restarted replay comes back with its data)."""
+    id: str = "0"
+    """Replay id in its liveliness token alive/replay/<id>."""
+    seed: int = 0
+    """Seed of the sampler."""
+
+    def validate(self) -> None:
+        super().validate()
+        _check_env(self.env)
+        _positive(self, "capacity", "max_batch_size", "max_payload_bytes")
+        _non_negative(self, "her_k", "reward_noise", "samples_per_insert", "min_size_to_sample")
+        for path in self.load:
+            if not Path(path).is_file():
+                raise ConfigError(f"--load: no such MCAP file: {path}")
+        try:
+            check_chunk(self.id, "replay id")
+        except KeyNameError as err:
+            raise ConfigError(str(err)) from None
+
+
+@dataclass
+class ActorConfig(ServiceConfig):
+    """d2sr-actor: N worker processes step Fetch envs and publish whole episodes."""
+
+    section: ClassVar[str] = "actor"
+
+    env: EnvId = "FetchPush-v4"
+    """Gymnasium-Robotics Fetch env id."""
+    n: int = 2
+    """Number of env worker processes."""
+    seed: int = 0
+    """Base seed; worker `slot` uses seed + slot."""
+    id_prefix: str | None = None
+    """Actor ids are <id_prefix>-<slot> (default: this host's name)."""
+    action_noise: float = 0.2
+    """Std of the Gaussian exploration noise, in units of the action range."""
+    random_eps: float = 0.3
+    """Share of uniformly random actions."""
+    obs_noise: float = 0.0
+    """Noise experiment: uniform noise in [-x, x] added to observation and achieved goal."""
+    max_restart_backoff_s: float = 10.0
+    """Longest wait before restarting a crashed worker (back-off doubles from 0.5 s)."""
+
+    def validate(self) -> None:
+        super().validate()
+        _check_env(self.env)
+        _positive(self, "n", "max_restart_backoff_s")
+        _non_negative(self, "action_noise", "obs_noise", "seed")
+        if not 0.0 <= self.random_eps <= 1.0:
+            raise ConfigError(f"random_eps must be in [0, 1], got {self.random_eps}")
+        if self.id_prefix is not None:
+            try:
+                check_chunk(self.id_prefix, "actor id prefix")
+            except KeyNameError as err:
+                raise ConfigError(str(err)) from None
+
+    def actor_id(self, slot: int) -> str:
+        """Stable id of the worker in `slot`."""
+        prefix = self.id_prefix or _host_chunk()
+        return f"{prefix}-{slot}"
+
+
+def _host_chunk() -> str:
+    name = "".join(c if c.isalnum() or c in "_.-" else "-" for c in socket.gethostname())
+    return name or "actor"
+
+
+@dataclass
+class LearnerConfig(ServiceConfig):
+    """d2sr-learner: TD3 + HER from the replay, weights broadcast, epochs, switch + reset."""
+
+    section: ClassVar[str] = "learner"
+
+    env: EnvId = "FetchPush-v4"
+    """Gymnasium-Robotics Fetch env id (for shapes and evaluation)."""
+    method: MethodName = "d2sr"
+    """Method of the paper's table: dense, sparse, d2s, d2s-recompute, d2s-reset, d2sr."""
+    dense_reward: DenseReward = "r3"
+    """Dense reward before the switch (must match the replay's)."""
+    device: Literal["cpu", "cuda"] = "cpu"
+    """Torch device of the networks."""
+    seed: int = 0
+    """Seed of the network initialisation and TD3 noise."""
+    epochs: int = 300
+    """Epochs to train; an epoch is `episodes_per_epoch` inserted episodes."""
+    episodes_per_epoch: int = 50
+    """Episodes inserted into the replay per epoch."""
+    switch_epoch: int = 150
+    """Epoch at whose start the switching methods switch (0: only on a `switch` command)."""
+    eval_episodes: int = 10
+    """Deterministic test episodes at each epoch end."""
+    batch_size: int = 2048
+    """Transitions per TD3 update."""
+    hidden_sizes: tuple[int, ...] = (256, 256, 256)
+    """Widths of the actor and critic MLPs (ReLU)."""
+    gamma: float = 0.98
+    """Discount."""
+    polyak: float = 0.95
+    """Target update: target = polyak * target + (1 - polyak) * online."""
+    actor_lr: float = 1e-3
+    """Adam learning rate of the actor."""
+    critic_lr: float = 1e-3
+    """Adam learning rate of the critics."""
+    policy_delay: int = 2
+    """Actor and target updates every `policy_delay` critic updates (TD3)."""
+    target_noise: float = 0.2
+    """Std of the target policy smoothing noise."""
+    target_noise_clip: float = 0.5
+    """Clip of the target policy smoothing noise."""
+    action_l2: float = 1.0
+    """Weight of the actor's action L2 penalty."""
+    norm_eps: float = 0.01
+    """Floor of the normaliser's std."""
+    norm_clip: float = 5.0
+    """Normalised inputs are clipped to [-clip, clip]."""
+    weights_every: int = 20
+    """Publish weights every this many updates (and at once after a reset)."""
+    prefetch: int = 4
+    """Sample requests kept in flight to hide transport time."""
+    eval_timeout_s: float = 60.0
+    """Longest wait for the actors' test episodes of one epoch."""
+    out_dir: Path | None = None
+    """Run directory for checkpoints, metrics.csv, TensorBoard (default: runs/<run>)."""
+    resume: bool = False
+    """Continue from the checkpoint in the run directory."""
+
+    def validate(self) -> None:
+        super().validate()
+        _check_env(self.env)
+        _positive(self, "epochs", "episodes_per_epoch", "batch_size", "policy_delay", "weights_every", "prefetch")
+        _positive(self, "actor_lr", "critic_lr", "norm_eps", "norm_clip", "eval_timeout_s")
+        _non_negative(self, "switch_epoch", "eval_episodes", "target_noise", "target_noise_clip", "action_l2")
+        if not 0.0 < self.gamma < 1.0:
+            raise ConfigError(f"gamma must be in (0, 1), got {self.gamma}")
+        if not 0.0 <= self.polyak < 1.0:
+            raise ConfigError(f"polyak must be in [0, 1), got {self.polyak}")
+        if not self.hidden_sizes or min(self.hidden_sizes) <= 0:
+            raise ConfigError(f"hidden_sizes must be positive widths, got {list(self.hidden_sizes)}")
+        if self.device == "cuda":
+            import torch
+
+            if not torch.cuda.is_available():
+                raise ConfigError("--device cuda: no CUDA device is available (torch.cuda.is_available() is False)")
+
+    @property
+    def run_dir(self) -> Path:
+        return self.out_dir if self.out_dir is not None else Path("runs") / self.run
+
+
+C = TypeVar("C", bound=ServiceConfig)
+
+
+def read_file(path: Path) -> dict[str, Any]:
+    """The mapping in a TOML (.toml) or YAML (.yaml/.yml) file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        if path.suffix == ".toml":
+            data = tomllib.loads(path.read_text())
+        elif path.suffix in (".yaml", ".yml"):
+            data = yaml.safe_load(path.read_text()) or {}
+        else:
+            raise ConfigError(f"config file {path}: use .toml, .yaml or .yml")
+    except (tomllib.TOMLDecodeError, yaml.YAMLError) as err:
+        raise ConfigError(f"config file {path}: {err}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path}: expected a table of settings at top level")
+    return data
+
+
+def section_of(data: Mapping[str, Any], section: str, fields: set[str], source: str) -> dict[str, Any]:
+    """The settings of `section` in file data: `common` plus the section's own table, or the
+    whole mapping where the file has no tables. Unknown tables or keys raise ConfigError."""
+    if not any(isinstance(v, dict) and k in SECTIONS for k, v in data.items()):
+        return dict(data)
+    unknown = [k for k in data if k not in SECTIONS]
+    if unknown:
+        raise ConfigError(f"{source}: unknown table(s) {unknown}; expected {list(SECTIONS)}")
+    common = {k: v for k, v in (data.get("common") or {}).items() if k in fields}
+    return {**common, **(data.get(section) or {})}
+
+
+def apply(cfg: C, values: Mapping[str, Any], source: str) -> C:
+    """`cfg` with `values` applied; unknown keys and ill-typed values raise ConfigError."""
+    hints = get_type_hints(type(cfg))
+    known = {f.name for f in dataclasses.fields(cfg)}
+    changes: dict[str, Any] = {}
+    for key, value in values.items():
+        name = key.replace("-", "_")
+        if name not in known:
+            raise ConfigError(f"{source}: unknown {cfg.section} setting {key!r}; known: {', '.join(sorted(known))}")
+        changes[name] = _convert(value, hints[name], f"{source}: {key}")
+    return dataclasses.replace(cfg, **changes)
+
+
+def _convert(value: Any, hint: Any, where: str) -> Any:
+    """A file value as the field's type (lists to tuples, str to Path), or ConfigError."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _convert(value, arg, where)
+            except ConfigError as err:
+                errors.append(str(err))
+        raise ConfigError(errors[0] if errors else f"{where}: bad value {value!r}")
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(f"{where}: {value!r} is not one of {list(args)}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return tuple(_convert(v, args[0], where) for v in value)
+    if hint is Path:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a path string, got {value!r}")
+        return Path(value)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    raise ConfigError(f"{where}: unsupported setting type {hint}")
+
+
+def resolve(cls: type[C], *, profile: str = "paper", config_file: Path | None = None, section: str | None = None) -> C:
+    """Defaults, then the profile, then the config file, for one service config class."""
+    section = section or cls.section
+    cfg = cls(profile=profile)  # type: ignore[arg-type]
+    cfg = apply(cfg, PROFILES[profile].get(section, {}), f"profile {profile!r}")
+    if config_file is not None:
+        fields = {f.name for f in dataclasses.fields(cls)}
+        values = section_of(read_file(config_file), section, fields, str(config_file))
+        values = {k: v for k, v in values.items() if k.replace("-", "_") not in ("profile", "config")}
+        cfg = apply(cfg, values, str(config_file))
+    return dataclasses.replace(cfg, config=config_file)
+
+
+def parse_args(cls: type[C], argv: Sequence[str] | None = None, *, prog: str, description: str | None = None) -> C:
+    """Parse a service's command line into its config: profile and config file first, then
+    every flag over them. Exits with status 2 and a clear message on any bad setting, so
+    nothing starts with a bad argument."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    description = description or cls.__doc__
+    first = tyro.cli(cls, args=argv, prog=prog, description=description)
+    try:
+        defaults = resolve(cls, profile=first.profile, config_file=first.config)
+        cfg = tyro.cli(cls, default=defaults, args=argv, prog=prog, description=description)
+        cfg.validate()
+    except ConfigError as err:
+        logging.getLogger(prog).error("%s", err)
+        print(f"{prog}: error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return cfg
+
+
+def to_dict(cfg: ServiceConfig) -> dict[str, Any]:
+    """Plain data (for the resolved config file of a run)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if isinstance(value, Path):
+            value = str(value)
+        elif isinstance(value, tuple):
+            value = [str(v) if isinstance(v, Path) else v for v in value]
+        out[f.name] = value
+    return out
+
+
+__all__ = [
+    "PROFILES",
+    "ActorConfig",
+    "ConfigError",
+    "LearnerConfig",
+    "ReplayConfig",
+    "ServiceConfig",
+    "apply",
+    "parse_args",
+    "read_file",
+    "resolve",
+    "to_dict",
+]

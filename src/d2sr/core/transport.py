@@ -1,0 +1,128 @@
+"""Zenoh sessions and the publishing patterns the services share.
+
+One session per process, opened after the process starts (Zenoh runs its own threads).
+Peer mode with Zenoh's default discovery is the embedded default on one machine; across
+machines a session connects to routers (`--connect`, or a JSON5 `--zenoh-config`).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+from collections.abc import Callable
+
+import zenoh
+
+from d2sr.core.config import ServiceConfig
+
+log = logging.getLogger(__name__)
+
+
+class TransportError(RuntimeError):
+    pass
+
+
+def zenoh_config(cfg: ServiceConfig) -> zenoh.Config:
+    """The Zenoh config of a service: its JSON5 file, then the command-line overrides."""
+    try:
+        conf = zenoh.Config.from_file(str(cfg.zenoh_config)) if cfg.zenoh_config else zenoh.Config()
+        if cfg.mode is not None:
+            conf.insert_json5("mode", json.dumps(cfg.mode))
+        if cfg.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+        if cfg.listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+        if cfg.no_multicast:
+            conf.insert_json5("scouting/multicast/enabled", "false")
+    except zenoh.ZError as err:
+        raise TransportError(f"bad Zenoh configuration: {err}") from None
+    return conf
+
+
+def open_session(cfg: ServiceConfig) -> zenoh.Session:
+    """Open the process's Zenoh session, or raise TransportError with the reason (for
+    example a listen endpoint already in use)."""
+    conf = zenoh_config(cfg)
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as err:
+        where = f" (listen {list(cfg.listen)})" if cfg.listen else ""
+        raise TransportError(f"cannot open the Zenoh session{where}: {err}") from None
+    log.debug("zenoh session %s open", session.zid())
+    return session
+
+
+def reliable_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher that never drops: blocking congestion control, reliable delivery.
+
+    Under Zenoh's default congestion control (DROP) messages are lost when a subscriber
+    falls behind; episodes and weights must not be.
+    """
+    return session.declare_publisher(
+        key, congestion_control=zenoh.CongestionControl.BLOCK, reliability=zenoh.Reliability.RELIABLE
+    )
+
+
+class LatestValue:
+    """Publishes a value on `key` and serves the newest one to late joiners by a queryable
+    on the same key, so a restarted subscriber gets it at once (`fetch_latest`)."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self._key = key
+        self._lock = threading.Lock()
+        self._latest: bytes | None = None
+        self._publisher = reliable_publisher(session, key)
+        self._queryable = session.declare_queryable(key, self._serve, complete=True)
+
+    def _serve(self, query: zenoh.Query) -> None:
+        with self._lock:
+            latest = self._latest
+        if latest is not None:
+            query.reply(self._key, latest)
+
+    def put(self, payload: bytes) -> None:
+        with self._lock:
+            self._latest = payload
+        self._publisher.put(payload)
+
+    def undeclare(self) -> None:
+        self._queryable.undeclare()
+        self._publisher.undeclare()
+
+
+def fetch_latest(session: zenoh.Session, key: str, timeout_s: float = 2.0) -> bytes | None:
+    """The newest value a LatestValue serves on `key`, or None if nobody answers in time."""
+    for reply in session.get(key, timeout=timeout_s):
+        if reply.ok is not None:
+            return reply.ok.payload.to_bytes()
+    return None
+
+
+def query_one(
+    session: zenoh.Session, key: str, payload: bytes | None = None, timeout_s: float = 5.0
+) -> bytes:
+    """Send one query and return the first successful reply's payload.
+
+    Raises TransportError with the error reply's text, or when nobody answers in time.
+    """
+    errors: list[str] = []
+    for reply in session.get(key, payload=payload, timeout=timeout_s):
+        if reply.ok is not None:
+            return reply.ok.payload.to_bytes()
+        errors.append(reply.err.payload.to_string())
+    if errors:
+        raise TransportError(f"{key}: {errors[0]}")
+    raise TransportError(f"no answer on {key} within {timeout_s:g} s (is the service running on this run?)")
+
+
+def subscribe(session: zenoh.Session, key: str, callback: Callable[[zenoh.Sample], None]) -> zenoh.Subscriber:
+    """A subscriber whose callback errors are logged, never raised into Zenoh's threads."""
+
+    def guarded(sample: zenoh.Sample) -> None:
+        try:
+            callback(sample)
+        except Exception:
+            log.exception("handler for %s failed", sample.key_expr)
+
+    return session.declare_subscriber(key, guarded)

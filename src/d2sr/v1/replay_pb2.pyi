@@ -1,0 +1,115 @@
+from d2sr.v1 import tensor_pb2 as _tensor_pb2
+from google.protobuf.internal import containers as _containers
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class SampleRequest(_message.Message):
+    __slots__ = ("batch_size",)
+    BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
+    batch_size: int
+    def __init__(self, batch_size: _Optional[int] = ...) -> None: ...
+
+class SampleBatch(_message.Message):
+    __slots__ = ("observation", "action", "reward", "next_observation", "goal", "next_achieved_goal", "relabeled", "phase", "phase_epoch", "inserted_episodes", "inserted_transitions")
+    OBSERVATION_FIELD_NUMBER: _ClassVar[int]
+    ACTION_FIELD_NUMBER: _ClassVar[int]
+    REWARD_FIELD_NUMBER: _ClassVar[int]
+    NEXT_OBSERVATION_FIELD_NUMBER: _ClassVar[int]
+    GOAL_FIELD_NUMBER: _ClassVar[int]
+    NEXT_ACHIEVED_GOAL_FIELD_NUMBER: _ClassVar[int]
+    RELABELED_FIELD_NUMBER: _ClassVar[int]
+    PHASE_FIELD_NUMBER: _ClassVar[int]
+    PHASE_EPOCH_FIELD_NUMBER: _ClassVar[int]
+    INSERTED_EPISODES_FIELD_NUMBER: _ClassVar[int]
+    INSERTED_TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
+    observation: _tensor_pb2.Tensor
+    action: _tensor_pb2.Tensor
+    reward: _tensor_pb2.Tensor
+    next_observation: _tensor_pb2.Tensor
+    goal: _tensor_pb2.Tensor
+    next_achieved_goal: _tensor_pb2.Tensor
+    relabeled: _tensor_pb2.Tensor
+    phase: _tensor_pb2.RewardPhase
+    phase_epoch: int
+    inserted_episodes: int
+    inserted_transitions: int
+    def __init__(self, observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., action: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., reward: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., next_observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., goal: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., next_achieved_goal: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., relabeled: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., phase_epoch: _Optional[int] = ..., inserted_episodes: _Optional[int] = ..., inserted_transitions: _Optional[int] = ...) -> None: ...
+
+class SetPhase(_message.Message):
+    __slots__ = ("phase", "recompute")
+    PHASE_FIELD_NUMBER: _ClassVar[int]
+    RECOMPUTE_FIELD_NUMBER: _ClassVar[int]
+    phase: _tensor_pb2.RewardPhase
+    recompute: bool
+    def __init__(self, phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., recompute: _Optional[bool] = ...) -> None: ...
+
+class ReplayStats(_message.Message):
+    __slots__ = ("episodes", "transitions", "inserted_episodes", "sampled_transitions", "rejected", "phase", "phase_epoch", "dense_reward", "method", "capacity_transitions", "evicted_episodes", "bytes_per_transition", "sample_waits", "sample_wait_s", "insert_pauses", "samples_per_insert", "min_size_to_sample", "env_id", "inserted_transitions", "sample_requests", "inserts_paused", "uptime_s")
+    class RejectedEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: int
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[int] = ...) -> None: ...
+    EPISODES_FIELD_NUMBER: _ClassVar[int]
+    TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
+    INSERTED_EPISODES_FIELD_NUMBER: _ClassVar[int]
+    SAMPLED_TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
+    REJECTED_FIELD_NUMBER: _ClassVar[int]
+    PHASE_FIELD_NUMBER: _ClassVar[int]
+    PHASE_EPOCH_FIELD_NUMBER: _ClassVar[int]
+    DENSE_REWARD_FIELD_NUMBER: _ClassVar[int]
+    METHOD_FIELD_NUMBER: _ClassVar[int]
+    CAPACITY_TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
+    EVICTED_EPISODES_FIELD_NUMBER: _ClassVar[int]
+    BYTES_PER_TRANSITION_FIELD_NUMBER: _ClassVar[int]
+    SAMPLE_WAITS_FIELD_NUMBER: _ClassVar[int]
+    SAMPLE_WAIT_S_FIELD_NUMBER: _ClassVar[int]
+    INSERT_PAUSES_FIELD_NUMBER: _ClassVar[int]
+    SAMPLES_PER_INSERT_FIELD_NUMBER: _ClassVar[int]
+    MIN_SIZE_TO_SAMPLE_FIELD_NUMBER: _ClassVar[int]
+    ENV_ID_FIELD_NUMBER: _ClassVar[int]
+    INSERTED_TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
+    SAMPLE_REQUESTS_FIELD_NUMBER: _ClassVar[int]
+    INSERTS_PAUSED_FIELD_NUMBER: _ClassVar[int]
+    UPTIME_S_FIELD_NUMBER: _ClassVar[int]
+    episodes: int
+    transitions: int
+    inserted_episodes: int
+    sampled_transitions: int
+    rejected: _containers.ScalarMap[str, int]
+    phase: _tensor_pb2.RewardPhase
+    phase_epoch: int
+    dense_reward: str
+    method: str
+    capacity_transitions: int
+    evicted_episodes: int
+    bytes_per_transition: float
+    sample_waits: int
+    sample_wait_s: float
+    insert_pauses: int
+    samples_per_insert: float
+    min_size_to_sample: int
+    env_id: str
+    inserted_transitions: int
+    sample_requests: int
+    inserts_paused: bool
+    uptime_s: float
+    def __init__(self, episodes: _Optional[int] = ..., transitions: _Optional[int] = ..., inserted_episodes: _Optional[int] = ..., sampled_transitions: _Optional[int] = ..., rejected: _Optional[_Mapping[str, int]] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., phase_epoch: _Optional[int] = ..., dense_reward: _Optional[str] = ..., method: _Optional[str] = ..., capacity_transitions: _Optional[int] = ..., evicted_episodes: _Optional[int] = ..., bytes_per_transition: _Optional[float] = ..., sample_waits: _Optional[int] = ..., sample_wait_s: _Optional[float] = ..., insert_pauses: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., env_id: _Optional[str] = ..., inserted_transitions: _Optional[int] = ..., sample_requests: _Optional[int] = ..., inserts_paused: _Optional[bool] = ..., uptime_s: _Optional[float] = ...) -> None: ...
+
+class FlowControl(_message.Message):
+    __slots__ = ("pause", "inserted_transitions", "sampled_transitions", "samples_per_insert")
+    PAUSE_FIELD_NUMBER: _ClassVar[int]
+    INSERTED_TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
+    SAMPLED_TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
+    SAMPLES_PER_INSERT_FIELD_NUMBER: _ClassVar[int]
+    pause: bool
+    inserted_transitions: int
+    sampled_transitions: int
+    samples_per_insert: float
+    def __init__(self, pause: _Optional[bool] = ..., inserted_transitions: _Optional[int] = ..., sampled_transitions: _Optional[int] = ..., samples_per_insert: _Optional[float] = ...) -> None: ...

@@ -8,29 +8,20 @@ them reach each other directly.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
-import socket
 import subprocess
-import sys
-import time
 import uuid
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
+from support import ServiceProcess, free_port
 
 from d2sr.core.config import ServiceConfig
 from d2sr.core.transport import open_session
-
-REPO = Path(__file__).resolve().parent.parent
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @pytest.fixture
@@ -73,64 +64,6 @@ def peer(endpoint: str, hub: zenoh.Session) -> Callable[[], zenoh.Session]:
         session.close()
 
 
-class ServiceProcess:
-    """A service run as a real process (`python -m MODULE ARGS`), output kept in a log file."""
-
-    def __init__(self, module: str, args: Sequence[str], log_path: Path, env: dict[str, str] | None = None) -> None:
-        self.module = module
-        self.args = list(args)
-        self.log_path = log_path
-        self._log = open(log_path, "ab")  # noqa: SIM115 - lives as long as the process
-        full_env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", module, *self.args],
-            stdout=self._log,
-            stderr=subprocess.STDOUT,
-            env=full_env,
-            cwd=REPO,
-            start_new_session=True,
-        )
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def log(self) -> str:
-        self._log.flush()
-        return self.log_path.read_text(errors="replace")
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def wait_for_log(self, text: str, timeout_s: float = 60.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if text in self.log():
-                return
-            if not self.alive():
-                raise AssertionError(f"{self.module} exited ({self.proc.returncode}) before logging {text!r}:\n{self.log()}")
-            time.sleep(0.1)
-        raise AssertionError(f"{self.module} did not log {text!r} within {timeout_s} s:\n{self.log()}")
-
-    def terminate(self, timeout_s: float = 15.0) -> int:
-        """SIGTERM, then wait; SIGKILL the whole process group if it does not stop in time."""
-        if self.alive():
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            return self.proc.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(self.proc.pid, signal.SIGKILL)
-            self.proc.wait()
-            raise AssertionError(f"{self.module} ignored SIGTERM for {timeout_s} s:\n{self.log()}") from None
-        finally:
-            self._log.close()
-
-    def kill(self) -> None:
-        """kill -9 of the process (not its children)."""
-        self.proc.kill()
-        self.proc.wait()
-
-
 @pytest.fixture
 def service(tmp_path: Path) -> Iterator[Callable[..., ServiceProcess]]:
     """Factory: start a service process; every one still running is stopped after the test."""
@@ -152,18 +85,5 @@ def service(tmp_path: Path) -> Iterator[Callable[..., ServiceProcess]]:
         except subprocess.TimeoutExpired:
             os.killpg(proc.proc.pid, signal.SIGKILL)
             proc.proc.wait()
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.proc.pid, signal.SIGKILL)  # leftovers of the group, if any
-        except ProcessLookupError:
-            pass
-
-
-def wait_until(predicate: Callable[[], object], timeout_s: float, what: str, interval_s: float = 0.05) -> object:
-    """Poll `predicate` until it returns something truthy; fail naming `what` on time-out."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval_s)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")

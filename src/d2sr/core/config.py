@@ -91,7 +91,9 @@ class ServiceConfig:
                 raise ConfigError(f"Zenoh config file not found: {path}")
         for endpoint in (*self.connect, *self.listen):
             if "/" not in endpoint:
-                raise ConfigError(f"invalid Zenoh endpoint {endpoint!r}: expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447")
+                raise ConfigError(
+                    f"invalid Zenoh endpoint {endpoint!r}: expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447"
+                )
 
 
 def _check_env(env: str | None) -> None:

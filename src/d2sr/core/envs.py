@@ -28,9 +28,7 @@ ENVS: dict[str, EnvSpec] = {
     for spec in (
         EnvSpec("FetchReach-v4", obs_dim=10, goal_dim=3, act_dim=4, episode_steps=50, has_object=False),
         EnvSpec("FetchPush-v4", obs_dim=25, goal_dim=3, act_dim=4, episode_steps=50, has_object=True),
-        EnvSpec(
-            "FetchPickAndPlace-v4", obs_dim=25, goal_dim=3, act_dim=4, episode_steps=50, has_object=True
-        ),
+        EnvSpec("FetchPickAndPlace-v4", obs_dim=25, goal_dim=3, act_dim=4, episode_steps=50, has_object=True),
     )
 }
 

@@ -58,7 +58,9 @@ def actor_to_proto(actor: Actor, weights: PolicyWeights) -> None:
 def actor_from_proto(weights: PolicyWeights, obs_dim: int, goal_dim: int, act_dim: int) -> Actor:
     """An Actor with the broadcast parameters; CodecError naming the field on any mismatch."""
     if not weights.hidden_sizes or min(weights.hidden_sizes) <= 0 or max(weights.hidden_sizes) > 65536:
-        raise codec.CodecError("PolicyWeights.hidden_sizes", f"invalid widths {list(weights.hidden_sizes)}", "bad_shape")
+        raise codec.CodecError(
+            "PolicyWeights.hidden_sizes", f"invalid widths {list(weights.hidden_sizes)}", "bad_shape"
+        )
     actor = Actor(obs_dim, goal_dim, act_dim, list(weights.hidden_sizes))
     expected = actor.state_dict()
     got = {item.name: item for item in weights.actor}
@@ -66,7 +68,15 @@ def actor_from_proto(weights: PolicyWeights, obs_dim: int, goal_dim: int, act_di
         raise codec.CodecError("PolicyWeights.actor", f"parameters {list(got)}, expected {list(expected)}", "bad_shape")
     state = {
         name: torch.from_numpy(
-            np.array(codec.decode(got[name].tensor, f"PolicyWeights.actor[{name}]", dtype=np.float32, shape=tuple(t.shape), finite=True))
+            np.array(
+                codec.decode(
+                    got[name].tensor,
+                    f"PolicyWeights.actor[{name}]",
+                    dtype=np.float32,
+                    shape=tuple(t.shape),
+                    finite=True,
+                )
+            )
         )
         for name, t in expected.items()
     }

@@ -40,7 +40,13 @@ class Normalizer:
         return np.clip((x - self.mean) / self.std, -self.clip, self.clip).astype(np.float32, copy=False)
 
     def state_dict(self) -> dict[str, Any]:
-        return {"sum": self.sum.copy(), "sumsq": self.sumsq.copy(), "count": self.count, "eps": self.eps, "clip": self.clip}
+        return {
+            "sum": self.sum.copy(),
+            "sumsq": self.sumsq.copy(),
+            "count": self.count,
+            "eps": self.eps,
+            "clip": self.clip,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.eps, self.clip = float(state["eps"]), float(state["clip"])

@@ -99,9 +99,7 @@ def fetch_latest(session: zenoh.Session, key: str, timeout_s: float = 2.0) -> by
     return None
 
 
-def query_one(
-    session: zenoh.Session, key: str, payload: bytes | None = None, timeout_s: float = 5.0
-) -> bytes:
+def query_one(session: zenoh.Session, key: str, payload: bytes | None = None, timeout_s: float = 5.0) -> bytes:
     """Send one query and return the first successful reply's payload.
 
     Raises TransportError with the error reply's text, or when nobody answers in time.

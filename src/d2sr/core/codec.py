@@ -51,7 +51,7 @@ def encode(array: np.ndarray | Sequence[float], out: Tensor | None = None) -> Te
     if key not in _FROM_NUMPY:
         raise TypeError(f"dtype {arr.dtype} has no DType; use one of {sorted(_FROM_NUMPY)}")
     dtype = _FROM_NUMPY[key]
-    arr = np.ascontiguousarray(arr, dtype=_TO_NUMPY[dtype])
+    arr = arr.astype(_TO_NUMPY[dtype], order="C", copy=False)  # keeps 0-d arrays 0-d
     tensor = Tensor() if out is None else out
     tensor.dtype = dtype  # type: ignore[assignment]
     del tensor.shape[:]
@@ -84,8 +84,8 @@ def decode(
     if shape is not None and (
         len(dims) != len(shape) or any(s is not None and s != d for s, d in zip(shape, dims, strict=True))
     ):
-        want = ["*" if s is None else s for s in shape]
-        raise CodecError(field, f"shape {list(dims)}, expected {want}", "bad_shape")
+        want = ", ".join("*" if s is None else str(s) for s in shape)
+        raise CodecError(field, f"shape {list(dims)}, expected [{want}]", "bad_shape")
     count = int(np.prod(dims, dtype=np.int64)) if dims else 1
     expected = count * np_dtype.itemsize
     if len(tensor.data) != expected:

@@ -323,7 +323,7 @@ def read_file(path: Path) -> dict[str, Any]:
 def section_of(data: Mapping[str, Any], section: str, fields: set[str], source: str) -> dict[str, Any]:
     """The settings of `section` in file data: `common` plus the section's own table, or the
     whole mapping where the file has no tables. Unknown tables or keys raise ConfigError."""
-    if not any(isinstance(v, dict) and k in SECTIONS for k, v in data.items()):
+    if not any(isinstance(v, dict) for v in data.values()):
         return dict(data)
     unknown = [k for k in data if k not in SECTIONS]
     if unknown:

@@ -1,0 +1,97 @@
+"""Service configs: paper defaults, the cpu profile, files, CLI overrides, clear errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from d2sr.core.config import (
+    ActorConfig,
+    ConfigError,
+    LearnerConfig,
+    ReplayConfig,
+    parse_args,
+    resolve,
+)
+
+
+def test_paper_defaults() -> None:
+    learner = LearnerConfig()
+    assert (learner.epochs, learner.episodes_per_epoch, learner.switch_epoch) == (300, 50, 150)
+    assert learner.hidden_sizes == (256, 256, 256) and learner.batch_size == 2048
+    assert (learner.gamma, learner.polyak, learner.actor_lr, learner.critic_lr) == (0.98, 0.95, 1e-3, 1e-3)
+    assert (learner.policy_delay, learner.target_noise, learner.target_noise_clip) == (2, 0.2, 0.5)
+    assert (learner.action_l2, learner.norm_eps, learner.norm_clip, learner.eval_episodes) == (1.0, 0.01, 5.0, 10)
+    assert (learner.method, learner.dense_reward) == ("d2sr", "r3")
+    actor = ActorConfig()
+    assert (actor.action_noise, actor.random_eps, actor.env) == (0.2, 0.3, "FetchPush-v4")
+    replay = ReplayConfig()
+    assert replay.capacity == 1_000_000 and replay.her_k == 4
+    assert replay.samples_per_insert == pytest.approx(40 * 2048 / 50)
+
+
+def test_cpu_profile_changes_only_the_batch() -> None:
+    paper, cpu = resolve(LearnerConfig, profile="paper"), resolve(LearnerConfig, profile="cpu")
+    assert cpu.batch_size == 256
+    assert {k: v for k, v in vars(cpu).items() if k not in ("batch_size", "profile")} == {
+        k: v for k, v in vars(paper).items() if k not in ("batch_size", "profile")
+    }
+    assert resolve(ReplayConfig, profile="cpu").samples_per_insert == pytest.approx(40 * 256 / 50)
+
+
+def test_file_then_cli_precedence(tmp_path: Path) -> None:
+    toml = tmp_path / "run.toml"
+    toml.write_text(
+        '[common]\nrun = "exp"\nenv = "FetchReach-v4"\n[learner]\nbatch_size = 64\nhidden_sizes = [32, 32]\n'
+    )
+    cfg = parse_args(LearnerConfig, ["--config", str(toml), "--batch-size", "128"], prog="t")
+    assert (cfg.run, cfg.env, cfg.batch_size, cfg.hidden_sizes) == ("exp", "FetchReach-v4", 128, (32, 32))
+    replay = parse_args(ReplayConfig, ["--config", str(toml)], prog="t")
+    assert replay.run == "exp" and replay.env == "FetchReach-v4"
+    yaml_file = tmp_path / "actor.yaml"
+    yaml_file.write_text("n: 3\nobs_noise: 0.01\n")
+    actor = parse_args(ActorConfig, ["--config", str(yaml_file), "--profile", "cpu"], prog="t")
+    assert (actor.n, actor.obs_noise, actor.profile) == (3, 0.01, "cpu")
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[learner]\nbatch_sise = 3\n", "unknown learner setting 'batch_sise'"),
+        ("[lerner]\nbatch_size = 3\n", "unknown table"),
+        ("[learner]\nbatch_size = 'big'\n", "batch_size: expected an integer"),
+        ("[learner]\nmethod = 'd3sr'\n", "'d3sr' is not one of"),
+        ("[learner]\nbatch_size = = 3\n", "run.toml"),
+    ],
+)
+def test_bad_file_settings_are_errors(tmp_path: Path, text: str, message: str) -> None:
+    path = tmp_path / "run.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        resolve(LearnerConfig, config_file=path)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--env", "FetchSlide-v4"], "invalid choice"),
+        (["--run", "a/b"], "invalid run name"),
+        (["--batch-size", "0"], "batch_size must be > 0"),
+        (["--gamma", "1.5"], "gamma must be in"),
+        (["--config", "/nonexistent.toml"], "config file not found"),
+        (["--connect", "localhost"], "invalid Zenoh endpoint"),
+    ],
+)
+def test_bad_cli_arguments_exit_2_with_a_message(argv: list[str], message: str, capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        parse_args(LearnerConfig, argv, prog="d2sr-learner")
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_actor_ids_are_stable_per_slot() -> None:
+    cfg = ActorConfig(id_prefix="hostc")
+    assert [cfg.actor_id(i) for i in range(2)] == ["hostc-0", "hostc-1"]
+    with pytest.raises(ConfigError, match="random_eps"):
+        ActorConfig(random_eps=1.5).validate()

@@ -1,0 +1,58 @@
+"""d2sr-actor: N env worker processes under one supervisor (DESIGN §2).
+
+d2sr-actor --n 2 --run NAME --env FetchPush-v4
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import threading
+
+from d2sr.actor.supervisor import Supervisor
+
+from d2sr.core.config import ActorConfig, parse_args
+from d2sr.core.logs import setup_logging
+from d2sr.core.transport import TransportError, zenoh_config
+
+log = logging.getLogger("d2sr.actor")
+
+
+def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
+    """Run the workers until `stop` is set (or SIGTERM / SIGINT); returns the exit code."""
+    stop = stop if stop is not None else threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: stop.set())
+    try:
+        zenoh_config(cfg)  # a bad Zenoh config fails here, before any worker starts
+    except TransportError as err:
+        log.error("%s", err)
+        return 1
+    supervisor = Supervisor(cfg)
+    try:
+        supervisor.start()
+        log.info(
+            "actor ready: run=%s env=%s workers=%d ids=%s pids=%s",
+            cfg.run,
+            cfg.env,
+            cfg.n,
+            ",".join(s.actor_id for s in supervisor.slots),
+            ",".join(str(p) for p in supervisor.pids()),
+        )
+        while not stop.wait(0.1):
+            supervisor.poll()
+    finally:
+        supervisor.stop()
+    return 0
+
+
+def cli(argv: list[str] | None = None) -> None:
+    cfg = parse_args(ActorConfig, argv, prog="d2sr-actor")
+    setup_logging(cfg.log_level, name="actor")
+    sys.exit(main(cfg))
+
+
+if __name__ == "__main__":
+    cli()

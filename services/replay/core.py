@@ -1,0 +1,305 @@
+"""The replay's state machine, free of any transport: validation, storage, sampling, phases,
+rate limiting, the MCAP log and the statistics. The server (server.py) drives it from one
+thread, so every operation here is atomic with respect to the others."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from d2sr.replay.mcap_log import EpisodeLog, LoadResult, read_episodes
+from d2sr.replay.rate_limiter import SampleToInsertRatio
+from d2sr.replay.sampler import HerSampler
+from d2sr.replay.storage import EpisodeStorage, Shapes
+
+from d2sr.core.codec import CodecError, decode, encode, parse
+from d2sr.core.config import ReplayConfig
+from d2sr.core.envs import ENVS, EnvSpec, UnknownEnvError, env_spec
+from d2sr.core.keys import Keys
+from d2sr.core.logs import RateLimitedLog
+from d2sr.core.methods import DENSE, SPARSE, method, phase_name
+from d2sr.v1.episode_pb2 import Episode
+from d2sr.v1.replay_pb2 import ReplayStats, SampleBatch, SampleRequest, SetPhase
+
+log = logging.getLogger("d2sr.replay")
+
+MAX_REQUEST_BYTES = 4096
+"""Sample and phase requests are a few bytes; anything larger is hostile."""
+
+
+class RequestError(ValueError):
+    """A request answered with an error reply "<reason>: <details>"."""
+
+    def __init__(self, reason: str, details: str) -> None:
+        super().__init__(f"{reason}: {details}")
+        self.reason = reason
+
+
+@dataclass(frozen=True)
+class EpisodeArrays:
+    observation: np.ndarray
+    achieved_goal: np.ndarray
+    desired_goal: np.ndarray
+    action: np.ndarray
+    success: np.ndarray
+
+
+def decode_episode(episode: Episode, shapes: Shapes) -> EpisodeArrays:
+    """The arrays of `episode`, checked against the run's shapes; CodecError otherwise."""
+    t = shapes.steps
+    f32 = np.float32
+    obs = decode(episode.observation, "observation", dtype=f32, shape=(t + 1, shapes.obs_dim), finite=True)
+    ag = decode(episode.achieved_goal, "achieved_goal", dtype=f32, shape=(t + 1, shapes.goal_dim), finite=True)
+    goal = decode(episode.desired_goal, "desired_goal", dtype=f32, shape=(t, shapes.goal_dim), finite=True)
+    action = decode(episode.action, "action", dtype=f32, shape=(t, shapes.act_dim), finite=True)
+    success = decode(episode.is_success, "is_success", dtype=f32, shape=(t,), finite=True)
+    if not np.isin(success, (0.0, 1.0)).all():
+        raise CodecError("is_success", "values other than 0 and 1", "bad_value")
+    return EpisodeArrays(obs, ag, goal, action, success.astype(np.uint8))
+
+
+class ReplayCore:
+    """Everything the replay knows. Not thread-safe: one thread drives it."""
+
+    def __init__(self, cfg: ReplayConfig) -> None:
+        self.cfg = cfg
+        self.keys = Keys(cfg.run)
+        self.method = method(cfg.method)
+        self.phase = int(self.method.initial_phase)
+        self.phase_epoch = 0
+        self.sampler = HerSampler(cfg.dense_reward, cfg.her_k, cfg.reward_noise, cfg.seed)
+        # Every Fetch task has episodes of the same length; before the env is known, check
+        # the limiter with the longest (the deadlock bound grows with T).
+        steps = env_spec(cfg.env).episode_steps if cfg.env else max(s.episode_steps for s in ENVS.values())
+        self.limiter = SampleToInsertRatio(
+            cfg.samples_per_insert,
+            cfg.min_size_to_sample,
+            cfg.error_buffer,
+            steps=steps,
+            max_batch_size=cfg.max_batch_size,
+            enabled=cfg.rate_limit,
+        )
+        slots = cfg.capacity // steps
+        if slots < 1:
+            raise ValueError(f"capacity {cfg.capacity} holds no episode of {steps} steps")
+        if cfg.min_size_to_sample > slots * steps:
+            raise ValueError(
+                f"min_size_to_sample {cfg.min_size_to_sample} exceeds the capacity of {slots * steps} "
+                "stored transitions: sampling could never start"
+            )
+        self.spec: EnvSpec | None = None
+        self.storage: EpisodeStorage | None = None
+        if cfg.env:
+            self._set_env(env_spec(cfg.env))
+        self.rejected: Counter[str] = Counter()
+        self.sample_requests = 0
+        self.sampled_transitions = 0
+        self.started = time.monotonic()
+        self.bad_input = RateLimitedLog(log)
+        self.record: EpisodeLog | None = None
+
+    # -- episodes ------------------------------------------------------------------------
+
+    def _set_env(self, spec: EnvSpec) -> None:
+        self.spec = spec
+        shapes = Shapes.of_env(spec)
+        self.storage = EpisodeStorage(self.cfg.capacity, shapes)
+        self.limiter.steps = shapes.steps
+        log.info(
+            "storage for %s: %d episodes of %d steps (%d transitions), %.1f MB, %.1f bytes/transition (raw %d)",
+            spec.env_id,
+            self.storage.slots,
+            shapes.steps,
+            self.storage.capacity_transitions,
+            self.storage.nbytes / 1e6,
+            self.storage.bytes_per_transition,
+            shapes.raw_bytes_per_transition,
+        )
+
+    def reject(self, reason: str, message: str, *args: object) -> None:
+        self.rejected[reason] += 1
+        self.bad_input.warning(reason, f"rejected ({reason}): {message}", *args)
+
+    def ingest(self, key: str, payload: bytes, *, stored_phase: int | None = None, source: str = "wire") -> bool:
+        """Validate and store one episode; False (and counted by reason) if rejected.
+
+        Wire episodes are stored with the replay's phase; logged ones (`stored_phase`) keep theirs.
+        """
+        try:
+            episode = parse(Episode, payload, max_bytes=self.cfg.max_payload_bytes)
+        except CodecError as err:
+            self.reject(err.reason, "%s episode on %s: %s", source, key, err)
+            return False
+        key_actor = self.keys.actor_id_of(key)
+        if key_actor is None:
+            self.reject("bad_key", "%s episode on key %s outside %s", source, key, self.keys.all_episodes)
+            return False
+        if episode.actor_id != key_actor:
+            self.reject("actor_mismatch", "episode of actor %r on the key of %r", episode.actor_id, key_actor)
+            return False
+        try:
+            spec = env_spec(episode.env_id)
+        except UnknownEnvError as err:
+            self.reject("unknown_env", "from %s: %s", key_actor, err)
+            return False
+        if self.spec is not None and spec.env_id != self.spec.env_id:
+            self.reject("wrong_env", "from %s: env %s, this run is %s", key_actor, spec.env_id, self.spec.env_id)
+            return False
+        try:
+            arrays = decode_episode(episode, Shapes.of_env(spec))
+        except CodecError as err:
+            self.reject(err.reason, "from %s: %s", key_actor, err)
+            return False
+        phase = self.phase if stored_phase is None else stored_phase
+        if phase not in (DENSE, SPARSE):
+            self.reject("bad_phase", "%s episode from %s: stored phase %s", source, key_actor, phase)
+            return False
+        if self.spec is None:
+            log.info("env %s taken from the first valid episode (from %s)", spec.env_id, key_actor)
+            self._set_env(spec)
+        assert self.storage is not None
+        self.storage.add(
+            arrays.observation, arrays.achieved_goal, arrays.desired_goal, arrays.action, arrays.success, phase
+        )
+        self.limiter.insert(self.storage.shapes.steps)
+        if self.record is not None and source == "wire":
+            episode.stored_phase = phase  # type: ignore[assignment]
+            self.record.write(key, episode)
+        return True
+
+    def load(self, paths: tuple[Path, ...]) -> None:
+        """Preload MCAP logs; episodes keep their recorded stored_phase. A cut-off log loads up
+        to its last complete chunk."""
+        for path in paths:
+            result = LoadResult(Path(path))
+            before = self.storage.inserted_episodes if self.storage else 0
+            for topic, data in read_episodes(path, result):
+                try:
+                    recorded = Episode.FromString(data).stored_phase
+                except Exception:  # ingest counts the bad payload itself
+                    recorded = 0
+                self.ingest(topic, data, stored_phase=int(recorded) or self.phase, source=f"logged ({path})")
+            loaded = (self.storage.inserted_episodes if self.storage else 0) - before
+            if result.truncated:
+                log.warning("load %s: stopped early (%s), as after a crash", path, result.truncated)
+            log.info("loaded %d of %d episodes from %s", loaded, result.episodes, path)
+        if self.storage is not None:
+            self.limiter.restore_neutral(self.storage.inserted_episodes * self.storage.shapes.steps)
+
+    # -- sampling ------------------------------------------------------------------------
+
+    def parse_sample_request(self, payload: bytes) -> int:
+        """The batch size of a sample request, or RequestError (counted)."""
+        self.sample_requests += 1
+        try:
+            request = parse(SampleRequest, payload, max_bytes=MAX_REQUEST_BYTES)
+        except CodecError as err:
+            self.reject(f"sample_{err.reason}", "sample request: %s", err)
+            raise RequestError(err.reason, str(err)) from None
+        size = int(request.batch_size)
+        if not 1 <= size <= self.cfg.max_batch_size:
+            details = f"batch_size {size} outside [1, {self.cfg.max_batch_size}]"
+            self.reject("sample_bad_batch_size", "sample request: %s", details)
+            raise RequestError("bad_batch_size", details)
+        return size
+
+    @property
+    def stored_transitions(self) -> int:
+        return self.storage.transitions if self.storage is not None else 0
+
+    def can_sample(self, batch_size: int) -> bool:
+        return self.limiter.can_sample(batch_size, self.stored_transitions)
+
+    def sample(self, batch_size: int) -> SampleBatch:
+        """One batch (the caller checked can_sample)."""
+        assert self.storage is not None
+        batch = self.sampler.sample(self.storage, batch_size)
+        self.limiter.sample(batch_size)
+        self.sampled_transitions += batch_size
+        out = SampleBatch(
+            phase=self.phase,  # type: ignore[arg-type]
+            phase_epoch=self.phase_epoch,
+            inserted_episodes=self.storage.inserted_episodes,
+            inserted_transitions=self.storage.inserted_episodes * self.storage.shapes.steps,
+        )
+        encode(batch.observation, out.observation)
+        encode(batch.action, out.action)
+        encode(batch.reward, out.reward)
+        encode(batch.next_observation, out.next_observation)
+        encode(batch.goal, out.goal)
+        encode(batch.next_achieved_goal, out.next_achieved_goal)
+        encode(batch.relabeled, out.relabeled)
+        return out
+
+    def update_pause(self) -> bool:
+        return self.limiter.update_pause(self.stored_transitions)
+
+    # -- phases --------------------------------------------------------------------------
+
+    def set_phase(self, payload: bytes) -> ReplayStats:
+        try:
+            request = parse(SetPhase, payload, max_bytes=MAX_REQUEST_BYTES)
+        except CodecError as err:
+            self.reject(f"phase_{err.reason}", "phase request: %s", err)
+            raise RequestError(err.reason, str(err)) from None
+        new = int(request.phase)
+        if new not in (DENSE, SPARSE):
+            self.reject("phase_bad_phase", "phase request for %s", phase_name(new) if new in (0, 1, 2) else new)
+            raise RequestError("bad_phase", f"phase must be dense or sparse, got {new}")
+        if not self.method.switches and new != self.method.initial_phase:
+            self.reject("phase_refused", "method %s never switches", self.method.name)
+            raise RequestError(
+                "refused", f"method {self.method.name} stays {phase_name(self.method.initial_phase)}; no switch"
+            )
+        relabeled = self.storage.set_all_phases(new) if (request.recompute and self.storage is not None) else 0
+        old = self.phase
+        self.phase = new
+        if new != old or relabeled:
+            self.phase_epoch += 1
+            log.info(
+                "phase %s -> %s (epoch %d, recompute=%s: %d stored episodes re-rewarded)",
+                phase_name(old),
+                phase_name(new),
+                self.phase_epoch,
+                request.recompute,
+                relabeled,
+            )
+        return self.stats()
+
+    # -- statistics ----------------------------------------------------------------------
+
+    def stats(self) -> ReplayStats:
+        storage = self.storage
+        limiter = self.limiter
+        steps = storage.shapes.steps if storage else limiter.steps
+        inserted_eps = storage.inserted_episodes if storage else 0
+        out = ReplayStats(
+            episodes=storage.episodes if storage else 0,
+            transitions=self.stored_transitions,
+            inserted_episodes=inserted_eps,
+            sampled_transitions=self.sampled_transitions,
+            phase=self.phase,  # type: ignore[arg-type]
+            phase_epoch=self.phase_epoch,
+            dense_reward=self.cfg.dense_reward,
+            method=self.cfg.method,
+            capacity_transitions=storage.capacity_transitions if storage else (self.cfg.capacity // steps) * steps,
+            evicted_episodes=storage.evicted_episodes if storage else 0,
+            bytes_per_transition=storage.bytes_per_transition if storage else 0.0,
+            sample_waits=limiter.stats.sample_waits,
+            sample_wait_s=limiter.stats.sample_wait_s,
+            insert_pauses=limiter.stats.insert_pauses,
+            samples_per_insert=limiter.samples_per_insert,
+            min_size_to_sample=limiter.min_size_to_sample,
+            env_id=self.spec.env_id if self.spec else "",
+            inserted_transitions=inserted_eps * steps,
+            sample_requests=self.sample_requests,
+            inserts_paused=limiter.paused,
+            uptime_s=time.monotonic() - self.started,
+        )
+        for reason, count in self.rejected.items():
+            out.rejected[reason] = count
+        return out

@@ -1,0 +1,262 @@
+"""The replay service on Zenoh: one worker thread owns the ReplayCore; Zenoh callbacks only
+copy payloads into a queue (DESIGN §2; wire contract in the team's shared rules).
+
+- subscriber `episodes/*`: episodes in; rejected ones are counted by reason
+- queryable `replay/sample`: SampleRequest -> SampleBatch; held while the rate limiter says
+  wait and answered later from the worker; hostile requests get an error reply
+- queryable `replay/stats`: -> ReplayStats; queryable `replay/phase`: SetPhase -> ReplayStats
+- put `replay/flow`: FlowControl when the pause signal flips and once a second
+- liveliness token `alive/replay/<id>`
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import zenoh
+from d2sr.replay.core import ReplayCore, RequestError
+
+from d2sr.core.methods import phase_name
+from d2sr.core.transport import reliable_publisher
+from d2sr.v1.replay_pb2 import FlowControl
+
+log = logging.getLogger("d2sr.replay")
+
+FLOW_INTERVAL_S = 1.0
+STATS_LOG_INTERVAL_S = 10.0
+PENDING_TIMEOUT_S = 30.0
+"""A held sample query older than this is answered with an error: its getter (30 s timeout)
+has given up and re-issued, so serving it would only burn samples nobody receives."""
+QUEUE_SIZE = 4096
+
+
+@dataclass
+class _Pending:
+    query: zenoh.Query
+    batch_size: int
+    since: float
+
+
+def _payload(query: zenoh.Query) -> bytes:
+    return query.payload.to_bytes() if query.payload is not None else b""
+
+
+class ReplayServer:
+    def __init__(self, core: ReplayCore, session: zenoh.Session) -> None:
+        self.core = core
+        self.session = session
+        self.keys = core.keys
+        self._events: queue.Queue[tuple] = queue.Queue(QUEUE_SIZE)
+        self._pending: deque[_Pending] = deque()
+        self._closing = threading.Event()
+        self._last_flow = 0.0
+        self._last_stats_log = time.monotonic()
+        self._last_counts = (0, 0, time.monotonic())
+        self._declared: list = []
+
+    # -- Zenoh side: copy and enqueue, never block long ----------------------------------
+
+    def _enqueue(self, event: tuple) -> None:
+        # A full queue means the worker is behind: wait (backpressure through BLOCK
+        # congestion control), but give up when shutting down.
+        while not self._closing.is_set():
+            try:
+                self._events.put(event, timeout=0.2)
+                return
+            except queue.Full:
+                continue
+
+    def _on_episode(self, sample: zenoh.Sample) -> None:
+        self._enqueue(("episode", str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_sample(self, query: zenoh.Query) -> None:
+        self._enqueue(("sample", query, _payload(query), time.monotonic()))
+
+    def _on_stats(self, query: zenoh.Query) -> None:
+        self._enqueue(("stats", query))
+
+    def _on_phase(self, query: zenoh.Query) -> None:
+        self._enqueue(("phase", query, _payload(query)))
+
+    def declare(self) -> None:
+        s = self.session
+        keys = self.keys
+        self._flow_pub = reliable_publisher(s, keys.replay_flow)
+        self._declared = [
+            s.declare_subscriber(keys.all_episodes, self._on_episode),
+            s.declare_queryable(keys.replay_sample, self._on_sample, complete=True),
+            s.declare_queryable(keys.replay_stats, self._on_stats, complete=True),
+            s.declare_queryable(keys.replay_phase, self._on_phase, complete=True),
+            self._flow_pub,
+        ]
+        self._token = s.liveliness().declare_token(keys.alive("replay", self.core.cfg.id))
+        self._declared.append(self._token)
+
+    # -- worker --------------------------------------------------------------------------
+
+    def run(self, stop: threading.Event) -> None:
+        """The worker loop: until `stop`, handle events, serve held queries, signal flow."""
+        self._publish_flow()
+        while not stop.is_set():
+            try:
+                event = self._events.get(timeout=0.05)
+            except queue.Empty:
+                event = None
+            handled = 0
+            while event is not None:
+                self._handle(event)
+                handled += 1
+                if handled >= 256:
+                    break
+                try:
+                    event = self._events.get_nowait()
+                except queue.Empty:
+                    event = None
+            self._serve_pending()
+            self._tick()
+
+    def _handle(self, event: tuple) -> None:
+        kind = event[0]
+        try:
+            if kind == "episode":
+                self.core.ingest(event[1], event[2])
+            elif kind == "sample":
+                self._sample(event[1], event[2], event[3])
+            elif kind == "stats":
+                self._reply(event[1], self.keys.replay_stats, self.core.stats().SerializeToString())
+            elif kind == "phase":
+                try:
+                    stats = self.core.set_phase(event[2])
+                except RequestError as err:
+                    self._reply_err(event[1], str(err))
+                else:
+                    self._reply(event[1], self.keys.replay_phase, stats.SerializeToString())
+                    self._update_flow()
+        except Exception:
+            # A bug must not take the replay down with its data; it is logged with its trace.
+            log.exception("replay: handling a %s event failed", kind)
+
+    def _sample(self, query: zenoh.Query, payload: bytes, since: float) -> None:
+        try:
+            size = self.core.parse_sample_request(payload)
+        except RequestError as err:
+            self._reply_err(query, str(err))
+            return
+        if self._pending or not self.core.can_sample(size):
+            self.core.limiter.stats.sample_waits += 1
+            self._pending.append(_Pending(query, size, since))
+            return
+        self._serve(query, size)
+
+    def _serve(self, query: zenoh.Query, size: int) -> None:
+        batch = self.core.sample(size)
+        self._reply(query, self.keys.replay_sample, batch.SerializeToString())
+        self._update_flow()
+
+    def _serve_pending(self) -> None:
+        now = time.monotonic()
+        while self._pending:
+            head = self._pending[0]
+            if now - head.since > PENDING_TIMEOUT_S:
+                self._pending.popleft()
+                self.core.limiter.stats.sample_wait_s += now - head.since
+                self.core.rejected["sample_expired"] += 1
+                self._reply_err(head.query, f"timeout: held {now - head.since:.0f} s by the rate limiter")
+                continue
+            if not self.core.can_sample(head.batch_size):
+                break
+            self._pending.popleft()
+            self.core.limiter.stats.sample_wait_s += now - head.since
+            self._serve(head.query, head.batch_size)
+
+    def _reply(self, query: zenoh.Query, key: str, payload: bytes) -> None:
+        try:
+            query.reply(key, payload)
+        except zenoh.ZError as err:
+            log.debug("reply on %s failed: %s", key, err)
+        finally:
+            query.drop()
+
+    def _reply_err(self, query: zenoh.Query, message: str) -> None:
+        try:
+            query.reply_err(message)
+        except zenoh.ZError as err:
+            log.debug("error reply failed: %s", err)
+        finally:
+            query.drop()
+
+    def _flow_message(self) -> bytes:
+        core = self.core
+        return FlowControl(
+            pause=core.limiter.paused,
+            inserted_transitions=core.limiter.inserted,
+            sampled_transitions=core.limiter.sampled,
+            samples_per_insert=core.limiter.samples_per_insert,
+        ).SerializeToString()
+
+    def _publish_flow(self) -> None:
+        self._flow_pub.put(self._flow_message())
+        self._last_flow = time.monotonic()
+
+    def _update_flow(self) -> None:
+        if self.core.update_pause():
+            log.debug("flow: pause=%s", self.core.limiter.paused)
+            self._publish_flow()
+
+    def _tick(self) -> None:
+        self._update_flow()
+        now = time.monotonic()
+        if now - self._last_flow >= FLOW_INTERVAL_S:
+            self._publish_flow()
+        if self.core.record is not None:
+            self.core.record.maybe_flush()
+        if now - self._last_stats_log >= STATS_LOG_INTERVAL_S:
+            self._log_stats(now)
+
+    def _log_stats(self, now: float) -> None:
+        stats = self.core.stats()
+        ins0, smp0, t0 = self._last_counts
+        dt = max(now - t0, 1e-9)
+        log.info(
+            "replay: %d episodes / %d transitions stored (%d inserted, %d evicted), insert %.0f tr/s, "
+            "sample %.0f tr/s, %d waiting, paused=%s, phase %s (epoch %d), %.1f bytes/transition, rejected %s",
+            stats.episodes,
+            stats.transitions,
+            stats.inserted_episodes,
+            stats.evicted_episodes,
+            (stats.inserted_transitions - ins0) / dt,
+            (stats.sampled_transitions - smp0) / dt,
+            len(self._pending),
+            stats.inserts_paused,
+            phase_name(stats.phase),
+            stats.phase_epoch,
+            stats.bytes_per_transition,
+            dict(stats.rejected) or "none",
+        )
+        self._last_counts = (stats.inserted_transitions, stats.sampled_transitions, now)
+        self._last_stats_log = now
+
+    def close(self) -> None:
+        """Undeclare everything and answer the held queries, so the session closes at once."""
+        self._closing.set()
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except zenoh.ZError as err:
+                log.debug("undeclare failed: %s", err)
+        while self._pending:
+            self._reply_err(self._pending.popleft().query, "unavailable: the replay is shutting down")
+        while True:
+            try:
+                event = self._events.get_nowait()
+            except queue.Empty:
+                break
+            if event[0] == "episode":
+                self.core.ingest(event[1], event[2])  # already received: keep it
+            else:
+                self._reply_err(event[1], "unavailable: the replay is shutting down")

@@ -1,0 +1,498 @@
+"""In-process tests of the replay's parts: storage, HER sampler, rewards on read, rate limiter,
+phases, validation and the MCAP log. Service tests over Zenoh are in test_replay_service.py.
+
+The helpers here (episode factories, the independent reward formulas) are shared with the
+service tests and the benchmark.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from d2sr.replay.core import ReplayCore, RequestError
+from d2sr.replay.mcap_log import EpisodeLog, LoadResult, free_path, read_episodes
+from d2sr.replay.rate_limiter import SampleToInsertRatio, default_error_buffer
+from d2sr.replay.sampler import HerSampler
+from d2sr.replay.storage import EpisodeStorage, Shapes
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from d2sr.core.codec import encode
+from d2sr.core.config import ReplayConfig
+from d2sr.core.envs import env_spec
+from d2sr.core.keys import Keys
+from d2sr.core.methods import DENSE, SPARSE
+from d2sr.v1.episode_pb2 import Episode
+from d2sr.v1.replay_pb2 import SampleBatch, SampleRequest, SetPhase
+from d2sr.v1.tensor_pb2 import DType
+
+# -- helpers shared with the service tests ------------------------------------------------
+
+
+def independent_reward(name: str, gripper: np.ndarray, achieved: np.ndarray, goal: np.ndarray, has_object: bool):
+    """DESIGN §1's table, written out again on purpose (not via d2sr.core.rewards)."""
+    g = np.asarray(gripper, np.float64)
+    a = np.asarray(achieved, np.float64)
+    d = np.asarray(goal, np.float64)
+    d2 = np.sqrt(((a - d) ** 2).sum(axis=-1))
+    d1 = np.sqrt(((g - a) ** 2).sum(axis=-1)) if has_object else np.zeros_like(d2)
+    if name == "r1":
+        return -d2
+    if name == "r2":
+        return -d1 - d2
+    if name == "r3":
+        return (1 - np.tanh(d1)) + (1 - np.tanh(d2))
+    if name == "r4":
+        return 1 - d1 - d2
+    if name == "sparse":
+        return np.where(d2 > 0.05, -1.0, 0.0)
+    raise AssertionError(name)
+
+
+def random_arrays(rng: np.random.Generator, env_id: str = "FetchPush-v4", marker: float = 0.0) -> dict[str, np.ndarray]:
+    """Plausible episode arrays; goals close enough that the sparse reward takes both values.
+    observation[:, 3] = `marker` tells tests which batch of episodes a transition came from."""
+    spec = env_spec(env_id)
+    t = spec.episode_steps
+    obs = rng.normal(0, 0.05, (t + 1, spec.obs_dim)).astype(np.float32) + 1.0
+    obs[:, 3] = marker
+    ag = (obs[:, 0:3] + rng.normal(0, 0.04, (t + 1, 3))).astype(np.float32)
+    goal = np.repeat(ag[-1:] + rng.normal(0, 0.04, (1, 3)), t, axis=0).astype(np.float32)
+    if not spec.has_object:
+        ag = obs[:, 0:3].copy()
+    action = rng.uniform(-1, 1, (t, spec.act_dim)).astype(np.float32)
+    success = (np.linalg.norm(ag[1:] - goal, axis=-1) < 0.05).astype(np.float32)
+    return {"observation": obs, "achieved_goal": ag, "desired_goal": goal, "action": action, "is_success": success}
+
+
+def coded_arrays(episode_id: int, env_id: str = "FetchPush-v4") -> dict[str, np.ndarray]:
+    """Arrays whose values encode (episode, t): achieved_goal[t] = (episode, t, 1),
+    desired_goal[t] = (episode, t, -1), observation[t, 0:3] = (episode, t, 7), action[t, 0] = t."""
+    spec = env_spec(env_id)
+    t = spec.episode_steps
+    steps = np.arange(t + 1, dtype=np.float32)
+    obs = np.zeros((t + 1, spec.obs_dim), np.float32)
+    obs[:, 0], obs[:, 1], obs[:, 2] = episode_id, steps, 7
+    ag = np.stack([np.full(t + 1, episode_id), steps, np.ones(t + 1)], axis=1).astype(np.float32)
+    goal = np.stack([np.full(t, episode_id), steps[:t], -np.ones(t)], axis=1).astype(np.float32)
+    action = np.zeros((t, spec.act_dim), np.float32)
+    action[:, 0] = steps[:t]
+    return {
+        "observation": obs,
+        "achieved_goal": ag,
+        "desired_goal": goal,
+        "action": action,
+        "is_success": np.zeros(t, np.float32),
+    }
+
+
+def make_episode(arrays: dict[str, np.ndarray], env_id: str = "FetchPush-v4", actor_id: str = "a-0", index: int = 0):
+    ep = Episode(env_id=env_id, actor_id=actor_id, episode_index=index, phase=DENSE)
+    for name, array in arrays.items():
+        encode(array, getattr(ep, name))
+    return ep
+
+
+def decode_batch(batch: SampleBatch) -> dict[str, np.ndarray]:
+    from d2sr.core.codec import decode
+
+    names = ("observation", "action", "reward", "next_observation", "goal", "next_achieved_goal", "relabeled")
+    return {n: decode(getattr(batch, n), n) for n in names}
+
+
+def replay_cfg(**kw) -> ReplayConfig:
+    base = {"run": "unit", "env": "FetchPush-v4", "min_size_to_sample": 0, "rate_limit": False, "capacity": 10_000}
+    return ReplayConfig(**{**base, **kw})
+
+
+def ingest(core: ReplayCore, ep: Episode, actor: str | None = None) -> bool:
+    return core.ingest(Keys(core.cfg.run).episodes(actor or ep.actor_id), ep.SerializeToString())
+
+
+def batch_of(core: ReplayCore, size: int) -> dict[str, np.ndarray]:
+    return decode_batch(core.sample(size))
+
+
+# -- storage -------------------------------------------------------------------------------
+
+
+def test_storage_fifo_evicts_whole_episodes_oldest_first() -> None:
+    shapes = Shapes(steps=5, obs_dim=4, goal_dim=3, act_dim=2)
+    storage = EpisodeStorage(17, shapes)  # 3 slots
+    assert storage.slots == 3 and storage.capacity_transitions == 15
+    for i in range(5):
+        obs = np.full((6, 4), i, np.float32)
+        storage.add(obs, np.zeros((6, 3)), np.zeros((5, 3)), np.zeros((5, 2)), np.zeros(5), DENSE)
+    assert storage.episodes == 3 and storage.transitions == 15
+    assert storage.inserted_episodes == 5 and storage.evicted_episodes == 2
+    kept = sorted(int(storage.observation[s, 0, 0]) for s in range(3))
+    assert kept == [2, 3, 4]
+    assert [int(storage.observation[s, 0, 0]) for s in storage.oldest_first()] == [2, 3, 4]
+
+
+def test_storage_state_dict_round_trip() -> None:
+    shapes = Shapes(steps=3, obs_dim=2, goal_dim=1, act_dim=1)
+    a = EpisodeStorage(9, shapes)
+    a.add(np.ones((4, 2)), np.ones((4, 1)), np.ones((3, 1)), np.ones((3, 1)), np.ones(3), SPARSE)
+    b = EpisodeStorage(9, shapes)
+    b.load_state_dict(a.state_dict())
+    assert b.episodes == 1 and b.phase[0] == SPARSE and np.array_equal(a.observation, b.observation)
+
+
+def test_fetchpush_bytes_per_transition_within_15_percent_of_raw() -> None:
+    storage = EpisodeStorage(1_000_000, Shapes.of_env(env_spec("FetchPush-v4")))
+    raw = storage.shapes.raw_bytes_per_transition
+    assert raw == 140
+    assert storage.bytes_per_transition <= 1.15 * raw
+    print(f"FetchPush: {storage.bytes_per_transition:.2f} bytes per stored transition (raw {raw})")
+
+
+# -- sampler: HER and rewards --------------------------------------------------------------
+
+
+def _coded_storage(episodes: int) -> EpisodeStorage:
+    storage = EpisodeStorage(episodes * 50, Shapes.of_env(env_spec("FetchPush-v4")))
+    for e in range(episodes):
+        a = coded_arrays(e)
+        storage.add(a["observation"], a["achieved_goal"], a["desired_goal"], a["action"], a["is_success"], DENSE)
+    return storage
+
+
+def check_her_batch(b: dict[str, np.ndarray], steps: int, k: int) -> None:
+    """The future-goal rule on a batch drawn from coded episodes (see coded_arrays)."""
+    rel = b["relabeled"]
+    ep = b["observation"][:, 0]
+    t = b["observation"][:, 1]
+    assert np.array_equal(b["action"][:, 0], t)
+    assert np.array_equal(b["next_observation"][:, 0], ep) and np.array_equal(b["next_observation"][:, 1], t + 1)
+    assert np.array_equal(b["next_achieved_goal"][:, :2], np.stack([ep, t + 1], axis=1))
+    goal = b["goal"]
+    # Not relabelled: the episode's own desired goal at t.
+    assert np.array_equal(goal[~rel], np.stack([ep, t, -np.ones_like(t)], axis=1)[~rel])
+    # Relabelled: the achieved goal at t' in [t+1, T] of the same episode.
+    assert np.all(goal[rel, 2] == 1) and np.array_equal(goal[rel, 0], ep[rel])
+    assert np.all(goal[rel, 1] >= t[rel] + 1) and np.all(goal[rel, 1] <= steps)
+    n = len(rel)
+    p = 1 - 1 / (1 + k)
+    sd = math.sqrt(n * p * (1 - p)) if 0 < p < 1 else 0
+    assert abs(rel.sum() - n * p) <= 5 * sd + 1e-9
+
+
+def test_her_future_rule_and_relabel_share() -> None:
+    storage = _coded_storage(20)
+    sampler = HerSampler("r3", her_k=4, seed=1)
+    b = sampler.sample(storage, 20_000)
+    batch = {
+        "observation": b.observation,
+        "action": b.action,
+        "next_observation": b.next_observation,
+        "goal": b.goal,
+        "next_achieved_goal": b.next_achieved_goal,
+        "relabeled": b.relabeled,
+    }
+    check_her_batch(batch, 50, 4)
+    assert abs(b.relabeled.mean() - 0.8) < 0.02
+    # t' is uniform over [t+1, T]: for t = 48, t' takes 49 and 50 about equally often.
+    rows = b.relabeled & (b.step == 48)
+    share = (b.future_step[rows] == 50).mean()
+    assert 0.3 < share < 0.7
+    # Every step and every episode is drawn.
+    assert set(np.unique(b.step)) == set(range(50)) and len(np.unique(b.episode)) == 20
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    steps=st.integers(1, 12),
+    episodes=st.integers(1, 6),
+    k=st.integers(0, 8),
+    batch=st.integers(1, 300),
+    seed=st.integers(0, 2**31),
+)
+def test_her_property_future_goal_in_same_episode(steps: int, episodes: int, k: int, batch: int, seed: int) -> None:
+    storage = EpisodeStorage(steps * episodes, Shapes(steps, 3, 3, 1))
+    for e in range(episodes):
+        tt = np.arange(steps + 1, dtype=np.float32)
+        obs = np.stack([np.full(steps + 1, e), tt, np.zeros(steps + 1)], axis=1)
+        ag = np.stack([np.full(steps + 1, e), tt, np.ones(steps + 1)], axis=1)
+        g = np.stack([np.full(steps, e), tt[:steps], -np.ones(steps)], axis=1)
+        storage.add(obs, ag, g, tt[:steps, None], np.zeros(steps), DENSE)
+    b = HerSampler("r1", her_k=k, seed=seed).sample(storage, batch)
+    assert np.array_equal(b.goal[:, 0], b.observation[:, 0])  # same episode
+    rel = b.relabeled
+    assert np.all((b.future_step[rel] >= b.step[rel] + 1) & (b.future_step[rel] <= steps))
+    assert np.array_equal(b.goal[rel, 1], b.future_step[rel].astype(np.float32))
+    assert np.array_equal(b.goal[~rel, 1], b.step[~rel].astype(np.float32))
+    if k == 0:
+        assert not rel.any()
+
+
+@pytest.mark.parametrize("env_id", ["FetchPush-v4", "FetchReach-v4"])
+@pytest.mark.parametrize("name", ["r1", "r2", "r3", "r4"])
+def test_rewards_on_read_match_independent_formula(env_id: str, name: str) -> None:
+    core = ReplayCore(replay_cfg(env=env_id, dense_reward=name, method="d2sr"))
+    rng = np.random.default_rng(3)
+    for i in range(6):
+        assert ingest(core, make_episode(random_arrays(rng, env_id), env_id=env_id, index=i))
+    has_object = env_spec(env_id).has_object
+    for phase, reward_of_phase in ((DENSE, name), (SPARSE, "sparse")):
+        if phase == SPARSE:
+            core.set_phase(SetPhase(phase=SPARSE, recompute=True).SerializeToString())
+        b = batch_of(core, 4096)
+        want = independent_reward(
+            reward_of_phase, b["next_observation"][:, :3], b["next_achieved_goal"], b["goal"], has_object
+        )
+        np.testing.assert_allclose(b["reward"], want, rtol=1e-5, atol=1e-5)
+        if phase == SPARSE:
+            assert set(np.unique(b["reward"])) == {-1.0, 0.0}
+
+
+def test_reward_noise_is_fresh_uniform_and_bounded() -> None:
+    core = ReplayCore(replay_cfg(reward_noise=0.01, her_k=0))
+    assert ingest(core, make_episode(random_arrays(np.random.default_rng(0))))
+    b = batch_of(core, 5000)
+    clean = independent_reward("r3", b["next_observation"][:, :3], b["next_achieved_goal"], b["goal"], True)
+    noise = b["reward"] - clean
+    assert np.all(np.abs(noise) <= 0.01 + 1e-5) and noise.std() > 0.004
+    assert abs(noise.mean()) < 0.001
+
+
+# -- phases --------------------------------------------------------------------------------
+
+
+def _switch_case(recompute: bool) -> tuple[ReplayCore, dict[str, np.ndarray]]:
+    core = ReplayCore(replay_cfg(method="d2sr" if recompute else "d2s", dense_reward="r3"))
+    rng = np.random.default_rng(5)
+    for i in range(4):
+        ingest(core, make_episode(random_arrays(rng, marker=0.0), index=i))
+    stats = core.set_phase(SetPhase(phase=SPARSE, recompute=recompute).SerializeToString())
+    assert stats.phase == SPARSE and stats.phase_epoch == 1
+    for i in range(4):
+        ingest(core, make_episode(random_arrays(rng, marker=1.0), index=10 + i))
+    return core, batch_of(core, 8192)
+
+
+@pytest.mark.parametrize("recompute", [False, True])
+def test_d2s_keeps_old_rewards_d2sr_recomputes(recompute: bool) -> None:
+    core, b = _switch_case(recompute)
+    old = b["next_observation"][:, 3] == 0.0
+    args = (b["next_observation"][:, :3], b["next_achieved_goal"], b["goal"], True)
+    dense, sparse = independent_reward("r3", *args), independent_reward("sparse", *args)
+    want = np.where(old & (not recompute), dense, sparse)
+    np.testing.assert_allclose(b["reward"], want, rtol=1e-5, atol=1e-5)
+    assert 0.3 < old.mean() < 0.7
+    assert core.storage is not None and core.storage.phase_counts() == (
+        {SPARSE: 8} if recompute else {DENSE: 4, SPARSE: 4}
+    )
+
+
+def test_set_phase_epoch_only_on_change_and_bad_requests() -> None:
+    core = ReplayCore(replay_cfg(method="d2s"))
+    assert core.set_phase(SetPhase(phase=DENSE).SerializeToString()).phase_epoch == 0
+    assert core.set_phase(SetPhase(phase=SPARSE).SerializeToString()).phase_epoch == 1
+    assert core.set_phase(SetPhase(phase=DENSE).SerializeToString()).phase_epoch == 2
+    for payload in (SetPhase(phase=0).SerializeToString(), b"\xff\xff\xff"):
+        with pytest.raises(RequestError):
+            core.set_phase(payload)
+    fixed = ReplayCore(replay_cfg(method="dense"))
+    with pytest.raises(RequestError, match="refused"):
+        fixed.set_phase(SetPhase(phase=SPARSE).SerializeToString())
+    assert fixed.phase == DENSE and fixed.phase_epoch == 0
+    assert {"phase_bad_phase", "phase_unparsable"} <= set(core.rejected)
+
+
+def test_initial_phase_follows_method() -> None:
+    assert ReplayCore(replay_cfg(method="sparse")).phase == SPARSE
+    for m in ("dense", "d2s", "d2s-recompute", "d2s-reset", "d2sr"):
+        assert ReplayCore(replay_cfg(method=m)).phase == DENSE
+
+
+# -- rate limiter --------------------------------------------------------------------------
+
+
+def test_rate_limiter_refuses_deadlocking_settings_with_numbers() -> None:
+    with pytest.raises(ValueError, match=r"deadlock.*error_buffer 1000.*50 \* 100 \+ 256"):
+        SampleToInsertRatio(100, 1000, 1000, steps=50, max_batch_size=256)
+    with pytest.raises(ValueError, match="samples_per_insert"):
+        SampleToInsertRatio(0, 1000, None, steps=50, max_batch_size=256)
+    limiter = SampleToInsertRatio(100, 1000, None, steps=50, max_batch_size=256)
+    assert limiter.error_buffer == default_error_buffer(50, 100, 256) == 4 * 50 * 100 + 256
+    SampleToInsertRatio(100, 1000, (50 * 100 + 256) / 2, steps=50, max_batch_size=256)  # the bound itself
+    SampleToInsertRatio(0, 0, 0, steps=50, max_batch_size=256, enabled=False)
+
+
+def test_core_refuses_deadlock_and_unreachable_min_size() -> None:
+    with pytest.raises(ValueError, match="deadlock"):
+        ReplayCore(replay_cfg(rate_limit=True, samples_per_insert=10.0, error_buffer=10.0))
+    with pytest.raises(ValueError, match="min_size_to_sample"):
+        ReplayCore(replay_cfg(min_size_to_sample=20_000, capacity=10_000))
+
+
+def test_rate_limiter_blocks_and_releases_both_sides() -> None:
+    lim = SampleToInsertRatio(2.0, 100, 150.0, steps=50, max_batch_size=100)
+    assert not lim.can_sample(10, stored=0) and lim.can_insert(stored=0)
+    lim.insert(50)
+    lim.insert(50)  # 100 stored: diff 200 = offset
+    assert lim.can_sample(100, stored=100)
+    assert lim.can_insert(stored=100)  # 200 + 100 <= 350
+    lim.insert(50)  # diff 300
+    assert not lim.can_insert(stored=150) and lim.update_pause(150) and lim.paused
+    assert lim.stats.insert_pauses == 1
+    for _ in range(2):
+        lim.sample(100)  # diff 100
+    assert lim.can_insert(stored=150) and lim.update_pause(150) and not lim.paused
+    assert not lim.can_sample(100, stored=150)  # 100 - 100 < 50: the learner waits
+    assert lim.can_sample(50, stored=150)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    spi=st.floats(0.1, 50.0),
+    steps=st.integers(1, 60),
+    max_batch=st.integers(1, 512),
+    min_size=st.integers(0, 500),
+    slack=st.floats(1.0, 3.0),
+    choices=st.lists(st.integers(1, 512), min_size=1, max_size=80),
+)
+def test_rate_limiter_never_deadlocks_when_accepted(spi, steps, max_batch, min_size, slack, choices) -> None:
+    """Accepted settings: whatever batch sizes the learner asks for, one side can always go."""
+    error_buffer = slack * (steps * spi + max_batch) / 2
+    lim = SampleToInsertRatio(spi, min_size, error_buffer, steps=steps, max_batch_size=max_batch)
+    stored = 0
+    for want in choices:
+        batch = min(want, max_batch)
+        can_s, can_i = lim.can_sample(batch, stored), lim.can_insert(stored)
+        assert can_s or can_i, f"deadlock at diff {lim.diff}"
+        if can_s:
+            lim.sample(batch)
+        else:
+            lim.insert(steps)
+            stored += steps
+
+
+# -- validation ----------------------------------------------------------------------------
+
+
+def _bad_inputs() -> list[tuple[str, str, bytes]]:
+    """(expected reason, actor id of the key, payload) for every bad-input class."""
+    rng = np.random.default_rng(9)
+    good = random_arrays(rng)
+    out: list[tuple[str, str, bytes]] = [("unparsable", "a-0", b"\x0a\xff\xff\xff\x01garbage")]
+    wrong_shape = dict(good, observation=good["observation"][:, :10].copy())
+    out.append(("bad_shape", "a-0", make_episode(wrong_shape).SerializeToString()))
+    wrong_dtype = dict(good, action=good["action"].astype(np.float64))
+    out.append(("bad_dtype", "a-0", make_episode(wrong_dtype).SerializeToString()))
+    nan = {k: v.copy() for k, v in good.items()}
+    nan["achieved_goal"][3, 1] = np.nan
+    out.append(("non_finite", "a-0", make_episode(nan).SerializeToString()))
+    inf = {k: v.copy() for k, v in good.items()}
+    inf["desired_goal"][0, 0] = np.inf
+    out.append(("non_finite", "a-0", make_episode(inf).SerializeToString()))
+    short = make_episode(good)
+    short.observation.data = short.observation.data[:-4]
+    out.append(("bad_size", "a-0", short.SerializeToString()))
+    out.append(("unknown_env", "a-0", make_episode(good, env_id="CartPole-v1").SerializeToString()))
+    out.append(
+        (
+            "wrong_env",
+            "a-0",
+            make_episode(random_arrays(rng, "FetchReach-v4"), env_id="FetchReach-v4").SerializeToString(),
+        )
+    )
+    out.append(("actor_mismatch", "a-1", make_episode(good, actor_id="a-0").SerializeToString()))
+    out.append(("oversized", "a-0", b"\x00" * 300_000))
+    bad_success = dict(good, is_success=np.full(50, 0.5, np.float32))
+    out.append(("bad_value", "a-0", make_episode(bad_success).SerializeToString()))
+    unspecified = make_episode(good)
+    unspecified.action.dtype = DType.DTYPE_UNSPECIFIED
+    out.append(("bad_dtype", "a-0", unspecified.SerializeToString()))
+    return out
+
+
+def test_every_bad_input_is_rejected_by_reason_and_touches_nothing() -> None:
+    core = ReplayCore(replay_cfg(max_payload_bytes=200_000))
+    rng = np.random.default_rng(1)
+    assert ingest(core, make_episode(random_arrays(rng)))
+    before = core.storage.state_dict()
+    expected: dict[str, int] = {}
+    for reason, actor, payload in _bad_inputs():
+        assert not core.ingest(core.keys.episodes(actor), payload), reason
+        expected[reason] = expected.get(reason, 0) + 1
+    assert not core.ingest("d2sr/other/episodes/a-0", make_episode(random_arrays(rng)).SerializeToString())
+    expected["bad_key"] = 1
+    assert dict(core.rejected) == expected
+    after = core.storage.state_dict()
+    assert all(np.array_equal(before[k], after[k]) for k in ("observation", "achieved_goal", "phase"))
+    assert core.storage.episodes == 1
+    for payload in (b"\xff\xff", SampleRequest(batch_size=0).SerializeToString()):
+        with pytest.raises(RequestError):
+            core.parse_sample_request(payload)
+    with pytest.raises(RequestError, match="bad_batch_size"):
+        core.parse_sample_request(SampleRequest(batch_size=core.cfg.max_batch_size + 1).SerializeToString())
+    assert core.rejected["sample_bad_batch_size"] == 2 and core.rejected["sample_unparsable"] == 1
+
+
+def test_env_and_shapes_from_the_first_valid_episode() -> None:
+    core = ReplayCore(replay_cfg(env=None))
+    assert core.storage is None and core.stats().env_id == ""
+    rng = np.random.default_rng(2)
+    assert ingest(core, make_episode(random_arrays(rng, "FetchReach-v4"), env_id="FetchReach-v4"))
+    assert core.stats().env_id == "FetchReach-v4" and core.storage.shapes.obs_dim == 10
+    assert not ingest(core, make_episode(random_arrays(rng)))
+    assert core.rejected == {"wrong_env": 1}
+
+
+# -- MCAP log ------------------------------------------------------------------------------
+
+
+def test_mcap_log_round_trip_truncation_and_no_overwrite(tmp_path: Path) -> None:
+    path = tmp_path / "ep.mcap"
+    rng = np.random.default_rng(4)
+    keys = Keys("unit")
+    log = EpisodeLog(path, flush_interval_s=0.0)
+    sent = []
+    for i in range(30):
+        ep = make_episode(random_arrays(rng), actor_id=f"a-{i % 2}", index=i)
+        ep.stored_phase = DENSE if i < 20 else SPARSE
+        log.write(keys.episodes(ep.actor_id), ep)
+        sent.append(ep)
+    log.flush()
+    size_flushed = path.stat().st_size
+    # As after kill -9: no footer, and a partly written record at the end.
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:size_flushed] + data[size_flushed - 500 : size_flushed - 100])
+    result = LoadResult(cut)
+    got = [Episode.FromString(d) for _, d in read_episodes(cut, result)]
+    assert [e.episode_index for e in got] == list(range(30)) and result.truncated
+    log.close()
+    complete = LoadResult(path)
+    assert len(list(read_episodes(path, complete))) == 30 and complete.truncated is None
+    assert free_path(path) == tmp_path / "ep-1.mcap"
+    second = EpisodeLog(path)
+    assert second.path == tmp_path / "ep-1.mcap"
+    second.close()
+    assert len(list(read_episodes(path))) == 30  # the first log is intact
+    # A replay loads it with the recorded phases.
+    core = ReplayCore(replay_cfg(method="d2s"))
+    core.load((cut,))
+    assert core.storage.episodes == 30 and core.storage.phase_counts() == {DENSE: 20, SPARSE: 10}
+    assert core.can_sample(256) or not core.cfg.rate_limit
+
+
+def test_core_records_accepted_episodes_only(tmp_path: Path) -> None:
+    core = ReplayCore(replay_cfg())
+    core.record = EpisodeLog(tmp_path / "r.mcap", flush_interval_s=0.0)
+    rng = np.random.default_rng(6)
+    ingest(core, make_episode(random_arrays(rng), index=1))
+    core.ingest(core.keys.episodes("a-0"), b"junk")
+    core.set_phase(SetPhase(phase=SPARSE).SerializeToString())
+    ingest(core, make_episode(random_arrays(rng), index=2))
+    core.record.close()
+    logged = [(t, Episode.FromString(d)) for t, d in read_episodes(tmp_path / "r.mcap")]
+    assert [(t, e.episode_index, e.stored_phase) for t, e in logged] == [
+        (core.keys.episodes("a-0"), 1, DENSE),
+        (core.keys.episodes("a-0"), 2, SPARSE),
+    ]

@@ -1,0 +1,393 @@
+"""The replay as a real process over Zenoh on loopback: episodes from a publisher in another
+process, sampling, phases, the rate limiter on both sides, MCAP record -> kill -9 -> load,
+and bad input of every class."""
+
+from __future__ import annotations
+
+import pickle
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from d2sr.replay.mcap_log import read_episodes
+from support import REPO, wait_until
+from test_replay_unit import (
+    _bad_inputs,
+    check_her_batch,
+    coded_arrays,
+    decode_batch,
+    independent_reward,
+    make_episode,
+    random_arrays,
+)
+
+from d2sr.core.keys import Keys
+from d2sr.core.methods import DENSE, METHODS, SPARSE
+from d2sr.core.transport import TransportError, query_one, reliable_publisher
+from d2sr.v1.episode_pb2 import Episode
+from d2sr.v1.replay_pb2 import FlowControl, ReplayStats, SampleBatch, SampleRequest, SetPhase
+
+PUBLISHER = r"""
+import pickle, sys, time
+import zenoh
+from d2sr.core.config import ServiceConfig
+from d2sr.core.transport import open_session, reliable_publisher
+
+job = pickle.loads(open(sys.argv[1], "rb").read())
+session = open_session(ServiceConfig(connect=(job["endpoint"],), no_multicast=True))
+publishers = {}
+for key, _ in job["items"]:
+    if key not in publishers:
+        publishers[key] = reliable_publisher(session, key)
+deadline = time.monotonic() + 20
+for pub in publishers.values():
+    while not pub.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.05)
+for key, payload in job["items"]:
+    publishers[key].put(payload)
+time.sleep(0.5)
+for pub in publishers.values():
+    pub.undeclare()
+session.close()
+print("published", len(job["items"]))
+"""
+
+
+def publish_from_process(tmp_path: Path, endpoint: str, items: list[tuple[str, bytes]]) -> None:
+    """Publish (key, payload) items from a separate process, reliably, once subscribers match."""
+    job = tmp_path / f"job-{time.monotonic_ns()}.pkl"
+    job.write_bytes(pickle.dumps({"endpoint": endpoint, "items": items}))
+    out = subprocess.run(
+        [sys.executable, "-c", PUBLISHER, str(job)], cwd=REPO, capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0 and "published" in out.stdout, out.stderr
+
+
+def start_replay(service, connect_args: list[str], run: str, *args: str):
+    proc = service("d2sr.replay.main", "--run", run, *connect_args, *args)
+    return proc
+
+
+def stats_of(session: zenoh.Session, run: str) -> ReplayStats:
+    return ReplayStats.FromString(query_one(session, Keys(run).replay_stats, timeout_s=5.0))
+
+
+def sample(session: zenoh.Session, run: str, size: int, timeout_s: float = 10.0) -> SampleBatch:
+    payload = SampleRequest(batch_size=size).SerializeToString()
+    return SampleBatch.FromString(query_one(session, Keys(run).replay_sample, payload, timeout_s=timeout_s))
+
+
+def set_phase(session: zenoh.Session, run: str, phase: int, recompute: bool) -> ReplayStats:
+    payload = SetPhase(phase=phase, recompute=recompute).SerializeToString()
+    return ReplayStats.FromString(query_one(session, Keys(run).replay_phase, payload))
+
+
+def wait_inserted(session: zenoh.Session, run: str, episodes: int, timeout_s: float = 20.0) -> ReplayStats:
+    return wait_until(
+        lambda: (s := stats_of(session, run)).inserted_episodes >= episodes and s,
+        timeout_s,
+        f"{episodes} episodes inserted in run {run}",
+        interval_s=0.1,
+    )
+
+
+DENSE_OF = {"dense": "r1", "sparse": "r2", "d2s": "r3", "d2s-recompute": "r4", "d2s-reset": "r1", "d2sr": "r2"}
+
+
+def test_every_method_rewards_each_phase_as_its_table_says(
+    service, connect_args: list[str], hub: zenoh.Session, endpoint: str, run_name: str, tmp_path: Path
+) -> None:
+    runs = {m: f"{run_name}-{m}" for m in METHODS}
+    procs = [
+        start_replay(
+            service,
+            connect_args,
+            runs[m],
+            "--method",
+            m,
+            "--dense-reward",
+            DENSE_OF[m],
+            "--env",
+            "FetchPush-v4",
+            "--no-rate-limit",
+            "--min-size-to-sample",
+            "0",
+        )
+        for m in METHODS
+    ]
+    for proc in procs:
+        proc.wait_for_log("replay ready")
+    rng = np.random.default_rng(11)
+
+    def episodes(marker: float, base: int) -> list[tuple[str, bytes]]:
+        return [
+            (
+                Keys(run).episodes(f"p-{i % 2}"),
+                make_episode(
+                    random_arrays(rng, marker=marker), actor_id=f"p-{i % 2}", index=base + i
+                ).SerializeToString(),
+            )
+            for run in runs.values()
+            for i in range(4)
+        ]
+
+    publish_from_process(tmp_path, endpoint, episodes(0.0, 0))
+    for m, run in runs.items():
+        wait_inserted(hub, run, 4)
+        b = sample(hub, run, 2048)
+        phase = METHODS[m].initial_phase
+        assert b.phase == phase and b.phase_epoch == 0 and b.inserted_episodes == 4
+        arr = decode_batch(b)
+        name = DENSE_OF[m] if phase == DENSE else "sparse"
+        want = independent_reward(name, arr["next_observation"][:, :3], arr["next_achieved_goal"], arr["goal"], True)
+        np.testing.assert_allclose(arr["reward"], want, rtol=1e-5, atol=1e-5, err_msg=m)
+
+    # The switch: switching methods go sparse (recomputing or not); the others refuse it.
+    for m, run in runs.items():
+        spec = METHODS[m]
+        if spec.switches:
+            stats = set_phase(hub, run, SPARSE, spec.recompute)
+            assert stats.phase == SPARSE and stats.phase_epoch == 1
+        else:
+            other = SPARSE if spec.initial_phase == DENSE else DENSE
+            with pytest.raises(TransportError, match="refused"):
+                set_phase(hub, run, other, True)
+            assert set_phase(hub, run, spec.initial_phase, False).phase_epoch == 0
+    publish_from_process(tmp_path, endpoint, episodes(1.0, 100))
+    for m, run in runs.items():
+        spec = METHODS[m]
+        wait_inserted(hub, run, 8)
+        b = sample(hub, run, 4096)
+        arr = decode_batch(b)
+        old = arr["next_observation"][:, 3] == 0.0
+        assert 0.3 < old.mean() < 0.7
+        args = (arr["next_observation"][:, :3], arr["next_achieved_goal"], arr["goal"], True)
+        dense, sparse = independent_reward(DENSE_OF[m], *args), independent_reward("sparse", *args)
+        if not spec.switches:
+            want = dense if spec.initial_phase == DENSE else sparse
+        elif spec.recompute:  # D2SR, D2S+Sparse Reward: every transition sparse now
+            want = sparse
+        else:  # D2S, D2S+Reset Net: old episodes keep the dense reward
+            want = np.where(old, dense, sparse)
+        np.testing.assert_allclose(arr["reward"], want, rtol=1e-5, atol=1e-5, err_msg=m)
+        assert b.phase == (SPARSE if spec.switches else spec.initial_phase)
+        assert b.phase_epoch == (1 if spec.switches else 0)
+
+
+def test_her_statistics_and_every_bad_input_over_zenoh(
+    service, connect_args: list[str], hub: zenoh.Session, endpoint: str, run_name: str, tmp_path: Path
+) -> None:
+    proc = start_replay(
+        service,
+        connect_args,
+        run_name,
+        "--env",
+        "FetchPush-v4",
+        "--no-rate-limit",
+        "--min-size-to-sample",
+        "0",
+        "--max-payload-bytes",
+        "200000",
+        "--max-batch-size",
+        "4096",
+    )
+    proc.wait_for_log("replay ready")
+    keys = Keys(run_name)
+    items = [(keys.episodes("a-0"), make_episode(coded_arrays(e), index=e).SerializeToString()) for e in range(10)]
+    bad = _bad_inputs()
+    items += [(keys.episodes(actor), payload) for _, actor, payload in bad]
+    items.append((keys.episodes("a-0"), make_episode(coded_arrays(10), index=10).SerializeToString()))
+    publish_from_process(tmp_path, endpoint, items)
+    stats = wait_until(
+        lambda: (s := stats_of(hub, run_name)).inserted_episodes == 11 and sum(s.rejected.values()) >= len(bad) and s,
+        20,
+        "all episodes handled",
+    )
+    expected: dict[str, int] = {}
+    for reason, _, _ in bad:
+        expected[reason] = expected.get(reason, 0) + 1
+    assert dict(stats.rejected) == expected
+    assert stats.episodes == 11 and stats.env_id == "FetchPush-v4"
+
+    relabeled = 0
+    total = 0
+    for _ in range(5):
+        arr = decode_batch(sample(hub, run_name, 4096))
+        check_her_batch(arr, 50, 4)
+        relabeled += int(arr["relabeled"].sum())
+        total += len(arr["relabeled"])
+    assert abs(relabeled / total - 0.8) < 0.02
+
+    # Hostile sample and phase requests: an error reply each, counted; the service lives on.
+    hostile = [
+        (keys.replay_sample, SampleRequest(batch_size=0).SerializeToString(), "bad_batch_size"),
+        (keys.replay_sample, SampleRequest(batch_size=4097).SerializeToString(), "bad_batch_size"),
+        (keys.replay_sample, b"\xff\xff\xff", "unparsable"),
+        (keys.replay_sample, b"\x08" * 5000, "oversized"),
+        (keys.replay_phase, SetPhase(phase=0).SerializeToString(), "bad_phase"),
+        (keys.replay_phase, b"\xff\xfe", "unparsable"),
+    ]
+    for key, payload, reason in hostile:
+        with pytest.raises(TransportError, match=reason):
+            query_one(hub, key, payload, timeout_s=5.0)
+    stats = stats_of(hub, run_name)
+    for reason, count in {
+        "sample_bad_batch_size": 2,
+        "sample_unparsable": 1,
+        "sample_oversized": 1,
+        "phase_bad_phase": 1,
+        "phase_unparsable": 1,
+    }.items():
+        assert stats.rejected[reason] == count, reason
+    assert stats.episodes == 11 and proc.alive()
+    assert "rejected (" in proc.log()
+
+
+class FlowWatch:
+    """The newest FlowControl the replay put, and every pause value seen."""
+
+    def __init__(self, session: zenoh.Session, run: str) -> None:
+        self.latest: FlowControl | None = None
+        self.seen: list[bool] = []
+        self._lock = threading.Lock()
+        self._sub = session.declare_subscriber(Keys(run).replay_flow, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        msg = FlowControl.FromString(sample.payload.to_bytes())
+        with self._lock:
+            self.latest = msg
+            self.seen.append(msg.pause)
+
+    def paused(self) -> bool | None:
+        with self._lock:
+            return None if self.latest is None else self.latest.pause
+
+
+class HeldQuery:
+    """A sample request in a background thread, so the test can see that it waits."""
+
+    def __init__(self, session: zenoh.Session, run: str, size: int) -> None:
+        self.result: SampleBatch | Exception | None = None
+        self._thread = threading.Thread(target=self._run, args=(session, run, size), daemon=True)
+        self._thread.start()
+
+    def _run(self, session: zenoh.Session, run: str, size: int) -> None:
+        try:
+            self.result = sample(session, run, size, timeout_s=25.0)
+        except Exception as err:
+            self.result = err
+
+    def done(self) -> bool:
+        return self.result is not None
+
+
+def test_rate_limiter_holds_samples_and_pauses_actors(
+    service, connect_args: list[str], hub: zenoh.Session, run_name: str
+) -> None:
+    # spi 4, min size 100, error buffer 300 (>= (50*4 + 100)/2): offset 400, diff in [100, 700].
+    proc = start_replay(
+        service,
+        connect_args,
+        run_name,
+        "--env",
+        "FetchPush-v4",
+        "--samples-per-insert",
+        "4",
+        "--min-size-to-sample",
+        "100",
+        "--error-buffer",
+        "300",
+        "--max-batch-size",
+        "100",
+    )
+    proc.wait_for_log("replay ready")
+    flow = FlowWatch(hub, run_name)
+    keys = Keys(run_name)
+    pub = reliable_publisher(hub, keys.episodes("h-0"))
+    wait_until(lambda: pub.matching_status.matching, 10, "the replay's subscriber")
+    rng = np.random.default_rng(2)
+
+    def put(n: int) -> None:
+        for _ in range(n):
+            pub.put(make_episode(random_arrays(rng), actor_id="h-0").SerializeToString())
+
+    wait_until(lambda: flow.paused() is False, 5, "a first FlowControl")
+    held = HeldQuery(hub, run_name, 100)
+    time.sleep(1.0)
+    assert not held.done()  # below min size: the learner waits
+    put(2)  # 100 stored, diff 400: released
+    wait_until(held.done, 10, "the held sample to be answered")
+    assert isinstance(held.result, SampleBatch) and len(decode_batch(held.result)["reward"]) == 100
+    put(2)  # diff 300 + 400 = 700: one more episode would overshoot -> pause
+    wait_until(lambda: flow.paused() is True, 5, "pause")
+    stats = stats_of(hub, run_name)
+    assert stats.inserts_paused and stats.insert_pauses == 1 and stats.sample_waits == 1 and stats.sample_wait_s > 0.5
+    sample(hub, run_name, 100)
+    sample(hub, run_name, 100)  # diff 500: inserting fits again
+    wait_until(lambda: flow.paused() is False, 5, "release of the pause")
+    for _ in range(4):
+        sample(hub, run_name, 100)  # diff 100: the next sample would go below min_diff
+    held = HeldQuery(hub, run_name, 100)
+    time.sleep(1.0)
+    assert not held.done()  # the learner is ahead: it waits
+    put(1)
+    wait_until(held.done, 10, "the held sample after an insert")
+    assert isinstance(held.result, SampleBatch)
+    stats = stats_of(hub, run_name)
+    assert stats.sample_waits == 2 and stats.sampled_transitions == 800 and stats.inserted_transitions == 250
+    assert True in flow.seen and flow.seen[-1] is False
+    pub.undeclare()
+    assert proc.terminate() == 0
+
+
+def test_refuses_deadlocking_rate_limiter_at_start(service, connect_args: list[str], run_name: str) -> None:
+    proc = start_replay(service, connect_args, run_name, "--samples-per-insert", "100", "--error-buffer", "10")
+    assert proc.proc.wait(30) == 2
+    assert "would deadlock" in proc.log()
+
+
+def test_mcap_record_kill9_then_load(
+    service, connect_args: list[str], hub: zenoh.Session, run_name: str, tmp_path: Path
+) -> None:
+    existing = tmp_path / "log.mcap"
+    existing.write_bytes(b"someone else's file")
+    common = ("--env", "FetchPush-v4", "--method", "d2s", "--no-rate-limit", "--min-size-to-sample", "0")
+    first = start_replay(service, connect_args, run_name, *common, "--record", str(existing))
+    first.wait_for_log("replay ready")
+    keys = Keys(run_name)
+    pub = reliable_publisher(hub, keys.episodes("m-0"))
+    wait_until(lambda: pub.matching_status.matching, 10, "the replay's subscriber")
+    rng = np.random.default_rng(8)
+    for i in range(12):
+        pub.put(make_episode(random_arrays(rng, marker=0.0), actor_id="m-0", index=i).SerializeToString())
+    wait_inserted(hub, run_name, 12)
+    set_phase(hub, run_name, SPARSE, False)  # D2S: the 12 keep their dense reward
+    for i in range(12, 20):
+        pub.put(make_episode(random_arrays(rng, marker=1.0), actor_id="m-0", index=i).SerializeToString())
+    wait_inserted(hub, run_name, 20)
+    time.sleep(1.5)  # past the flush interval: everything is on disk
+    first.kill()
+    pub.undeclare()
+    recorded = tmp_path / "log-1.mcap"
+    assert existing.read_bytes() == b"someone else's file"
+    assert "recording to" in first.log() and str(recorded) in first.log()
+    logged = [Episode.FromString(d) for _, d in read_episodes(recorded)]
+    assert [e.episode_index for e in logged] == list(range(20))
+    assert [e.stored_phase for e in logged] == [DENSE] * 12 + [SPARSE] * 8
+
+    second = start_replay(service, connect_args, run_name, *common, "--load", str(recorded))
+    second.wait_for_log("replay ready")
+    assert "stopped early" in second.log()  # no footer after kill -9
+    stats = stats_of(hub, run_name)
+    assert stats.episodes == 20 and stats.inserted_episodes == 20
+    arr = decode_batch(sample(hub, run_name, 4096))
+    old = arr["next_observation"][:, 3] == 0.0
+    args = (arr["next_observation"][:, :3], arr["next_achieved_goal"], arr["goal"], True)
+    want = np.where(old, independent_reward("r3", *args), independent_reward("sparse", *args))
+    np.testing.assert_allclose(arr["reward"], want, rtol=1e-5, atol=1e-5)
+    assert second.terminate() == 0

@@ -1,0 +1,91 @@
+"""The learner's checkpoint: one torch file in the run directory, replaced atomically.
+
+It holds everything a resumed run needs to continue as if never stopped: networks, targets,
+optimizers, normalisers, counters, phase, the switched flag and the RNG states.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+FILENAME = "checkpoint.pt"
+FORMAT = 1
+
+
+class CheckpointError(RuntimeError):
+    pass
+
+
+def path_in(run_dir: Path) -> Path:
+    return Path(run_dir) / FILENAME
+
+
+def save(path: Path, state: dict[str, Any]) -> None:
+    """Write `state` to a temporary file beside `path`, fsync it, then rename over `path`, so a
+    crash leaves either the old or the new checkpoint, never half of one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        torch.save({"format": FORMAT, **state}, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def load(path: Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(
+            f"--resume: no checkpoint at {path} (train without --resume first, or check --out-dir/--run)"
+        )
+    try:
+        # Our own file (numpy arrays and python objects inside), so a full unpickle is intended.
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # a corrupt file can raise nearly anything from unpickling
+        raise CheckpointError(f"--resume: cannot read checkpoint {path}: {err}") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise CheckpointError(f"--resume: {path} is not a d2sr learner checkpoint (format {FORMAT})")
+    return state
+
+
+def rng_state() -> dict[str, Any]:
+    state: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": np.random.get_state(),
+        "python": random.getstate(),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def write_version(run_dir: Path, version: int) -> None:
+    """The highest weights version ever published, kept beside the checkpoint so a run killed
+    between checkpoints still resumes with versions above everything the actors have seen."""
+    path = Path(run_dir) / "weights_version"
+    tmp = path.with_name(f".weights_version.tmp-{os.getpid()}")
+    tmp.write_text(f"{version}\n")
+    os.replace(tmp, path)
+
+
+def read_version(run_dir: Path) -> int:
+    path = Path(run_dir) / "weights_version"
+    try:
+        return int(path.read_text().strip())
+    except (OSError, ValueError):
+        return 0

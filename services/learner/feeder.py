@@ -1,0 +1,262 @@
+"""Prefetching sample client: keeps `prefetch` SampleRequests in flight to the replay so the
+update loop finds a decoded batch waiting whenever the replay keeps up.
+
+Credit scheme: `prefetch` credits exist; each in-flight query or decoded batch in the queue
+holds one. A credit comes back when the training loop takes a batch, or when a query ends
+without a usable one (error reply, time-out, stale phase), so memory stays bounded by
+`prefetch` batches. Queries use Zenoh callbacks (no thread blocks on a reply); one issuer
+thread turns returned credits into new queries, with a back-off after failures so a missing
+replay is polled, not hammered.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+import zenoh
+
+from d2sr.core import codec
+from d2sr.core.envs import EnvSpec
+from d2sr.core.logs import RateLimitedLog
+from d2sr.v1.replay_pb2 import SampleBatch, SampleRequest
+
+log = logging.getLogger(__name__)
+
+SAMPLE_TIMEOUT_S = 30.0
+"""The replay holds rate-limited requests; a query unanswered this long is re-issued."""
+RETRY_BACKOFF_S = 0.5
+
+
+@dataclass
+class RawBatch:
+    """A decoded SampleBatch (numpy, float32) with the replay's bookkeeping."""
+
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    goal: np.ndarray
+    phase: int
+    phase_epoch: int
+    inserted_episodes: int
+    inserted_transitions: int
+
+
+def decode_batch(payload: bytes, spec: EnvSpec, batch_size: int) -> RawBatch:
+    """A SampleBatch payload checked field by field (dtype, exact shape, finite); CodecError otherwise."""
+    msg = codec.parse(SampleBatch, payload)
+    b, o, g, a = batch_size, spec.obs_dim, spec.goal_dim, spec.act_dim
+
+    def get(field: str, shape: tuple[int, ...]) -> np.ndarray:
+        return codec.decode(getattr(msg, field), f"SampleBatch.{field}", dtype=np.float32, shape=shape, finite=True)
+
+    return RawBatch(
+        obs=get("observation", (b, o)),
+        action=get("action", (b, a)),
+        reward=get("reward", (b,)),
+        next_obs=get("next_observation", (b, o)),
+        goal=get("goal", (b, g)),
+        phase=int(msg.phase),
+        phase_epoch=int(msg.phase_epoch),
+        inserted_episodes=int(msg.inserted_episodes),
+        inserted_transitions=int(msg.inserted_transitions),
+    )
+
+
+class Feeder:
+    """Batches from the replay's sample queryable, prefetched, with stale-phase filtering."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        spec: EnvSpec,
+        batch_size: int,
+        prefetch: int,
+        phase: int,
+        min_phase_epoch: int = 0,
+        timeout_s: float = SAMPLE_TIMEOUT_S,
+    ) -> None:
+        self._session = session
+        self._key = key
+        self._spec = spec
+        self._batch_size = batch_size
+        self._request = SampleRequest(batch_size=batch_size).SerializeToString()
+        self._timeout_s = timeout_s
+        self._prefetch = prefetch
+        self._credits: queue.Queue[float] = queue.Queue()  # each item: not-before monotonic time
+        self._batches: queue.Queue[RawBatch] = queue.Queue()
+        self._lock = threading.Lock()
+        self._phase = phase
+        self._min_phase_epoch = min_phase_epoch
+        self._stop = threading.Event()
+        self._cancel = zenoh.CancellationToken()
+        self._thread = threading.Thread(target=self._issue_loop, name="feeder", daemon=True)
+        self._rlog = RateLimitedLog(log)
+        self.counts: Counter[str] = Counter()
+        """received, dropped_stale, phase_mismatch, flushed, timeout, error_reply, bad_batch, no_batch."""
+        self.wait_s = 0.0
+        """Total time `get` spent waiting for a batch."""
+        self.in_flight = 0
+
+    # -- lifecycle --
+
+    def start(self) -> None:
+        for _ in range(self._prefetch):
+            self._credits.put(0.0)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._cancel.cancel()
+        self._thread.join(timeout=5)
+
+    # -- training-loop side --
+
+    def get(self, timeout_s: float) -> RawBatch | None:
+        """The next batch of the current phase, or None after `timeout_s` (time counted as waiting)."""
+        start = time.perf_counter()
+        deadline = start + timeout_s
+        try:
+            while True:
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0:
+                    return None
+                try:
+                    batch = self._batches.get(timeout=remaining)
+                except queue.Empty:
+                    return None
+                self._credits.put(0.0)
+                if self._fresh(batch):
+                    return batch
+        finally:
+            self.wait_s += time.perf_counter() - start
+
+    def expect(self, phase: int, min_phase_epoch: int) -> int:
+        """From now on accept only batches of `phase` drawn at `min_phase_epoch` or later; the
+        queued ones are re-checked at once (dropped if stale). Returns how many were dropped."""
+        with self._lock:
+            self._phase, self._min_phase_epoch = phase, min_phase_epoch
+        kept: list[RawBatch] = []
+        dropped = 0
+        while True:
+            try:
+                batch = self._batches.get_nowait()
+            except queue.Empty:
+                break
+            if self._fresh(batch):
+                kept.append(batch)
+            else:
+                dropped += 1
+                self._credits.put(0.0)
+        for batch in kept:
+            self._batches.put(batch)
+        return dropped
+
+    def flush(self) -> int:
+        """Drop every queued batch (their credits go back, so fresh queries go out)."""
+        dropped = 0
+        while True:
+            try:
+                self._batches.get_nowait()
+            except queue.Empty:
+                return dropped
+            dropped += 1
+            self.counts["flushed"] += 1
+            self._credits.put(0.0)
+
+    @property
+    def queued(self) -> int:
+        return self._batches.qsize()
+
+    def _fresh(self, batch: RawBatch) -> bool:
+        with self._lock:
+            phase, min_epoch = self._phase, self._min_phase_epoch
+        if batch.phase != phase:
+            self.counts["phase_mismatch"] += 1
+            return False
+        if batch.phase_epoch < min_epoch:
+            self.counts["dropped_stale"] += 1
+            return False
+        return True
+
+    # -- Zenoh side --
+
+    def _issue_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                not_before = self._credits.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            delay = not_before - time.monotonic()
+            if delay > 0 and self._stop.wait(delay):
+                return
+            self._issue()
+
+    def _issue(self) -> None:
+        state = {"got": False, "stale": False}
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            try:
+                if reply.ok is None:
+                    text = reply.err.payload.to_string()
+                    if text == "Timeout":  # Zenoh's own reply when nobody answered in time
+                        self.counts["timeout"] += 1
+                        self._rlog.warning("timeout", "no sample batch within %.0f s; re-issuing", self._timeout_s)
+                    else:
+                        self.counts["error_reply"] += 1
+                        self._rlog.warning("error_reply", "replay refused a sample request: %s", text)
+                    return
+                if state["got"]:
+                    return  # a second replay answered the same query; one batch per credit
+                batch = decode_batch(reply.ok.payload.to_bytes(), self._spec, self._batch_size)
+            except codec.CodecError as err:
+                self.counts["bad_batch"] += 1
+                self._rlog.warning(f"bad_batch:{err.reason}", "rejected a sample batch (%s): %s", err.reason, err)
+                return
+            except Exception:
+                self.counts["bad_batch"] += 1
+                log.exception("sample reply handler failed")
+                return
+            self.counts["received"] += 1
+            if not self._fresh(batch):
+                state["stale"] = True
+                return
+            state["got"] = True
+            self._batches.put(batch)
+
+        def on_done() -> None:
+            with self._lock:
+                self.in_flight -= 1
+            if state["got"]:
+                return  # the credit comes back when the training loop takes the batch
+            if state["stale"]:
+                self._credits.put(0.0)
+                return
+            self.counts["no_batch"] += 1
+            self._rlog.warning(
+                "no_batch", "no usable sample batch from %s (replay absent, busy or refusing); retrying", self._key
+            )
+            self._credits.put(time.monotonic() + RETRY_BACKOFF_S)
+
+        with self._lock:
+            self.in_flight += 1
+        try:
+            self._session.get(
+                self._key,
+                zenoh.handlers.Callback(on_reply, on_done),
+                payload=self._request,
+                timeout=self._timeout_s,
+                cancellation_token=self._cancel,
+            )
+        except zenoh.ZError as err:
+            with self._lock:
+                self.in_flight -= 1
+            self._rlog.warning("get_failed", "sample query failed: %s", err)
+            self._credits.put(time.monotonic() + RETRY_BACKOFF_S)

@@ -1,0 +1,99 @@
+"""The D2SR switch, the paper's core, in one place.
+
+At the switch (automatic at `switch_epoch`, or an operator's `switch` command), in order:
+  1. the replay's reward phase becomes sparse (SetPhase; with `recompute` every stored
+     transition is rewarded sparsely, else old episodes keep their dense reward), and the
+     learner waits for the replay's acknowledgement;
+  2. what the method resets is reset: actor, both critics, both targets, both optimizers,
+     freshly initialised (the replay buffer and the observation/goal normalisers are kept);
+  3. the TD target clip becomes the sparse reward's return range [-1/(1-gamma), 0];
+  4. prefetched batches of the dense phase are dropped;
+  5. new weights (phase sparse) are published at once.
+It runs on the training thread, between two updates, so it never races an update.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from d2sr.learner.feeder import Feeder
+from d2sr.learner.progress import Progress
+from d2sr.learner.td3 import TD3
+
+from d2sr.core.methods import SPARSE, Method, phase_name
+from d2sr.core.rewards import reward
+from d2sr.core.transport import TransportError
+from d2sr.v1.replay_pb2 import ReplayStats
+
+log = logging.getLogger(__name__)
+
+SetPhaseFn = Callable[[int, bool], ReplayStats]
+"""(phase, recompute) -> the replay's acknowledgement; raises TransportError if none comes."""
+
+
+@dataclass(frozen=True)
+class SwitchResult:
+    ok: bool
+    message: str
+    reset_done: bool = False
+
+
+def refusal(method: Method, progress: Progress) -> str | None:
+    """Why a switch would change nothing now, or None if it would switch."""
+    if not method.switches:
+        return f"method {method.name!r} ({method.paper_name}) never switches its reward; nothing changed"
+    if progress.switched:
+        return (
+            f"already switched to the sparse reward (at update {progress.switch_updates}); "
+            "a second switch changes nothing"
+        )
+    return None
+
+
+def switch_to_sparse(
+    method: Method,
+    progress: Progress,
+    td3: TD3,
+    gamma: float,
+    feeder: Feeder,
+    set_phase: SetPhaseFn,
+    publish_weights: Callable[[], None],
+) -> SwitchResult:
+    """Switch the run to the sparse reward as `method` prescribes; see the module docstring."""
+    reason = refusal(method, progress)
+    if reason is not None:
+        return SwitchResult(False, reason)
+
+    # 1. The replay first: until it acknowledges, nothing here has changed.
+    try:
+        ack = set_phase(SPARSE, method.recompute)
+    except TransportError as err:
+        return SwitchResult(False, f"the replay did not acknowledge SetPhase(sparse): {err}; nothing changed")
+    if ack.phase != SPARSE:
+        return SwitchResult(False, f"the replay answered SetPhase(sparse) with phase {phase_name(ack.phase)}")
+
+    # 2. The reset: fresh networks and optimizers; buffer and normalisers stay.
+    if method.reset:
+        td3.reset()
+        progress.resets += 1
+
+    # 3. The TD target now lives in the sparse reward's return range.
+    td3.return_range = reward("sparse").return_range(gamma)
+
+    # 4. Batches drawn before the replay changed phase are dense: never train on them now.
+    dropped = feeder.expect(SPARSE, ack.phase_epoch)
+
+    progress.phase = SPARSE
+    progress.switched = True
+    progress.switch_updates = progress.updates
+
+    # 5. Actors collect with the new (reset) policy and tag episodes sparse from now on.
+    publish_weights()
+    message = (
+        f"switched to sparse at update {progress.updates}, epoch {progress.epoch}: replay phase_epoch "
+        f"{ack.phase_epoch}, recompute={method.recompute}, reset={method.reset}, {dropped} prefetched batches dropped"
+    )
+    log.info("%s", message)
+    return SwitchResult(True, message, reset_done=method.reset)

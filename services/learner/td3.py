@@ -1,0 +1,279 @@
+"""TD3 (Fujimoto et al. 2018) as the D2SR paper uses it, readable top to bottom.
+
+    a~  = clip(pi'(s') + clip(N(0, target_noise), -c, c), -1, 1)        target policy smoothing
+    y   = clip(r + gamma * min(Q1'(s', a~), Q2'(s', a~)), lo, hi)       [lo, hi] = active reward's return range
+    L_Q = mean((Q1(s, a) - y)^2) + mean((Q2(s, a) - y)^2)               twin critics
+    L_pi = -mean(Q1(s, pi(s))) + action_l2 * mean(pi(s)^2)              every `policy_delay` critic updates
+    theta' <- polyak * theta' + (1 - polyak) * theta                    with the actor update
+
+Observations and goals reach these functions already normalised (the learner's numpy
+normalisers); goals are part of the state (HER), and Fetch episodes end only by time limit,
+so there is no terminal mask. The [lo, hi] clip changes at the D2SR switch (sparse reward:
+[-1/(1-gamma), 0]); an infinite bound means no clip on that side.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from d2sr.core.networks import Actor, Critic
+from d2sr.core.normalizer import Normalizer
+
+
+@dataclass(frozen=True)
+class TD3Params:
+    """The TD3 hyper-parameters (paper values as defaults)."""
+
+    gamma: float = 0.98
+    polyak: float = 0.95
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    policy_delay: int = 2
+    target_noise: float = 0.2
+    target_noise_clip: float = 0.5
+    action_l2: float = 1.0
+
+
+@dataclass
+class Batch:
+    """One training batch as torch tensors on the learner's device; obs and goal normalised."""
+
+    obs: torch.Tensor  # [B, obs_dim]
+    goal: torch.Tensor  # [B, goal_dim]
+    action: torch.Tensor  # [B, act_dim]
+    reward: torch.Tensor  # [B]
+    next_obs: torch.Tensor  # [B, obs_dim]
+
+
+def make_batch(
+    obs: np.ndarray,
+    goal: np.ndarray,
+    action: np.ndarray,
+    reward: np.ndarray,
+    next_obs: np.ndarray,
+    obs_norm: Normalizer,
+    goal_norm: Normalizer,
+    device: torch.device | str = "cpu",
+) -> Batch:
+    """Normalise raw numpy inputs (no gradient flows through the normaliser) and move them to `device`."""
+
+    def t(x: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(np.array(x, dtype=np.float32), device=device)
+
+    return Batch(
+        obs=t(obs_norm(obs)),
+        goal=t(goal_norm(goal)),
+        action=t(action),
+        reward=t(reward),
+        next_obs=t(obs_norm(next_obs)),
+    )
+
+
+# --- the maths -------------------------------------------------------------------------
+
+
+def smoothed_target_action(
+    target_actor: nn.Module, next_obs: torch.Tensor, goal: torch.Tensor, noise_std: float, noise_clip: float
+) -> torch.Tensor:
+    """pi'(s') plus Gaussian noise clipped to +-noise_clip, the sum clipped to the action range."""
+    action = target_actor(next_obs, goal)
+    noise = (torch.randn_like(action) * noise_std).clamp(-noise_clip, noise_clip)
+    return (action + noise).clamp(-1.0, 1.0)
+
+
+def td_target(
+    reward: torch.Tensor,
+    q1_next: torch.Tensor,
+    q2_next: torch.Tensor,
+    gamma: float,
+    return_range: tuple[float, float],
+) -> torch.Tensor:
+    """r + gamma * min(Q1', Q2'), clipped to the return range of the reward that produced r."""
+    y = reward + gamma * torch.minimum(q1_next, q2_next)
+    low, high = (None if np.isinf(b) else float(b) for b in return_range)
+    return y if low is None and high is None else y.clamp(min=low, max=high)
+
+
+def critic_loss(
+    batch: Batch,
+    critic1: nn.Module,
+    critic2: nn.Module,
+    target_actor: nn.Module,
+    target_critic1: nn.Module,
+    target_critic2: nn.Module,
+    params: TD3Params,
+    return_range: tuple[float, float],
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """Twin-critic TD loss against the smoothed, clipped target."""
+    with torch.no_grad():
+        next_action = smoothed_target_action(
+            target_actor, batch.next_obs, batch.goal, params.target_noise, params.target_noise_clip
+        )
+        y = td_target(
+            batch.reward,
+            target_critic1(batch.next_obs, batch.goal, next_action),
+            target_critic2(batch.next_obs, batch.goal, next_action),
+            params.gamma,
+            return_range,
+        )
+    q1 = critic1(batch.obs, batch.goal, batch.action)
+    q2 = critic2(batch.obs, batch.goal, batch.action)
+    loss = (q1 - y).pow(2).mean() + (q2 - y).pow(2).mean()
+    return loss, {"mean_q": float(q1.detach().mean()), "mean_target": float(y.mean())}
+
+
+def actor_loss(batch: Batch, actor: nn.Module, critic1: nn.Module, action_l2: float) -> torch.Tensor:
+    """-Q1(s, pi(s)) plus the action L2 penalty that keeps pre-tanh actions from saturating."""
+    action = actor(batch.obs, batch.goal)
+    return -critic1(batch.obs, batch.goal, action).mean() + action_l2 * action.pow(2).mean()
+
+
+@torch.no_grad()
+def polyak_update(target: nn.Module, online: nn.Module, polyak: float) -> None:
+    """target <- polyak * target + (1 - polyak) * online, parameter by parameter."""
+    for t, o in zip(target.parameters(), online.parameters(), strict=True):
+        t.mul_(polyak).add_(o, alpha=1.0 - polyak)
+
+
+# --- the agent -------------------------------------------------------------------------
+
+
+class TD3:
+    """Actor, twin critics, their targets and two Adam optimizers, with the update and the reset."""
+
+    def __init__(
+        self,
+        obs_dim: int,
+        goal_dim: int,
+        act_dim: int,
+        hidden_sizes: Sequence[int],
+        params: TD3Params,
+        return_range: tuple[float, float],
+        device: torch.device | str = "cpu",
+    ) -> None:
+        self.dims = (obs_dim, goal_dim, act_dim)
+        self.hidden_sizes = tuple(hidden_sizes)
+        self.params = params
+        self.return_range = return_range
+        self.device = torch.device(device)
+        self.updates = 0
+        """Critic updates since the last reset (drives the policy delay)."""
+        self.reset()
+
+    def reset(self) -> None:
+        """Fresh random actor and critics (torch's default init, from the torch RNG), targets
+        copied from them, optimizers recreated with empty state. Normalisers live outside."""
+        self.actor = Actor(*self.dims, self.hidden_sizes).to(self.device)
+        self.critic1 = Critic(*self.dims, self.hidden_sizes).to(self.device)
+        self.critic2 = Critic(*self.dims, self.hidden_sizes).to(self.device)
+        self.target_actor = copy.deepcopy(self.actor).requires_grad_(False)
+        self.target_critic1 = copy.deepcopy(self.critic1).requires_grad_(False)
+        self.target_critic2 = copy.deepcopy(self.critic2).requires_grad_(False)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=self.params.actor_lr)
+        self.critic_opt = torch.optim.Adam(
+            [*self.critic1.parameters(), *self.critic2.parameters()], lr=self.params.critic_lr
+        )
+        self.updates = 0
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One critic step; every `policy_delay`-th also an actor step and the target updates."""
+        loss_q, info = critic_loss(
+            batch,
+            self.critic1,
+            self.critic2,
+            self.target_actor,
+            self.target_critic1,
+            self.target_critic2,
+            self.params,
+            self.return_range,
+        )
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss_q.backward()
+        self.critic_opt.step()
+        self.updates += 1
+        metrics = {"critic_loss": float(loss_q.detach()), **info, "actor_loss": float("nan")}
+        if self.updates % self.params.policy_delay == 0:
+            # The critics do not move during the actor step; only the actor's grads are used.
+            loss_pi = actor_loss(batch, self.actor, self.critic1, self.params.action_l2)
+            self.actor_opt.zero_grad(set_to_none=True)
+            loss_pi.backward()
+            self.actor_opt.step()
+            polyak_update(self.target_actor, self.actor, self.params.polyak)
+            polyak_update(self.target_critic1, self.critic1, self.params.polyak)
+            polyak_update(self.target_critic2, self.critic2, self.params.polyak)
+            metrics["actor_loss"] = float(loss_pi.detach())
+        return metrics
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "actor": self.actor.state_dict(),
+            "critic1": self.critic1.state_dict(),
+            "critic2": self.critic2.state_dict(),
+            "target_actor": self.target_actor.state_dict(),
+            "target_critic1": self.target_critic1.state_dict(),
+            "target_critic2": self.target_critic2.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "updates": self.updates,
+            "return_range": self.return_range,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for name in ("actor", "critic1", "critic2", "target_actor", "target_critic1", "target_critic2"):
+            getattr(self, name).load_state_dict(state[name])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.updates = int(state["updates"])
+        self.return_range = tuple(state["return_range"])  # type: ignore[assignment]
+
+
+def random_batch(
+    batch_size: int, obs_dim: int, goal_dim: int, act_dim: int, rng: np.random.Generator
+) -> dict[str, np.ndarray]:
+    """A synthetic raw batch of the right shapes (benchmarks and tests)."""
+    f = np.float32
+    return {
+        "obs": rng.normal(size=(batch_size, obs_dim)).astype(f),
+        "goal": rng.normal(size=(batch_size, goal_dim)).astype(f),
+        "action": rng.uniform(-1, 1, size=(batch_size, act_dim)).astype(f),
+        "reward": -rng.integers(0, 2, size=batch_size).astype(f),
+        "next_obs": rng.normal(size=(batch_size, obs_dim)).astype(f),
+    }
+
+
+def time_update(
+    batch_size: int,
+    *,
+    env_id: str = "FetchPush-v4",
+    hidden_sizes: Sequence[int] = (256, 256, 256),
+    device: str = "cpu",
+    repeats: int = 20,
+    warmup: int = 3,
+) -> float:
+    """Seconds one TD3 update of `batch_size` takes here (normalisation included), median of
+    `repeats`. The replay benchmark divides its sample latency by it."""
+    from d2sr.core.envs import env_spec
+
+    spec = env_spec(env_id)
+    td3 = TD3(spec.obs_dim, spec.goal_dim, spec.act_dim, hidden_sizes, TD3Params(), (-50.0, 0.0), device)
+    obs_norm, goal_norm = Normalizer(spec.obs_dim), Normalizer(spec.goal_dim)
+    raw = random_batch(batch_size, spec.obs_dim, spec.goal_dim, spec.act_dim, np.random.default_rng(0))
+    times = []
+    for i in range(warmup + repeats):
+        start = time.perf_counter()
+        obs_norm.update(raw["obs"])
+        goal_norm.update(raw["goal"])
+        td3.update(make_batch(**raw, obs_norm=obs_norm, goal_norm=goal_norm, device=device))
+        if device == "cuda":
+            torch.cuda.synchronize()
+        if i >= warmup:
+            times.append(time.perf_counter() - start)
+    return float(np.median(times))

@@ -1,0 +1,453 @@
+"""Unit tests of the learner's maths and bookkeeping: TD3 (smoothing, target clip per reward,
+policy delay, polyak, losses), the reset, the switch, batch decoding, counters, checkpoints."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from d2sr.learner import checkpoint
+from d2sr.learner.evaluation import aggregate, split_episodes
+from d2sr.learner.feeder import decode_batch
+from d2sr.learner.progress import Progress
+from d2sr.learner.switch import switch_to_sparse
+from d2sr.learner.td3 import (
+    TD3,
+    Batch,
+    TD3Params,
+    actor_loss,
+    critic_loss,
+    make_batch,
+    polyak_update,
+    random_batch,
+    smoothed_target_action,
+    td_target,
+    time_update,
+)
+from torch import nn
+
+from d2sr.core import codec
+from d2sr.core.envs import env_spec
+from d2sr.core.methods import DENSE, SPARSE, method
+from d2sr.core.normalizer import Normalizer
+from d2sr.core.rewards import reward
+from d2sr.core.transport import TransportError
+from d2sr.v1.learner_pb2 import EvalResult
+from d2sr.v1.replay_pb2 import ReplayStats, SampleBatch
+
+GAMMA = 0.98
+OBS, GOAL, ACT = 5, 3, 2
+
+
+class ConstActor(nn.Module):
+    def __init__(self, value: float) -> None:
+        super().__init__()
+        self.value = value
+
+    def forward(self, obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        return torch.full((obs.shape[0], ACT), self.value)
+
+
+class ConstCritic(nn.Module):
+    def __init__(self, value: float) -> None:
+        super().__init__()
+        self.value = value
+
+    def forward(self, obs: torch.Tensor, goal: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return torch.full((obs.shape[0],), self.value)
+
+
+def tiny_batch(n: int = 4, reward_value: float = -1.0) -> Batch:
+    g = torch.Generator().manual_seed(0)
+    return Batch(
+        obs=torch.randn(n, OBS, generator=g),
+        goal=torch.randn(n, GOAL, generator=g),
+        action=torch.rand(n, ACT, generator=g) * 2 - 1,
+        reward=torch.full((n,), reward_value),
+        next_obs=torch.randn(n, OBS, generator=g),
+    )
+
+
+def make_td3(return_range: tuple[float, float] = (-50.0, 0.0), **params: float) -> TD3:
+    torch.manual_seed(0)
+    return TD3(OBS, GOAL, ACT, (16, 16), TD3Params(**params), return_range)  # type: ignore[arg-type]
+
+
+# --- target policy smoothing ---------------------------------------------------------------
+
+
+def test_smoothing_noise_is_clipped_at_target_noise_clip() -> None:
+    torch.manual_seed(1)
+    obs, goal = torch.zeros(4000, OBS), torch.zeros(4000, GOAL)
+    action = smoothed_target_action(ConstActor(0.0), obs, goal, noise_std=10.0, noise_clip=0.5)
+    assert action.abs().max().item() == pytest.approx(0.5)
+    # With std 10 nearly every draw hits the clip, on both sides.
+    assert (action.abs() == 0.5).float().mean() > 0.9 and (action == -0.5).any() and (action == 0.5).any()
+
+
+def test_smoothed_action_is_clipped_to_the_action_range() -> None:
+    torch.manual_seed(2)
+    obs, goal = torch.zeros(2000, OBS), torch.zeros(2000, GOAL)
+    action = smoothed_target_action(ConstActor(0.9), obs, goal, noise_std=0.2, noise_clip=0.5)
+    assert action.max().item() == 1.0  # 0.9 + noise reaches past 1 and is clipped
+    assert action.min().item() >= 0.4 - 1e-6
+
+
+def test_smoothing_noise_has_the_configured_std_below_the_clip() -> None:
+    torch.manual_seed(3)
+    obs, goal = torch.zeros(20000, OBS), torch.zeros(20000, GOAL)
+    action = smoothed_target_action(ConstActor(0.0), obs, goal, noise_std=0.2, noise_clip=0.5)
+    assert action.std().item() == pytest.approx(0.2, rel=0.05)
+
+
+# --- TD target and its clip per reward -------------------------------------------------------
+
+
+def y(r: float, q1: float, q2: float, rng: tuple[float, float]) -> float:
+    return td_target(torch.tensor([r]), torch.tensor([q1]), torch.tensor([q2]), GAMMA, rng).item()
+
+
+def test_td_target_takes_the_min_of_the_twin_targets() -> None:
+    no_clip = (-math.inf, math.inf)
+    assert y(-1.0, -10.0, -20.0, no_clip) == pytest.approx(-1.0 + GAMMA * -20.0)
+    assert y(0.5, 3.0, 2.0, no_clip) == pytest.approx(0.5 + GAMMA * 2.0)
+
+
+def test_sparse_target_is_clipped_to_minus_one_over_one_minus_gamma_and_zero() -> None:
+    rng = reward("sparse").return_range(GAMMA)
+    assert rng == pytest.approx((-1.0 / (1 - GAMMA), 0.0)) and rng[0] == pytest.approx(-50.0)
+    assert y(-1.0, -100.0, -100.0, rng) == pytest.approx(-50.0)  # -99 -> -50
+    assert y(0.0, 10.0, 10.0, rng) == 0.0  # 9.8 -> 0
+    assert y(-1.0, -20.0, -20.0, rng) == pytest.approx(-1.0 - GAMMA * 20.0)  # inside: untouched
+
+
+def test_r3_target_is_clipped_to_zero_and_two_over_one_minus_gamma() -> None:
+    rng = reward("r3").return_range(GAMMA)
+    assert rng == pytest.approx((0.0, 2.0 / (1 - GAMMA)))
+    assert y(2.0, 200.0, 300.0, rng) == pytest.approx(100.0)
+    assert y(0.0, -5.0, -5.0, rng) == 0.0
+    assert y(1.0, 50.0, 60.0, rng) == pytest.approx(1.0 + GAMMA * 50.0)
+
+
+def test_unbounded_side_of_r1_is_not_clipped() -> None:
+    rng = reward("r1").return_range(GAMMA)
+    assert rng[0] == -math.inf and rng[1] == 0.0
+    assert y(-1.0, -1000.0, -1000.0, rng) == pytest.approx(-1.0 - GAMMA * 1000.0)
+    assert y(0.0, 5.0, 5.0, rng) == 0.0
+
+
+def test_critic_loss_by_hand() -> None:
+    # Q1 = 1, Q2 = 3 online; targets 2 and 4 -> y = r + gamma * 2 = -1 + 1.96 = 0.96, clipped to 0 (sparse).
+    batch = tiny_batch(reward_value=-1.0)
+    params = TD3Params(gamma=GAMMA)
+    loss, info = critic_loss(
+        batch, ConstCritic(1.0), ConstCritic(3.0), ConstActor(0.0), ConstCritic(2.0), ConstCritic(4.0), params, (-50, 0)
+    )
+    assert loss.item() == pytest.approx((1.0 - 0.0) ** 2 + (3.0 - 0.0) ** 2)
+    assert info["mean_q"] == pytest.approx(1.0) and info["mean_target"] == 0.0
+    loss, _ = critic_loss(
+        batch,
+        ConstCritic(1.0),
+        ConstCritic(3.0),
+        ConstActor(0.0),
+        ConstCritic(2.0),
+        ConstCritic(4.0),
+        params,
+        (-math.inf, math.inf),
+    )
+    assert loss.item() == pytest.approx((1.0 - 0.96) ** 2 + (3.0 - 0.96) ** 2)
+
+
+def test_actor_loss_by_hand() -> None:
+    class LinearQ(nn.Module):  # Q(s, g, a) = sum(a)
+        def forward(self, obs: torch.Tensor, goal: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+            return action.sum(-1)
+
+    batch = tiny_batch()
+    # pi = 0.5 everywhere: -Q = -(0.5 * ACT) = -1; L2 = action_l2 * 0.25.
+    assert actor_loss(batch, ConstActor(0.5), LinearQ(), action_l2=1.0).item() == pytest.approx(-1.0 + 0.25)
+    assert actor_loss(batch, ConstActor(0.5), LinearQ(), action_l2=0.0).item() == pytest.approx(-1.0)
+
+
+# --- polyak and the policy delay ---------------------------------------------------------------
+
+
+def test_polyak_update_is_exact() -> None:
+    target, online = nn.Linear(2, 2), nn.Linear(2, 2)
+    nn.init.constant_(target.weight, 1.0), nn.init.constant_(target.bias, -2.0)
+    nn.init.constant_(online.weight, 3.0), nn.init.constant_(online.bias, 2.0)
+    polyak_update(target, online, 0.95)
+    assert torch.allclose(target.weight, torch.full((2, 2), 0.95 * 1.0 + 0.05 * 3.0))
+    assert torch.allclose(target.bias, torch.full((2,), 0.95 * -2.0 + 0.05 * 2.0))
+    assert torch.equal(online.weight, torch.full((2, 2), 3.0))  # the online net is untouched
+
+
+def params_of(module: nn.Module) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
+    return all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def test_actor_and_targets_change_only_every_second_update() -> None:
+    td3 = make_td3(policy_delay=2, polyak=0.5)
+    batch = tiny_batch(16)
+    names = ("actor", "critic1", "critic2", "target_actor", "target_critic1", "target_critic2")
+    for step in range(1, 7):
+        before = {n: params_of(getattr(td3, n)) for n in names}
+        metrics = td3.update(batch)
+        after = {n: params_of(getattr(td3, n)) for n in names}
+        assert not same(before["critic1"], after["critic1"]) and not same(before["critic2"], after["critic2"])
+        delayed = step % 2 == 0
+        for n in ("actor", "target_actor", "target_critic1", "target_critic2"):
+            assert same(before[n], after[n]) is not delayed, (step, n)
+        assert math.isnan(metrics["actor_loss"]) is not delayed
+
+
+def test_targets_follow_by_polyak_after_the_delayed_step() -> None:
+    td3 = make_td3(policy_delay=1, polyak=0.9)
+    target_before = params_of(td3.target_critic1)
+    td3.update(tiny_batch(8))
+    online_after = params_of(td3.critic1)
+    for t0, o, t in zip(target_before, online_after, td3.target_critic1.parameters(), strict=True):
+        assert torch.allclose(t, 0.9 * t0 + 0.1 * o, atol=1e-7)
+
+
+def test_td3_learns_a_constant_reward_within_the_clip() -> None:
+    # r = -1 forever: Q -> -1/(1-gamma) = -50 with gamma 0.98; the clip keeps it within [-50, 0].
+    td3 = make_td3(return_range=(-50.0, 0.0), gamma=0.5, critic_lr=1e-2)
+    batch = tiny_batch(32, reward_value=-1.0)
+    for _ in range(400):
+        metrics = td3.update(batch)
+    assert metrics["mean_q"] == pytest.approx(-2.0, abs=0.2)  # -1 / (1 - 0.5)
+
+
+# --- the reset ---------------------------------------------------------------------------------
+
+
+def test_reset_reinitialises_every_network_and_empties_the_optimizers() -> None:
+    td3 = make_td3()
+    for _ in range(4):
+        td3.update(tiny_batch(16))
+    assert td3.actor_opt.state and td3.critic_opt.state
+    names = ("actor", "critic1", "critic2", "target_actor", "target_critic1", "target_critic2")
+    before = {n: params_of(getattr(td3, n)) for n in names}
+    td3.reset()
+    for n in names:
+        for old, new in zip(before[n], params_of(getattr(td3, n)), strict=True):
+            assert not torch.equal(old, new), n
+    assert not td3.actor_opt.state and not td3.critic_opt.state
+    assert td3.updates == 0
+    # Targets start as copies of the fresh online nets, and the optimizers drive the fresh nets.
+    assert same(params_of(td3.actor), params_of(td3.target_actor))
+    assert same(params_of(td3.critic1), params_of(td3.target_critic1))
+    assert same(params_of(td3.critic2), params_of(td3.target_critic2))
+    opt_params = {id(p) for group in td3.critic_opt.param_groups for p in group["params"]}
+    assert opt_params == {id(p) for p in [*td3.critic1.parameters(), *td3.critic2.parameters()]}
+    assert {id(p) for p in td3.actor_opt.param_groups[0]["params"]} == {id(p) for p in td3.actor.parameters()}
+
+
+def test_reset_draws_from_the_torch_rng() -> None:
+    a, b = make_td3(), make_td3()
+    torch.manual_seed(7)
+    a.reset()
+    torch.manual_seed(7)
+    b.reset()
+    assert same(params_of(a.actor), params_of(b.actor)) and same(params_of(a.critic2), params_of(b.critic2))
+
+
+class FakeFeeder:
+    def __init__(self) -> None:
+        self.expected: list[tuple[int, int]] = []
+
+    def expect(self, phase: int, min_phase_epoch: int) -> int:
+        self.expected.append((phase, min_phase_epoch))
+        return 3
+
+
+class FakeReplay:
+    def __init__(self, fail: bool = False) -> None:
+        self.calls: list[tuple[int, bool]] = []
+        self.fail = fail
+
+    def set_phase(self, phase: int, recompute: bool) -> ReplayStats:
+        self.calls.append((phase, recompute))
+        if self.fail:
+            raise TransportError("no answer on d2sr/x/replay/phase")
+        return ReplayStats(phase=phase, phase_epoch=1)  # type: ignore[arg-type]
+
+
+def switch(name: str, td3: TD3, progress: Progress, replay: FakeReplay, feeder: FakeFeeder, published: list[int]):
+    return switch_to_sparse(
+        method(name), progress, td3, GAMMA, feeder, replay.set_phase, lambda: published.append(progress.phase)
+    )  # type: ignore[arg-type]
+
+
+def test_d2sr_switch_resets_networks_keeps_normaliser_and_clips_sparse() -> None:
+    td3 = make_td3(return_range=reward("r3").return_range(GAMMA))
+    for _ in range(2):
+        td3.update(tiny_batch(16))
+    norm = Normalizer(OBS)
+    norm.update(np.arange(20, dtype=np.float32).reshape(4, OBS))
+    norm_before = norm.state_dict()
+    actor_before = params_of(td3.actor)
+    progress, replay, feeder, published = Progress(phase=DENSE, updates=100), FakeReplay(), FakeFeeder(), []
+
+    result = switch("d2sr", td3, progress, replay, feeder, published)
+
+    assert result.ok and result.reset_done
+    assert replay.calls == [(SPARSE, True)]  # recompute for D2SR; the replay keeps its buffer
+    assert not same(actor_before, params_of(td3.actor)) and not td3.actor_opt.state
+    assert td3.return_range == pytest.approx((-50.0, 0.0))
+    assert feeder.expected == [(SPARSE, 1)]
+    assert progress.switched and progress.phase == SPARSE and progress.resets == 1 and progress.switch_updates == 100
+    assert published == [SPARSE]  # weights went out after the phase changed
+    after = norm.state_dict()
+    assert after["count"] == norm_before["count"] and np.array_equal(after["sum"], norm_before["sum"])
+
+    again = switch("d2sr", td3, progress, replay, feeder, published)
+    assert not again.ok and "already switched" in again.message and not again.reset_done
+    assert replay.calls == [(SPARSE, True)] and published == [SPARSE] and progress.resets == 1
+
+
+@pytest.mark.parametrize(
+    ("name", "recompute", "resets"), [("d2s", False, False), ("d2s-recompute", True, False), ("d2s-reset", False, True)]
+)
+def test_each_switching_method_does_what_the_table_says(name: str, recompute: bool, resets: bool) -> None:
+    td3 = make_td3(return_range=reward("r3").return_range(GAMMA))
+    before = params_of(td3.critic1)
+    progress, replay, feeder = Progress(phase=DENSE), FakeReplay(), FakeFeeder()
+    result = switch(name, td3, progress, replay, feeder, [])
+    assert result.ok and result.reset_done is resets
+    assert replay.calls == [(SPARSE, recompute)]
+    assert same(before, params_of(td3.critic1)) is not resets
+    assert td3.return_range == pytest.approx((-50.0, 0.0))
+
+
+@pytest.mark.parametrize("name", ["dense", "sparse"])
+def test_methods_without_a_switch_refuse(name: str) -> None:
+    td3 = make_td3()
+    progress, replay = Progress(phase=method(name).initial_phase), FakeReplay()
+    result = switch(name, td3, progress, replay, FakeFeeder(), [])
+    assert not result.ok and "never switches" in result.message
+    assert replay.calls == [] and not progress.switched
+
+
+def test_switch_without_replay_acknowledgement_changes_nothing() -> None:
+    td3 = make_td3(return_range=(0.0, 100.0))
+    before = params_of(td3.actor)
+    progress, replay, feeder = Progress(phase=DENSE), FakeReplay(fail=True), FakeFeeder()
+    result = switch("d2sr", td3, progress, replay, feeder, [])
+    assert not result.ok and "did not acknowledge" in result.message
+    assert same(before, params_of(td3.actor)) and td3.return_range == (0.0, 100.0)
+    assert not progress.switched and progress.phase == DENSE and feeder.expected == []
+
+
+# --- batches, normalisation, counters, evaluation, checkpoints ----------------------------------
+
+
+def sample_batch(b: int, obs_dim: int = 10, goal_dim: int = 3, act_dim: int = 4) -> SampleBatch:
+    rng = np.random.default_rng(0)
+    msg = SampleBatch(phase=DENSE, phase_epoch=2, inserted_episodes=7, inserted_transitions=350)  # type: ignore[arg-type]
+    codec.encode(rng.normal(size=(b, obs_dim)).astype(np.float32), msg.observation)
+    codec.encode(rng.normal(size=(b, act_dim)).astype(np.float32), msg.action)
+    codec.encode(rng.normal(size=(b,)).astype(np.float32), msg.reward)
+    codec.encode(rng.normal(size=(b, obs_dim)).astype(np.float32), msg.next_observation)
+    codec.encode(rng.normal(size=(b, goal_dim)).astype(np.float32), msg.goal)
+    codec.encode(rng.normal(size=(b, goal_dim)).astype(np.float32), msg.next_achieved_goal)
+    codec.encode(np.zeros(b, bool), msg.relabeled)
+    return msg
+
+
+def test_decode_batch_checks_shapes_strictly() -> None:
+    spec = env_spec("FetchReach-v4")
+    raw = decode_batch(sample_batch(8).SerializeToString(), spec, 8)
+    assert raw.obs.shape == (8, 10) and raw.goal.shape == (8, 3) and raw.reward.shape == (8,)
+    assert (raw.phase, raw.phase_epoch, raw.inserted_episodes, raw.inserted_transitions) == (DENSE, 2, 7, 350)
+    with pytest.raises(codec.CodecError):
+        decode_batch(sample_batch(8).SerializeToString(), spec, 16)  # wrong batch size
+    with pytest.raises(codec.CodecError):
+        decode_batch(sample_batch(8, obs_dim=25).SerializeToString(), spec, 8)  # FetchPush shapes
+    bad = sample_batch(8)
+    codec.encode(np.full(8, np.nan, np.float32), bad.reward)
+    with pytest.raises(codec.CodecError):
+        decode_batch(bad.SerializeToString(), spec, 8)
+    with pytest.raises(codec.CodecError):
+        decode_batch(b"\xff\xff\xff", spec, 8)
+
+
+def test_make_batch_normalises_and_clips_without_grad() -> None:
+    norm_o, norm_g = Normalizer(OBS, clip=5.0), Normalizer(GOAL, clip=5.0)
+    raw = random_batch(64, OBS, GOAL, ACT, np.random.default_rng(0))
+    norm_o.update(raw["obs"])
+    norm_g.update(raw["goal"])
+    raw["obs"][0] = 1e6
+    batch = make_batch(**raw, obs_norm=norm_o, goal_norm=norm_g)
+    assert batch.obs.dtype == torch.float32 and not batch.obs.requires_grad
+    assert batch.obs.abs().max().item() == pytest.approx(5.0)
+    assert torch.allclose(batch.reward, torch.from_numpy(raw["reward"]))
+
+
+def test_progress_counts_episodes_relative_to_the_start() -> None:
+    p = Progress(phase=DENSE, episodes=100, env_steps=5000)  # from a checkpoint
+    p.rebase(40, 2000)  # what the replay held when this learner started
+    p.observe_replay(45, 2250)
+    assert (p.episodes, p.env_steps) == (105, 5250)
+    p.observe_replay(44, 2200)  # a batch from an earlier in-flight query: not counted twice
+    p.observe_replay(46, 2300)
+    assert (p.episodes, p.env_steps) == (106, 5300)
+    p.observe_replay(2, 100)  # the replay restarted: count from its new totals
+    p.observe_replay(5, 250)
+    assert (p.episodes, p.env_steps) == (109, 5450)
+
+
+def test_split_and_aggregate_eval() -> None:
+    assert split_episodes(10, 3) == [4, 3, 3] and split_episodes(10, 1) == [10] and split_episodes(1, 2) == [1, 0]
+    results = [
+        EvalResult(episodes=3, success_rate=1.0, mean_final_distance=0.01),
+        EvalResult(episodes=1, success_rate=0.0, mean_final_distance=0.2),
+    ]
+    success, distance, n = aggregate(results)
+    assert success == pytest.approx(0.75) and distance == pytest.approx((0.03 + 0.2) / 4) and n == 4
+    assert math.isnan(aggregate([])[0])
+
+
+def test_td3_state_dict_roundtrip_and_atomic_checkpoint(tmp_path: Path) -> None:
+    td3 = make_td3()
+    for _ in range(3):
+        td3.update(tiny_batch(8))
+    path = checkpoint.path_in(tmp_path)
+    checkpoint.save(path, {"td3": td3.state_dict(), "rng": checkpoint.rng_state()})
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]  # no temporary file left
+    other = make_td3()
+    other.reset()
+    state = checkpoint.load(path)
+    other.load_state_dict(state["td3"])
+    assert same(params_of(td3.actor), params_of(other.actor))
+    assert same(params_of(td3.target_critic2), params_of(other.target_critic2))
+    assert (
+        other.updates == 3
+        and other.critic_opt.state_dict()["state"].keys() == td3.critic_opt.state_dict()["state"].keys()
+    )
+    # The RNG states come back: the same draws follow.
+    checkpoint.set_rng_state(state["rng"])
+    first = torch.rand(3)
+    checkpoint.set_rng_state(state["rng"])
+    assert torch.equal(first, torch.rand(3))
+
+
+def test_missing_or_foreign_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(checkpoint.CheckpointError, match="no checkpoint"):
+        checkpoint.load(checkpoint.path_in(tmp_path))
+    (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(checkpoint.CheckpointError, match="cannot read"):
+        checkpoint.load(checkpoint.path_in(tmp_path))
+
+
+def test_time_update_measures_one_update() -> None:
+    seconds = time_update(64, env_id="FetchReach-v4", hidden_sizes=(32, 32), repeats=3, warmup=1)
+    assert 0.0 < seconds < 5.0

@@ -18,6 +18,9 @@ from d2sr.core.config import ServiceConfig
 
 log = logging.getLogger(__name__)
 
+LOCAL_HUB = "tcp/127.0.0.1:7447"
+"""Where `d2sr train` listens by default, and where operator commands look first."""
+
 
 class TransportError(RuntimeError):
     pass
@@ -112,6 +115,11 @@ def query_one(session: zenoh.Session, key: str, payload: bytes | None = None, ti
     if errors:
         raise TransportError(f"{key}: {errors[0]}")
     raise TransportError(f"no answer on {key} within {timeout_s:g} s (is the service running on this run?)")
+
+
+def alive(session: zenoh.Session, key: str, timeout_s: float = 1.0) -> list[str]:
+    """Key expressions of the liveliness tokens matching `key` now."""
+    return [str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=timeout_s) if r.ok is not None]
 
 
 def subscribe(session: zenoh.Session, key: str, callback: Callable[[zenoh.Sample], None]) -> zenoh.Subscriber:

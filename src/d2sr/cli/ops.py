@@ -1,0 +1,193 @@
+"""Operator commands on a running system: `d2sr switch` and `d2sr status`."""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from d2sr.core.codec import CodecError, parse
+from d2sr.core.config import ServiceConfig, parse_args
+from d2sr.core.keys import Keys
+from d2sr.core.logs import setup_logging
+from d2sr.core.methods import phase_name
+from d2sr.core.transport import LOCAL_HUB, TransportError, alive, open_session, query_one
+from d2sr.v1.learner_pb2 import ActorStatus, ControlReply, ControlRequest
+from d2sr.v1.replay_pb2 import ReplayStats
+
+log = logging.getLogger("d2sr")
+
+
+@dataclass
+class OperatorConfig(ServiceConfig):
+    """Settings of an operator command (reaches the run through `d2sr train`'s local hub
+    tcp/127.0.0.1:7447 and Zenoh's default discovery, unless --connect/--zenoh-config say otherwise)."""
+
+    timeout: float = 10.0
+    """Seconds to wait for the services to answer."""
+
+    def validate(self) -> None:
+        super().validate()
+        if not self.timeout > 0:
+            from d2sr.core.config import ConfigError
+
+            raise ConfigError(f"timeout must be > 0, got {self.timeout}")
+
+
+def open_operator_session(cfg: OperatorConfig) -> zenoh.Session:
+    if not cfg.connect and cfg.zenoh_config is None:
+        cfg.connect = (LOCAL_HUB,)
+    try:
+        return open_session(cfg)
+    except TransportError as err:
+        print(f"d2sr: error: {err}", file=sys.stderr)
+        raise SystemExit(1) from None
+
+
+def wait_for_role(session: zenoh.Session, keys: Keys, role: str, timeout_s: float) -> list[str]:
+    """Ids of the `role` services alive within `timeout_s` (peers need a moment to meet)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        found = [p[1] for k in alive(session, keys.all_alive, 0.5) if (p := keys.parse_alive(k)) and p[0] == role]
+        if found or time.monotonic() >= deadline:
+            return found
+        time.sleep(0.2)
+
+
+def switch(cfg: OperatorConfig) -> int:
+    keys = Keys(cfg.run)
+    session = open_operator_session(cfg)
+    try:
+        start = time.monotonic()
+        if not wait_for_role(session, keys, "learner", cfg.timeout):
+            print(
+                f"d2sr switch: no learner of run {cfg.run!r} answered within {cfg.timeout:g} s "
+                "(is it running? check --run and --connect)",
+                file=sys.stderr,
+            )
+            return 1
+        remaining = max(0.5, cfg.timeout - (time.monotonic() - start))
+        try:
+            payload = query_one(session, keys.control, ControlRequest(command="switch").SerializeToString(), remaining)
+            reply = parse(ControlReply, payload)
+        except (TransportError, CodecError) as err:
+            print(f"d2sr switch: {err}", file=sys.stderr)
+            return 1
+    finally:
+        session.close()
+    if reply.ok:
+        print(
+            f"switched run {cfg.run!r} to {phase_name(reply.phase)} at {reply.env_steps:,} env steps, "
+            f"{reply.updates:,} updates; networks reset: {'yes' if reply.reset_done else 'no'}"
+        )
+        return 0
+    print(f"not switched: {reply.message}", file=sys.stderr)
+    return 1
+
+
+def _ask(session: zenoh.Session, key: str, payload: bytes | None, timeout_s: float) -> bytes | None:
+    try:
+        return query_one(session, key, payload, timeout_s)
+    except TransportError:
+        return None
+
+
+def status(cfg: OperatorConfig) -> int:
+    keys = Keys(cfg.run)
+    session = open_operator_session(cfg)
+    try:
+        tokens = []
+        deadline = time.monotonic() + cfg.timeout
+        while not tokens and time.monotonic() < deadline:
+            tokens = [p for k in alive(session, keys.all_alive, 0.5) if (p := keys.parse_alive(k))]
+            if not tokens:
+                time.sleep(0.2)
+        if not tokens:
+            print(f"run {cfg.run!r}: no service alive (waited {cfg.timeout:g} s; check --run and --connect)")
+            return 1
+        roles: dict[str, list[str]] = {}
+        for role, ident in sorted(tokens):
+            roles.setdefault(role, []).append(ident)
+        lines = [f"run {cfg.run!r}: " + ", ".join(f"{len(ids)} {role}" for role, ids in roles.items()) + " alive"]
+
+        first = _ask(session, keys.replay_stats, None, 2.0)
+        t0 = time.monotonic()
+        if first is not None:
+            time.sleep(1.0)
+            second = _ask(session, keys.replay_stats, None, 2.0)
+            a = parse(ReplayStats, first)
+            b = parse(ReplayStats, second) if second is not None else a
+            dt = max(time.monotonic() - t0, 1e-6)
+            rejected = sum(b.rejected.values())
+            lines.append(
+                f"replay   {b.transitions:,}/{b.capacity_transitions:,} transitions ({b.episodes:,} episodes), "
+                f"{(b.inserted_transitions - a.inserted_transitions) / dt:,.0f} inserted/s, "
+                f"{(b.sampled_transitions - a.sampled_transitions) / dt:,.0f} sampled/s, "
+                f"phase {phase_name(b.phase)} (epoch {b.phase_epoch}), method {b.method}/{b.dense_reward}, "
+                f"{rejected:,} rejected{', inserts paused' if b.inserts_paused else ''}"
+            )
+        elif "replay" in roles:
+            lines.append("replay   alive, but its stats did not answer")
+
+        if "learner" in roles:
+            payload = _ask(session, keys.control, ControlRequest(command="status").SerializeToString(), 3.0)
+            if payload is not None:
+                r = parse(ControlReply, payload)
+                success = "n/a" if math.isnan(r.test_success) else f"{r.test_success:.2f}"
+                lines.append(
+                    f"learner  epoch {r.epoch}, {r.updates:,} updates, {r.env_steps:,} env steps, test success "
+                    f"{success}, phase {phase_name(r.phase)}{' (switched)' if r.switched else ''}, "
+                    f"weights v{r.weights_version}, {r.method} on {r.env_id}"
+                )
+            else:
+                lines.append("learner  alive, but control did not answer")
+
+        statuses = []
+        for reply in session.get(keys.all_actor_status, timeout=2.0):
+            if reply.ok is not None:
+                try:
+                    statuses.append(parse(ActorStatus, reply.ok.payload.to_bytes()))
+                except CodecError:
+                    continue
+        for s in sorted(statuses, key=lambda s: s.actor_id):
+            lines.append(
+                f"actor    {s.actor_id}: {s.steps_per_s:,.0f} steps/s, {s.episodes:,} episodes, "
+                f"weights v{s.weights_version}, {s.restarts} restarts{', paused' if s.paused else ''}"
+            )
+        if statuses:
+            lines.append(f"actors   {sum(s.steps_per_s for s in statuses):,.0f} env steps/s in all")
+        print("\n".join(lines))
+        return 0
+    finally:
+        session.close()
+
+
+def switch_cli(argv: list[str] | None = None) -> None:
+    """d2sr switch [--run NAME] [--timeout S]"""
+    cfg = parse_args(
+        OperatorConfig,
+        argv,
+        prog="d2sr switch",
+        description="Switch a running learner from the dense to the sparse reward now (its method decides "
+        "whether rewards are recomputed and networks reset).\n\nExamples:\n  d2sr switch\n"
+        "  d2sr switch --run exp1 --timeout 30\n  d2sr switch --zenoh-config deploy/clients/operator.json5",
+    )
+    setup_logging("warning")
+    sys.exit(switch(cfg))
+
+
+def status_cli(argv: list[str] | None = None) -> None:
+    """d2sr status [--run NAME]"""
+    cfg = parse_args(
+        OperatorConfig,
+        argv,
+        prog="d2sr status",
+        description="One screen: which services are alive, replay size and rates, learner epoch, updates, "
+        "success and phase, actors and their steps/s.\n\nExamples:\n  d2sr status\n  d2sr status --run exp1",
+    )
+    setup_logging("warning")
+    sys.exit(status(cfg))

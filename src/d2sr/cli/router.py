@@ -1,0 +1,65 @@
+"""`d2sr router`: a Zenoh router run from Python (a Python session opened in router mode),
+with the access control, credentials and TLS of its JSON5 config (see deploy/)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import sys
+import threading
+from dataclasses import dataclass
+
+import zenoh
+
+from d2sr.core.config import ConfigError, ServiceConfig, parse_args
+from d2sr.core.logs import setup_logging
+from d2sr.core.transport import TransportError, zenoh_config
+
+log = logging.getLogger("d2sr.router")
+
+
+@dataclass
+class RouterConfig(ServiceConfig):
+    """Run a Zenoh router for multi-host runs.
+
+    Examples:
+      d2sr router --zenoh-config deploy/router.json5
+      d2sr router --zenoh-config deploy/router.json5 --listen tcp/0.0.0.0:7447
+    """
+
+    def validate(self) -> None:
+        super().validate()
+        if self.zenoh_config is None and not self.listen:
+            raise ConfigError("give --zenoh-config FILE (see deploy/router.json5) or --listen ENDPOINT")
+
+
+def run_router(cfg: RouterConfig, stop: threading.Event | None = None) -> int:
+    stop = stop or threading.Event()
+    try:
+        conf = zenoh_config(cfg)
+        conf.insert_json5("mode", json.dumps("router"))
+        session = zenoh.open(conf)
+    except (TransportError, zenoh.ZError) as err:
+        log.error("cannot start the router: %s", err)
+        return 1
+    listen = json.loads(conf.get_json("listen/endpoints"))
+    if isinstance(listen, dict):
+        listen = listen.get("router", listen)
+    log.info("router ready: zid %s, listening on %s", session.zid(), listen)
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: stop.set())
+    stop.wait()
+    session.close()
+    log.info("router stopped")
+    return 0
+
+
+def cli(argv: list[str] | None = None) -> None:
+    cfg = parse_args(RouterConfig, argv, prog="d2sr router", description=RouterConfig.__doc__)
+    setup_logging(cfg.log_level, "d2sr-router")
+    sys.exit(run_router(cfg))
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,324 @@
+"""`d2sr train`: the embedded default. Replay, learner and actor workers run as local
+processes that meet as Zenoh peers on loopback through a hub session in this process (no
+router); everything lands in runs/<name>/."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+import zenoh
+
+from d2sr.cli.plot import plot_curve
+from d2sr.core.codec import CodecError, parse
+from d2sr.core.config import (
+    ActorConfig,
+    ConfigError,
+    DenseReward,
+    EnvId,
+    LearnerConfig,
+    MethodName,
+    ReplayConfig,
+    ServiceConfig,
+    parse_args,
+    resolve,
+    to_dict,
+)
+from d2sr.core.keys import Keys
+from d2sr.core.logs import setup_logging
+from d2sr.core.methods import phase_name
+from d2sr.core.transport import LOCAL_HUB, TransportError, open_session, subscribe
+from d2sr.v1.learner_pb2 import LearnerMetrics
+
+log = logging.getLogger("d2sr.train")
+
+CONFIG_FILE = "config.yaml"
+EPISODE_LOG = "episodes.mcap"
+
+
+@dataclass
+class TrainConfig(ServiceConfig):
+    """Train on this machine: one replay, one learner and `--actors` env workers.
+
+    Examples:
+      d2sr train --profile cpu                       # D2SR on FetchPush-v4, CPU-sized
+      d2sr train --env FetchReach-v4 --epochs 10 --switch-epoch 5 --run reach
+      d2sr train --method d2s --dense-reward r1 --seed 3 --run d2s-r1-s3
+      d2sr train --config my.toml                    # [train] [learner] [replay] [actor] tables
+      d2sr train --resume runs/reach                 # continue a stopped run
+    """
+
+    section = "train"
+
+    env: EnvId = "FetchPush-v4"
+    """Gymnasium-Robotics Fetch env id."""
+    method: MethodName = "d2sr"
+    """Method of the paper's table."""
+    dense_reward: DenseReward = "r3"
+    """Dense reward before the switch."""
+    epochs: int = 300
+    """Epochs of `episodes_per_epoch` episodes (learner setting, 50 in the paper)."""
+    switch_epoch: int = 150
+    """Epoch at which the switching methods switch (0: only on `d2sr switch`)."""
+    seed: int = 0
+    """Seed of the learner, the actors (seed + slot) and the sampler."""
+    noise: float = 0.0
+    """Noise experiment: uniform noise in [-x, x] on states (actors) and rewards (replay); paper 0.01."""
+    actors: int = 2
+    """Env worker processes."""
+    device: str = "cpu"
+    """Torch device of the learner: cpu or cuda."""
+    runs_dir: Path = Path("runs")
+    """Where run directories are made."""
+    resume: Path | None = None
+    """Run directory to continue (its config is reused; flags given here override it)."""
+    hub: str = LOCAL_HUB
+    """Loopback endpoint of this process's hub session, which the services and `d2sr switch` connect to."""
+
+    def validate(self) -> None:
+        super().validate()
+        if self.actors <= 0 or self.epochs <= 0 or self.switch_epoch < 0 or self.noise < 0:
+            raise ConfigError("actors and epochs must be > 0, switch_epoch and noise >= 0")
+        if self.device not in ("cpu", "cuda"):
+            raise ConfigError(f"device must be cpu or cuda, got {self.device!r}")
+        if self.resume is not None and not (Path(self.resume) / CONFIG_FILE).is_file():
+            raise ConfigError(f"--resume {self.resume}: no {CONFIG_FILE} there (not a d2sr run directory)")
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.resume) if self.resume is not None else self.runs_dir / self.run
+
+
+@dataclass
+class Services:
+    replay: ReplayConfig
+    learner: LearnerConfig
+    actor: ActorConfig
+
+
+def service_configs(cfg: TrainConfig, *, resuming: bool) -> Services:
+    """The three services' configs: profile and config file, then this command's settings."""
+    run_dir = cfg.run_dir
+    common: dict[str, Any] = {
+        "run": cfg.run,
+        "connect": (cfg.hub,),
+        "listen": (),
+        "no_multicast": cfg.no_multicast,
+        "zenoh_config": None,
+        "mode": None,
+        "log_level": cfg.log_level,
+        "env": cfg.env,
+        "seed": cfg.seed,
+    }
+
+    def build(cls: type, **own: Any) -> Any:
+        base = resolve(cls, profile=cfg.profile, config_file=cfg.config)
+        return dataclasses.replace(base, **common, **own, config=None)
+
+    logs = sorted(run_dir.glob("episodes*.mcap")) if resuming else []
+    return Services(
+        replay=build(
+            ReplayConfig,
+            method=cfg.method,
+            dense_reward=cfg.dense_reward,
+            reward_noise=cfg.noise,
+            record=run_dir / EPISODE_LOG,
+            load=tuple(logs),
+        ),
+        learner=build(
+            LearnerConfig,
+            method=cfg.method,
+            dense_reward=cfg.dense_reward,
+            epochs=cfg.epochs,
+            switch_epoch=cfg.switch_epoch,
+            device=cfg.device,
+            out_dir=run_dir,
+            resume=resuming,
+        ),
+        actor=build(ActorConfig, n=cfg.actors, obs_noise=cfg.noise),
+    )
+
+
+def write_run_config(cfg: TrainConfig, services: Services) -> Path:
+    """runs/<name>/config.yaml: the resolved settings of the command and every service."""
+    path = cfg.run_dir / CONFIG_FILE
+    train = {k: v for k, v in to_dict(cfg).items() if k not in ("config", "resume")}
+    data = {"train": train, **{name: to_dict(getattr(services, name)) for name in ("replay", "learner", "actor")}}
+    for section in data.values():
+        section.pop("config", None)
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+class Progress:
+    """The live progress bar, fed by LearnerMetrics, and curve.png refreshed every epoch."""
+
+    def __init__(self, cfg: TrainConfig, start_epoch: int) -> None:
+        from tqdm import tqdm
+
+        self.cfg = cfg
+        self.bar = tqdm(total=cfg.epochs, initial=start_epoch, unit="epoch", dynamic_ncols=True, desc=cfg.run)
+        self.lock = threading.Lock()
+        self.last: LearnerMetrics | None = None
+        self.done = threading.Event()
+        self._t0 = time.monotonic()
+        self._steps0: int | None = None
+
+    def on_metrics(self, sample: zenoh.Sample) -> None:
+        try:
+            m = parse(LearnerMetrics, sample.payload.to_bytes())
+        except CodecError as err:
+            log.warning("ignoring bad learner metrics: %s", err)
+            return
+        with self.lock:
+            if self._steps0 is None:
+                self._steps0 = m.env_steps
+                self._t0 = time.monotonic()
+            rate = (m.env_steps - self._steps0) / max(time.monotonic() - self._t0, 1e-6)
+            self.bar.n = min(m.epoch, self.cfg.epochs)
+            success = "n/a" if math.isnan(m.test_success) else f"{m.test_success:.2f}"
+            self.bar.set_postfix_str(
+                f"steps {m.env_steps:,} ({rate:,.0f}/s) success {success} phase {phase_name(m.phase)}", refresh=True
+            )
+            self.last = m
+        metrics_csv = self.cfg.run_dir / "metrics.csv"
+        try:
+            plot_curve(metrics_csv, self.cfg.run_dir / "curve.png", title=f"{self.cfg.run}: {self.cfg.method}")
+        except (OSError, ValueError) as err:
+            log.warning("could not draw curve.png: %s", err)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _start(module: str, config_path: Path, section: str, log_path: Path) -> subprocess.Popen:
+    log_file = open(log_path, "ab")  # noqa: SIM115 - handed to the child
+    try:
+        return subprocess.Popen(
+            [sys.executable, "-m", module, "--config", str(config_path)],
+            stdout=log_file,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            start_new_session=True,  # Ctrl-C reaches this process only; it stops the services in order
+        )
+    finally:
+        log_file.close()
+
+
+def _stop(name: str, proc: subprocess.Popen, timeout_s: float) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        log.warning("%s did not stop within %.0f s; killing it", name, timeout_s)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+
+
+def train(cfg: TrainConfig) -> int:
+    resuming = cfg.resume is not None
+    run_dir = cfg.run_dir
+    if not resuming and run_dir.exists() and any(run_dir.iterdir()):
+        print(
+            f"d2sr train: {run_dir} exists; continue it with `d2sr train --resume {run_dir}` or pick --run NAME",
+            file=sys.stderr,
+        )
+        return 2
+    (run_dir / "logs").mkdir(parents=True, exist_ok=True)
+    services = service_configs(cfg, resuming=resuming)
+    config_path = write_run_config(cfg, services)
+
+    try:
+        hub = open_session(ServiceConfig(listen=(cfg.hub,), no_multicast=cfg.no_multicast))
+    except TransportError as err:
+        print(f"d2sr train: {err}; is another `d2sr train` running? pick another --hub endpoint", file=sys.stderr)
+        return 1
+
+    start_epoch = _epochs_done(run_dir / "metrics.csv") if resuming else 0
+    progress = Progress(cfg, start_epoch)
+    metrics_sub = subscribe(hub, Keys(cfg.run).metrics, progress.on_metrics)
+    procs = {
+        name: _start(f"d2sr.{name}.main", config_path, name, run_dir / "logs" / f"{name}.log")
+        for name in ("replay", "learner", "actor")
+    }
+    stopping = threading.Event()
+
+    def on_signal(signum: int, _frame: object) -> None:
+        stopping.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    code = 0
+    try:
+        while not stopping.is_set():
+            learner_code = procs["learner"].poll()
+            if learner_code is not None:
+                code = learner_code
+                if learner_code != 0:
+                    log.error("the learner exited with %s; see %s", learner_code, run_dir / "logs" / "learner.log")
+                break
+            dead = [n for n in ("replay", "actor") if procs[n].poll() is not None]
+            if dead:
+                log.error("%s exited early; see %s", ", ".join(dead), run_dir / "logs")
+                code = 1
+                break
+            time.sleep(0.2)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        # The learner first (it checkpoints on SIGTERM), then the actors, then the replay.
+        for name in ("learner", "actor", "replay"):
+            _stop(name, procs[name], 30.0)
+        metrics_sub.undeclare()
+        hub.close()
+        progress.close()
+    try:
+        plot_curve(run_dir / "metrics.csv", run_dir / "curve.png", title=f"{cfg.run}: {cfg.method}")
+    except (OSError, ValueError) as err:
+        log.warning("could not draw curve.png: %s", err)
+    last = progress.last
+    if stopping.is_set():
+        print(f"stopped; continue with: d2sr train --resume {run_dir}")
+    elif code == 0 and last is not None:
+        print(
+            f"done: {last.epoch} epochs, {last.env_steps:,} env steps, test success {last.test_success:.2f}; "
+            f"results in {run_dir}"
+        )
+    return 0 if stopping.is_set() else code
+
+
+def _epochs_done(metrics_csv: Path) -> int:
+    if not metrics_csv.is_file():
+        return 0
+    return max(0, len(metrics_csv.read_text().splitlines()) - 1)
+
+
+def cli(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    resume = _resume_dir(argv)
+    if resume is not None and "--config" not in argv:
+        # A resumed run reuses its resolved settings; flags given now still override them.
+        argv = ["--config", str(resume / CONFIG_FILE), *argv]
+    cfg = parse_args(TrainConfig, argv, prog="d2sr train", description=TrainConfig.__doc__)
+    setup_logging(cfg.log_level if cfg.log_level != "info" else "warning", "d2sr")
+    sys.exit(train(cfg))
+
+
+def _resume_dir(argv: list[str]) -> Path | None:
+    for i, arg in enumerate(argv):
+        if arg == "--resume" and i + 1 < len(argv):
+            return Path(argv[i + 1])
+        if arg.startswith("--resume="):
+            return Path(arg.split("=", 1)[1])
+    return None

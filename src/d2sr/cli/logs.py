@@ -94,7 +94,9 @@ def inspect(files: list[Path]) -> str:
 
 
 def inspect_cli(argv: list[str] | None = None) -> None:
-    cfg = parse_args(InspectConfig, _positional(argv, "--files"), prog="d2sr inspect", description=InspectConfig.__doc__)
+    cfg = parse_args(
+        InspectConfig, _positional(argv, "--files"), prog="d2sr inspect", description=InspectConfig.__doc__
+    )
     print(inspect(list(cfg.files)))
 
 
@@ -173,7 +175,10 @@ def replay_log(cfg: ReplayLogConfig) -> int:
                 print(f"{path}: ends early ({result.truncated}); sent every complete chunk", file=sys.stderr)
         time.sleep(0.5)  # let the last reliable puts drain before the session closes
         elapsed = time.monotonic() - t0
-        print(f"sent {sent:,} episodes to run {cfg.run!r} in {elapsed:,.1f} s" + (f", {skipped} skipped" if skipped else ""))
+        print(
+            f"sent {sent:,} episodes to run {cfg.run!r} in {elapsed:,.1f} s"
+            + (f", {skipped} skipped" if skipped else "")
+        )
         return 0
     finally:
         session.close()

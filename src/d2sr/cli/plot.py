@@ -11,12 +11,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")  # files only, no display
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import yaml  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import yaml
 
-from d2sr.core.config import ConfigError, ServiceConfig, parse_args  # noqa: E402
-from d2sr.core.methods import METHODS  # noqa: E402
+from d2sr.core.config import ConfigError, ServiceConfig, parse_args
+from d2sr.core.methods import METHODS
 
 
 @dataclass

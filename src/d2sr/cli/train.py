@@ -307,7 +307,7 @@ def _epochs_done(metrics_csv: Path) -> int:
 def cli(argv: list[str] | None = None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
     resume = _resume_dir(argv)
-    if resume is not None and "--config" not in argv:
+    if resume is not None and (resume / CONFIG_FILE).is_file() and "--config" not in argv:
         # A resumed run reuses its resolved settings; flags given now still override them.
         argv = ["--config", str(resume / CONFIG_FILE), *argv]
     cfg = parse_args(TrainConfig, argv, prog="d2sr train", description=TrainConfig.__doc__)

@@ -8,7 +8,6 @@ tables `common`, `replay`, `actor`, `learner`, `train`; unknown tables and keys 
 from __future__ import annotations
 
 import dataclasses
-import logging
 import socket
 import sys
 import tomllib
@@ -417,7 +416,6 @@ def parse_args(cls: type[C], argv: Sequence[str] | None = None, *, prog: str, de
         cfg = tyro.cli(cls, default=defaults, args=argv, prog=prog, description=description)
         cfg.validate()
     except ConfigError as err:
-        logging.getLogger(prog).error("%s", err)
         print(f"{prog}: error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
     return cfg

@@ -1,0 +1,147 @@
+"""The learner as a real process over Zenoh on loopback, with a real replay process: the switch
+command and its acknowledgement, the replay's phase change, refusals (second switch,
+non-switching method, method/reward mismatch), waiting for the replay, checkpoint + resume."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import zenoh
+from support import ServiceProcess, wait_until
+
+from d2sr.core import codec
+from d2sr.core.keys import Keys
+from d2sr.core.methods import DENSE, SPARSE
+from d2sr.core.transport import fetch_latest, query_one
+from d2sr.v1.learner_pb2 import ControlReply, ControlRequest, PolicyWeights
+from d2sr.v1.replay_pb2 import ReplayStats
+
+ENV = "FetchReach-v4"
+SMALL = ["--hidden-sizes", "32", "32", "--batch-size", "64"]
+
+
+def start_replay(
+    service: Callable[..., ServiceProcess], run: str, connect: list[str], method: str = "d2sr", *extra: str
+) -> ServiceProcess:
+    proc = service("d2sr.replay.main", "--run", run, "--env", ENV, "--method", method, *connect, *extra)
+    proc.wait_for_log("replay ready", 60)
+    return proc
+
+
+def start_learner(
+    service: Callable[..., ServiceProcess], run: str, connect: list[str], out: Path, *extra: str, wait: bool = True
+) -> ServiceProcess:
+    proc = service(
+        "d2sr.learner.main",
+        "--run",
+        run,
+        "--env",
+        ENV,
+        "--profile",
+        "cpu",
+        "--out-dir",
+        str(out),
+        *SMALL,
+        *connect,
+        *extra,
+    )
+    if wait:
+        proc.wait_for_log("learner ready", 90)
+    return proc
+
+
+def control(session: zenoh.Session, run: str, command: str | bytes) -> ControlReply:
+    payload = command if isinstance(command, bytes) else ControlRequest(command=command).SerializeToString()
+    return codec.parse(ControlReply, query_one(session, Keys(run).control, payload, timeout_s=30))
+
+
+def replay_stats(session: zenoh.Session, run: str) -> ReplayStats:
+    return codec.parse(ReplayStats, query_one(session, Keys(run).replay_stats, timeout_s=5))
+
+
+def latest_weights(session: zenoh.Session, run: str) -> PolicyWeights:
+    payload = wait_until(lambda: fetch_latest(session, Keys(run).weights), 10, "the learner's weights")
+    return codec.parse(PolicyWeights, payload)  # type: ignore[arg-type]
+
+
+def test_switch_is_acknowledged_changes_the_replay_phase_and_survives_resume(
+    service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
+) -> None:
+    out = tmp_path / "run"
+    replay = start_replay(service, run_name, connect_args)
+    learner = start_learner(service, run_name, connect_args, out, "--switch-epoch", "0")
+
+    status = control(hub, run_name, "status")
+    assert status.ok and status.phase == DENSE and not status.switched and not status.reset_done
+    assert status.method == "d2sr" and status.env_id == ENV and math.isnan(status.test_success)
+    before = latest_weights(hub, run_name)
+    assert before.run == run_name and before.phase == DENSE and before.resets == 0 and before.version >= 1
+    assert replay_stats(hub, run_name).phase == DENSE
+
+    reply = control(hub, run_name, "switch")
+    assert reply.ok, reply.message
+    assert reply.phase == SPARSE and reply.reset_done and reply.switched
+    stats = replay_stats(hub, run_name)
+    assert stats.phase == SPARSE and stats.phase_epoch == 1
+    after = latest_weights(hub, run_name)
+    assert after.phase == SPARSE and after.resets == 1 and after.version > before.version
+    assert [t.tensor.data for t in after.actor] != [t.tensor.data for t in before.actor]  # reset: fresh actor
+
+    again = control(hub, run_name, "switch")
+    assert not again.ok and "already switched" in again.message and not again.reset_done
+    assert replay_stats(hub, run_name).phase_epoch == 1  # nothing changed at the replay
+    unknown = control(hub, run_name, "jump")
+    assert not unknown.ok and "unknown command" in unknown.message
+    garbage = control(hub, run_name, b"\xff\xff\xff\xff")
+    assert not garbage.ok and "unparsable" in garbage.message
+
+    assert learner.terminate() == 0
+    assert (out / "checkpoint.pt").is_file()
+    # A fresh replay comes back dense; the resumed learner tells it the run's phase again.
+    assert replay.terminate() == 0
+    replay = start_replay(service, run_name, connect_args)
+    assert replay_stats(hub, run_name).phase == DENSE
+    resumed = start_learner(service, run_name, connect_args, out, "--switch-epoch", "0", "--resume")
+    assert "(resumed)" in resumed.log()
+    assert replay_stats(hub, run_name).phase == SPARSE
+    status = control(hub, run_name, "status")
+    assert status.ok and status.switched and status.phase == SPARSE and status.reset_done
+    weights = latest_weights(hub, run_name)
+    assert weights.version > after.version and weights.phase == SPARSE and weights.resets == 1
+    assert [t.tensor.data for t in weights.actor] == [t.tensor.data for t in after.actor]  # no second reset
+    third = control(hub, run_name, "switch")
+    assert not third.ok and "already switched" in third.message
+    assert resumed.terminate() == 0
+
+
+def test_non_switching_method_refuses_and_learner_waits_for_its_replay(
+    service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
+) -> None:
+    learner = start_learner(service, run_name, connect_args, tmp_path / "run", "--method", "dense", wait=False)
+    learner.wait_for_log("waiting for a replay", 60)
+    start_replay(service, run_name, connect_args, "dense")
+    learner.wait_for_log("learner ready", 60)
+    reply = control(hub, run_name, "switch")
+    assert not reply.ok and "never switches" in reply.message and reply.phase == DENSE and not reply.switched
+    assert replay_stats(hub, run_name).phase == DENSE and replay_stats(hub, run_name).phase_epoch == 0
+    assert learner.terminate() == 0
+
+
+def test_mismatched_method_or_reward_and_missing_checkpoint_are_refused(
+    service: Callable[..., ServiceProcess], connect_args: list[str], run_name: str, tmp_path: Path
+) -> None:
+    missing = start_learner(service, run_name, connect_args, tmp_path / "none", "--resume", wait=False)
+    assert missing.proc.wait(60) == 2
+    assert "no checkpoint" in missing.log()
+
+    start_replay(service, run_name, connect_args, "d2s")
+    wrong_method = start_learner(service, run_name, connect_args, tmp_path / "a", "--method", "d2sr", wait=False)
+    wrong_reward = start_learner(
+        service, run_name, connect_args, tmp_path / "b", "--method", "d2s", "--dense-reward", "r1", wait=False
+    )
+    assert wrong_method.proc.wait(60) == 2
+    assert "method='d2s'" in wrong_method.log() and "refusing to start" in wrong_method.log()
+    assert wrong_reward.proc.wait(60) == 2
+    assert "dense_reward='r3'" in wrong_reward.log()

@@ -424,7 +424,7 @@ def test_every_bad_input_is_rejected_by_reason_and_touches_nothing() -> None:
     expected["bad_key"] = 1
     assert dict(core.rejected) == expected
     after = core.storage.state_dict()
-    assert all(np.array_equal(before[k], after[k]) for k in ("observation", "achieved_goal", "phase"))
+    assert all(np.array_equal(before[k], after[k]) for k in ("records", "success", "phase"))
     assert core.storage.episodes == 1
     for payload in (b"\xff\xff", SampleRequest(batch_size=0).SerializeToString()):
         with pytest.raises(RequestError):

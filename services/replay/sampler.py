@@ -68,16 +68,22 @@ class HerSampler:
         # t' uniform in [t+1, T]: t+1 + floor(u * (T - t)), T - t >= 1.
         future = t + 1 + (rng.random(batch_size) * (steps - t)).astype(np.int64)
         future = np.minimum(future, steps)  # u < 1 already ensures it; guards float rounding
-        goal = storage.desired_goal[ep, t]
-        goal[relabeled] = storage.achieved_goal[ep[relabeled], future[relabeled]]
-        next_obs = storage.observation[ep, t + 1]
-        next_ag = storage.achieved_goal[ep, t + 1]
+        # One gather per row kind from the packed records (see storage.py).
+        row = ep * (steps + 1) + t
+        now = np.take(storage.flat, row, axis=0)
+        nxt = np.take(storage.flat, row + 1, axis=0)
+        cols = storage.columns
+        obs_c, ag_c, g_c, a_c = (slice(*cols[k]) for k in ("observation", "achieved_goal", "desired_goal", "action"))
+        goal = now[:, g_c]
+        goal[relabeled] = np.take(storage.flat, ep[relabeled] * (steps + 1) + future[relabeled], axis=0)[:, ag_c]
+        next_obs = nxt[:, obs_c]
+        next_ag = nxt[:, ag_c]
         rewards = self.rewards(next_obs[:, 0:3], next_ag, goal, storage.phase[ep], storage.shapes.has_object)
         if self.reward_noise > 0:
             rewards += rng.uniform(-self.reward_noise, self.reward_noise, size=batch_size).astype(np.float32)
         return Batch(
-            observation=storage.observation[ep, t],
-            action=storage.action[ep, t],
+            observation=now[:, obs_c],
+            action=now[:, a_c],
             reward=rewards,
             next_observation=next_obs,
             goal=goal,

@@ -1,0 +1,172 @@
+"""Replay benchmark (make bench): sample latency from a full 1e6-transition FetchPush buffer,
+in-process and over Zenoh, ingest throughput from two publisher processes, bytes per stored
+transition. Prints figures; asserts only correctness (no loss), never timings."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from d2sr.replay.core import ReplayCore
+from d2sr.replay.sampler import HerSampler
+from d2sr.replay.storage import EpisodeStorage
+from support import REPO, wait_until
+
+from d2sr.core.config import ReplayConfig
+from d2sr.core.envs import env_spec
+from d2sr.core.keys import Keys
+from d2sr.core.transport import query_one
+from d2sr.v1.replay_pb2 import ReplayStats, SampleRequest
+
+pytestmark = pytest.mark.bench
+
+CAPACITY = 1_000_000
+BATCHES = (256, 2048)
+
+PUBLISHER = r"""
+import sys, time
+import numpy as np
+from d2sr.core.codec import encode
+from d2sr.core.config import ServiceConfig
+from d2sr.core.keys import Keys
+from d2sr.core.transport import open_session, reliable_publisher
+from d2sr.v1.episode_pb2 import Episode
+
+endpoint, run, actor, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+rng = np.random.default_rng(abs(hash(actor)) % 2**32)
+templates = []
+for _ in range(64):  # distinct content without paying for n random episodes
+    ep = Episode(env_id="FetchPush-v4", actor_id=actor, phase=1)
+    encode(rng.normal(1, 0.1, (51, 25)).astype(np.float32), ep.observation)
+    encode(rng.normal(1, 0.1, (51, 3)).astype(np.float32), ep.achieved_goal)
+    encode(rng.normal(1, 0.1, (50, 3)).astype(np.float32), ep.desired_goal)
+    encode(rng.uniform(-1, 1, (50, 4)).astype(np.float32), ep.action)
+    encode(np.zeros(50, np.float32), ep.is_success)
+    templates.append(ep)
+payloads = []
+for i in range(n):
+    ep = templates[i % 64]
+    ep.episode_index = i
+    payloads.append(ep.SerializeToString())
+session = open_session(ServiceConfig(connect=(endpoint,), no_multicast=True))
+pub = reliable_publisher(session, Keys(run).episodes(actor))
+while not pub.matching_status.matching:
+    time.sleep(0.05)
+print("ready", flush=True)
+sys.stdin.readline()
+for payload in payloads:
+    pub.put(payload)
+time.sleep(1.0)
+pub.undeclare()
+session.close()
+"""
+
+
+def _percentiles(samples_s: list[float]) -> tuple[float, float]:
+    ms = np.asarray(samples_s) * 1e3
+    return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
+
+
+def _fill(storage: EpisodeStorage, rng: np.random.Generator) -> None:
+    spec = storage.shapes
+    for _ in range(storage.slots):
+        storage.add(
+            rng.normal(1, 0.1, (spec.steps + 1, spec.obs_dim)),
+            rng.normal(1, 0.1, (spec.steps + 1, spec.goal_dim)),
+            rng.normal(1, 0.1, (spec.steps, spec.goal_dim)),
+            rng.uniform(-1, 1, (spec.steps, spec.act_dim)),
+            np.zeros(spec.steps),
+            1,
+        )
+
+
+def test_bench_sample_latency_in_process() -> None:
+    core = ReplayCore(ReplayConfig(env="FetchPush-v4", rate_limit=False, min_size_to_sample=0, capacity=CAPACITY))
+    assert core.storage is not None
+    _fill(core.storage, np.random.default_rng(0))
+    assert core.stored_transitions == CAPACITY
+    print(f"\nreplay bench: {core.storage.bytes_per_transition:.2f} bytes per stored FetchPush transition (raw 140)")
+    sampler = HerSampler("r3", 4, 0.0, 0)
+    for batch in BATCHES:
+        draw, full = [], []
+        for _ in range(200):
+            t0 = time.perf_counter()
+            sampler.sample(core.storage, batch)
+            t1 = time.perf_counter()
+            core.sample(batch).SerializeToString()  # sample + reward + protobuf, as served
+            t2 = time.perf_counter()
+            draw.append(t1 - t0)
+            full.append(t2 - t1)
+        p50, p99 = _percentiles(draw)
+        q50, q99 = _percentiles(full)
+        print(
+            f"replay bench: in-process B={batch}: sample+HER+reward p50 {p50:.3f} ms p99 {p99:.3f} ms; "
+            f"with SampleBatch encoding p50 {q50:.3f} ms p99 {q99:.3f} ms"
+        )
+
+
+def test_bench_ingest_and_sample_over_zenoh(service, connect_args, hub: zenoh.Session, endpoint: str, run_name: str):
+    spec = env_spec("FetchPush-v4")
+    per_publisher = CAPACITY // spec.episode_steps // 2
+    replay = service(
+        "d2sr.replay.main",
+        "--run", run_name, *connect_args, "--env", "FetchPush-v4", "--no-rate-limit", "--capacity", str(CAPACITY),
+        "--min-size-to-sample", "0",
+    )  # fmt: skip
+    replay.wait_for_log("replay ready")
+    publishers = [
+        subprocess.Popen(
+            [sys.executable, "-c", PUBLISHER, endpoint, run_name, f"bench-{i}", str(per_publisher)],
+            cwd=REPO,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    try:
+        for p in publishers:
+            assert p.stdout is not None and p.stdout.readline().strip() == "ready"
+        keys = Keys(run_name)
+        t0 = time.perf_counter()
+        for p in publishers:
+            assert p.stdin is not None
+            p.stdin.write("go\n")
+            p.stdin.flush()
+
+        def stats() -> ReplayStats:
+            return ReplayStats.FromString(query_one(hub, keys.replay_stats, timeout_s=10))
+
+        final = wait_until(
+            lambda: (s := stats()).inserted_episodes >= 2 * per_publisher and s, 300, "all episodes", interval_s=0.02
+        )
+        elapsed = time.perf_counter() - t0
+        for p in publishers:
+            p.wait(30)
+    finally:
+        for p in publishers:
+            if p.poll() is None:
+                p.kill()
+    sent = 2 * per_publisher * spec.episode_steps
+    assert final.inserted_transitions == sent and sum(final.rejected.values()) == 0  # zero loss
+    print(
+        f"\nreplay bench: ingest {sent / elapsed:,.0f} transitions/s ({2 * per_publisher / elapsed:,.0f} episodes/s) "
+        f"from 2 publisher processes, {final.inserted_episodes} of {2 * per_publisher} episodes received; "
+        f"{final.bytes_per_transition:.2f} bytes per stored transition"
+    )
+    assert final.transitions == CAPACITY
+    for batch in BATCHES:
+        payload = SampleRequest(batch_size=batch).SerializeToString()
+        times = []
+        for i in range(120):
+            t1 = time.perf_counter()
+            reply = query_one(hub, keys.replay_sample, payload, timeout_s=10)
+            if i >= 20:  # warm-up excluded
+                times.append(time.perf_counter() - t1)
+        assert len(reply) > batch * 4 * 25
+        p50, p99 = _percentiles(times)
+        print(f"replay bench: over Zenoh B={batch} (request -> decoded reply bytes): p50 {p50:.3f} ms p99 {p99:.3f} ms")

@@ -4,6 +4,7 @@ and bad input of every class."""
 
 from __future__ import annotations
 
+import importlib.util
 import pickle
 import subprocess
 import sys
@@ -391,3 +392,27 @@ def test_mcap_record_kill9_then_load(
     want = np.where(old, independent_reward("r3", *args), independent_reward("sparse", *args))
     np.testing.assert_allclose(arr["reward"], want, rtol=1e-5, atol=1e-5)
     assert second.terminate() == 0
+
+
+@pytest.mark.skipif(importlib.util.find_spec("d2sr.actor.main") is None, reason="the actor service is not built")
+def test_real_actor_episodes_rewarded_and_paused(service, connect_args: list[str], hub: zenoh.Session, run_name: str):
+    """Episodes of real MuJoCo FetchReach envs from the actor service: accepted, rewarded by the
+    table (no object: d1 = 0), and the actor stops while the replay says pause."""
+    replay = start_replay(
+        service, connect_args, run_name, "--samples-per-insert", "4", "--min-size-to-sample", "100",
+        "--max-batch-size", "256",
+    )  # fmt: skip
+    replay.wait_for_log("replay ready")
+    service("d2sr.actor.main", "--run", run_name, *connect_args, "--n", "1", "--env", "FetchReach-v4")
+    stats = wait_until(lambda: (s := stats_of(hub, run_name)).inserts_paused and s, 60, "the pause")
+    assert stats.env_id == "FetchReach-v4" and sum(stats.rejected.values()) == 0
+    time.sleep(1.5)  # the episode in flight when the pause flipped arrives
+    held = stats_of(hub, run_name).inserted_episodes
+    time.sleep(1.5)
+    assert stats_of(hub, run_name).inserted_episodes == held  # paused actors insert nothing
+    for _ in range(3):
+        arr = decode_batch(sample(hub, run_name, 256))
+        want = independent_reward("r3", arr["next_observation"][:, :3], arr["next_achieved_goal"], arr["goal"], False)
+        np.testing.assert_allclose(arr["reward"], want, rtol=1e-5, atol=1e-5)
+        assert np.allclose(arr["next_observation"][:, :3], arr["next_achieved_goal"])  # FetchReach: ag = grip
+    wait_until(lambda: stats_of(hub, run_name).inserted_episodes > held, 30, "the actor to resume")

@@ -476,10 +476,12 @@ def test_mcap_log_round_trip_truncation_and_no_overwrite(tmp_path: Path) -> None
     second.close()
     assert len(list(read_episodes(path))) == 30  # the first log is intact
     # A replay loads it with the recorded phases.
-    core = ReplayCore(replay_cfg(method="d2s"))
+    core = ReplayCore(replay_cfg(method="d2s", rate_limit=True, samples_per_insert=2.0, min_size_to_sample=500))
     core.load((cut,))
     assert core.storage.episodes == 30 and core.storage.phase_counts() == {DENSE: 20, SPARSE: 10}
-    assert core.can_sample(256) or not core.cfg.rate_limit
+    # The limiter restarts at its neutral point: both sides may go, neither floods.
+    assert core.limiter.diff == 2.0 * 500 and core.can_sample(256) and core.limiter.can_insert(core.stored_transitions)
+    assert core.stats().inserted_episodes == 30 and core.stats().sampled_transitions == 0
 
 
 def test_core_records_accepted_episodes_only(tmp_path: Path) -> None:

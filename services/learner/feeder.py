@@ -104,6 +104,9 @@ class Feeder:
         self.wait_s = 0.0
         """Total time `get` spent waiting for a batch."""
         self.in_flight = 0
+        self.wrong_phase_since_expect = 0
+        """Batches of another phase since the last `expect`: up to `prefetch` are the queries in
+        flight at a switch; more mean the replay is in the wrong phase (it restarted)."""
 
     # -- lifecycle --
 
@@ -143,6 +146,7 @@ class Feeder:
         queued ones are re-checked at once (dropped if stale). Returns how many were dropped."""
         with self._lock:
             self._phase, self._min_phase_epoch = phase, min_phase_epoch
+            self.wrong_phase_since_expect = 0
         kept: list[RawBatch] = []
         dropped = 0
         while True:
@@ -172,12 +176,18 @@ class Feeder:
             self._credits.put(0.0)
 
     @property
+    def prefetch(self) -> int:
+        return self._prefetch
+
+    @property
     def queued(self) -> int:
         return self._batches.qsize()
 
     def _fresh(self, batch: RawBatch) -> bool:
         with self._lock:
             phase, min_epoch = self._phase, self._min_phase_epoch
+            if batch.phase != phase:
+                self.wrong_phase_since_expect += 1
         if batch.phase != phase:
             self.counts["phase_mismatch"] += 1
             return False

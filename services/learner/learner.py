@@ -145,9 +145,8 @@ class Learner:
         self._control: queue.Queue[tuple[zenoh.Query, ControlRequest]] = queue.Queue()
         self._rlog = RateLimitedLog(log)
         self._session_start = time.monotonic()
-        self._last_reassert = 0.0
+        self._last_reassert = -math.inf
         self._last_auto_switch_try = -math.inf
-        self._seen_mismatch = 0
         self.control_rejected = 0
 
     # --- start-up ------------------------------------------------------------------------
@@ -479,15 +478,18 @@ class Learner:
             log.error("automatic switch failed (retrying in %.0f s): %s", AUTO_SWITCH_RETRY_S, result.message)
 
     def _maybe_reassert_phase(self) -> None:
-        """A replay that restarted comes back in its initial phase: tell it the run's phase again."""
-        mismatched = self.feeder.counts["phase_mismatch"]
-        if mismatched == self._seen_mismatch or time.monotonic() - self._last_reassert < REASSERT_EVERY_S:
+        """A replay that restarted comes back in its initial phase: tell it the run's phase again.
+        (The few dense batches in flight at the switch are expected and only dropped.)"""
+        if self.feeder.wrong_phase_since_expect <= self.feeder.prefetch:
             return
-        self._seen_mismatch = mismatched
+        if time.monotonic() - self._last_reassert < REASSERT_EVERY_S:
+            return
         self._last_reassert = time.monotonic()
         if not self.progress.switched:
             self._rlog.warning(
-                "phase_mismatch", "the replay sends batches of another phase than %s", phase_name(self.progress.phase)
+                "phase_mismatch",
+                "the replay sends batches of another phase than this learner's %s; dropping them",
+                phase_name(self.progress.phase),
             )
             return
         log.warning("the replay sends dense batches after the switch (restarted?): setting its phase to sparse again")

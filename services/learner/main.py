@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import sys
 import threading
@@ -27,6 +28,11 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
     if cfg.device == "cuda" and not torch.cuda.is_available():
         log.error("--device cuda: no CUDA device is available")
         return 2
+    if cfg.device == "cpu" and "OMP_NUM_THREADS" not in os.environ:
+        # Actors and the replay share the cores: an oversubscribed torch thread pool is many
+        # times slower than one thread (measured 83 ms vs 11 ms per batch-256 update on 2 cores).
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // 4))
+    log.debug("torch threads: %d", torch.get_num_threads())
     try:
         session = open_session(cfg)
     except TransportError as err:

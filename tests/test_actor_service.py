@@ -18,10 +18,12 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 import zenoh
+from d2sr.actor.main import main as actor_main
 from support import REPO, ServiceProcess, wait_until
 from test_actor_policy import expert_action, expert_weights
 
 from d2sr.core import codec
+from d2sr.core.config import ActorConfig
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE
 from d2sr.core.networks import Actor
@@ -277,3 +279,32 @@ def test_bad_options_fail_before_any_worker_starts(bad: list[str], says: str) ->
     assert out.returncode == 2, out.stderr
     assert says in out.stderr
     assert "started: pid" not in out.stderr + out.stdout and "actor ready" not in out.stderr + out.stdout
+
+
+def test_main_in_process_stops_on_event(hub: zenoh.Session, run_name: str, endpoint: str) -> None:
+    keys = Keys(run_name)
+    token = hub.liveliness().declare_token(keys.alive("replay", "test"))
+    episodes = Inbox(hub, keys.all_episodes, parse_episode)
+    cfg = ActorConfig(run=run_name, env=ENV, n=1, id_prefix="m", connect=(endpoint,), no_multicast=True)
+    stop = threading.Event()
+    codes: list[int] = []
+    thread = threading.Thread(target=lambda: codes.append(actor_main(cfg, stop)))
+    thread.start()
+    try:
+        episodes.wait_for(lambda e: e.actor_id == "m-0", 60, "an episode from main() run in a thread")
+    finally:
+        stop.set()
+        thread.join(10)
+    assert not thread.is_alive() and codes == [0]
+    token.undeclare()
+
+
+def test_ctrl_c_stops_every_process(
+    hub: zenoh.Session, run_name: str, connect_args: list[str], service: Callable[..., ServiceProcess]
+) -> None:
+    actor = start_actor(service, run_name, connect_args, "--n", "2", "--id-prefix", "c")
+    wait_until(lambda: actor.log().count("ready: slot") == 2, 60, "both workers ready")
+    os.killpg(actor.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole group gets it
+    assert actor.proc.wait(8) == 0
+    wait_until(lambda: not _group_members(actor.pid), 3, "every process of the actor's group to exit")
+    assert "Traceback" not in actor.log()

@@ -10,13 +10,14 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
 from d2sr.replay.mcap_log import read_episodes
-from support import REPO, wait_until
+from support import REPO, ServiceProcess, wait_until
 from test_replay_unit import (
     _bad_inputs,
     check_her_batch,
@@ -69,9 +70,10 @@ def publish_from_process(tmp_path: Path, endpoint: str, items: list[tuple[str, b
     assert out.returncode == 0 and "published" in out.stdout, out.stderr
 
 
-def start_replay(service, connect_args: list[str], run: str, *args: str):
-    proc = service("d2sr.replay.main", "--run", run, *connect_args, *args)
-    return proc
+def start_replay(
+    service: Callable[..., ServiceProcess], connect_args: list[str], run: str, *args: str
+) -> ServiceProcess:
+    return service("d2sr.replay.main", "--run", run, *connect_args, *args)
 
 
 def stats_of(session: zenoh.Session, run: str) -> ReplayStats:
@@ -101,7 +103,12 @@ DENSE_OF = {"dense": "r1", "sparse": "r2", "d2s": "r3", "d2s-recompute": "r4", "
 
 
 def test_every_method_rewards_each_phase_as_its_table_says(
-    service, connect_args: list[str], hub: zenoh.Session, endpoint: str, run_name: str, tmp_path: Path
+    service: Callable[..., ServiceProcess],
+    connect_args: list[str],
+    hub: zenoh.Session,
+    endpoint: str,
+    run_name: str,
+    tmp_path: Path,
 ) -> None:
     runs = {m: f"{run_name}-{m}" for m in METHODS}
     procs = [
@@ -181,7 +188,12 @@ def test_every_method_rewards_each_phase_as_its_table_says(
 
 
 def test_her_statistics_and_every_bad_input_over_zenoh(
-    service, connect_args: list[str], hub: zenoh.Session, endpoint: str, run_name: str, tmp_path: Path
+    service: Callable[..., ServiceProcess],
+    connect_args: list[str],
+    hub: zenoh.Session,
+    endpoint: str,
+    run_name: str,
+    tmp_path: Path,
 ) -> None:
     proc = start_replay(
         service,
@@ -288,7 +300,7 @@ class HeldQuery:
 
 
 def test_rate_limiter_holds_samples_and_pauses_actors(
-    service, connect_args: list[str], hub: zenoh.Session, run_name: str
+    service: Callable[..., ServiceProcess], connect_args: list[str], hub: zenoh.Session, run_name: str
 ) -> None:
     # spi 4, min size 100, error buffer 300 (>= (50*4 + 100)/2): offset 400, diff in [100, 700].
     proc = start_replay(
@@ -346,14 +358,16 @@ def test_rate_limiter_holds_samples_and_pauses_actors(
     assert proc.terminate() == 0
 
 
-def test_refuses_deadlocking_rate_limiter_at_start(service, connect_args: list[str], run_name: str) -> None:
+def test_refuses_deadlocking_rate_limiter_at_start(
+    service: Callable[..., ServiceProcess], connect_args: list[str], run_name: str
+) -> None:
     proc = start_replay(service, connect_args, run_name, "--samples-per-insert", "100", "--error-buffer", "10")
     assert proc.proc.wait(30) == 2
     assert "would deadlock" in proc.log()
 
 
 def test_mcap_record_kill9_then_load(
-    service, connect_args: list[str], hub: zenoh.Session, run_name: str, tmp_path: Path
+    service: Callable[..., ServiceProcess], connect_args: list[str], hub: zenoh.Session, run_name: str, tmp_path: Path
 ) -> None:
     existing = tmp_path / "log.mcap"
     existing.write_bytes(b"someone else's file")
@@ -395,7 +409,9 @@ def test_mcap_record_kill9_then_load(
 
 
 @pytest.mark.skipif(importlib.util.find_spec("d2sr.actor.main") is None, reason="the actor service is not built")
-def test_real_actor_episodes_rewarded_and_paused(service, connect_args: list[str], hub: zenoh.Session, run_name: str):
+def test_real_actor_episodes_rewarded_and_paused(
+    service: Callable[..., ServiceProcess], connect_args: list[str], hub: zenoh.Session, run_name: str
+) -> None:
     """Episodes of real MuJoCo FetchReach envs from the actor service: accepted, rewarded by the
     table (no object: d1 = 0), and the actor stops while the replay says pause."""
     replay = start_replay(

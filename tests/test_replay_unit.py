@@ -32,7 +32,9 @@ from d2sr.v1.tensor_pb2 import DType
 # -- helpers shared with the service tests ------------------------------------------------
 
 
-def independent_reward(name: str, gripper: np.ndarray, achieved: np.ndarray, goal: np.ndarray, has_object: bool):
+def independent_reward(
+    name: str, gripper: np.ndarray, achieved: np.ndarray, goal: np.ndarray, has_object: bool
+) -> np.ndarray:
     """DESIGN §1's table, written out again on purpose (not via d2sr.core.rewards)."""
     g = np.asarray(gripper, np.float64)
     a = np.asarray(achieved, np.float64)
@@ -89,7 +91,9 @@ def coded_arrays(episode_id: int, env_id: str = "FetchPush-v4") -> dict[str, np.
     }
 
 
-def make_episode(arrays: dict[str, np.ndarray], env_id: str = "FetchPush-v4", actor_id: str = "a-0", index: int = 0):
+def make_episode(
+    arrays: dict[str, np.ndarray], env_id: str = "FetchPush-v4", actor_id: str = "a-0", index: int = 0
+) -> Episode:
     ep = Episode(env_id=env_id, actor_id=actor_id, episode_index=index, phase=DENSE)
     for name, array in arrays.items():
         encode(array, getattr(ep, name))
@@ -103,7 +107,7 @@ def decode_batch(batch: SampleBatch) -> dict[str, np.ndarray]:
     return {n: decode(getattr(batch, n), n) for n in names}
 
 
-def replay_cfg(**kw) -> ReplayConfig:
+def replay_cfg(**kw: object) -> ReplayConfig:
     base = {"run": "unit", "env": "FetchPush-v4", "min_size_to_sample": 0, "rate_limit": False, "capacity": 10_000}
     return ReplayConfig(**{**base, **kw})
 
@@ -356,7 +360,9 @@ def test_rate_limiter_blocks_and_releases_both_sides() -> None:
     slack=st.floats(1.0, 3.0),
     choices=st.lists(st.integers(1, 512), min_size=1, max_size=80),
 )
-def test_rate_limiter_never_deadlocks_when_accepted(spi, steps, max_batch, min_size, slack, choices) -> None:
+def test_rate_limiter_never_deadlocks_when_accepted(
+    spi: float, steps: int, max_batch: int, min_size: int, slack: float, choices: list[int]
+) -> None:
     """Accepted settings: whatever batch sizes the learner asks for, one side can always go."""
     error_buffer = slack * (steps * spi + max_batch) / 2
     lim = SampleToInsertRatio(spi, min_size, error_buffer, steps=steps, max_batch_size=max_batch)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ import zenoh
 from d2sr.replay.core import ReplayCore
 from d2sr.replay.sampler import HerSampler
 from d2sr.replay.storage import EpisodeStorage
-from support import REPO, wait_until
+from support import REPO, ServiceProcess, wait_until
 
 from d2sr.core.config import ReplayConfig
 from d2sr.core.envs import env_spec
@@ -109,7 +110,9 @@ def test_bench_sample_latency_in_process() -> None:
         )
 
 
-def test_bench_ingest_and_sample_over_zenoh(service, connect_args, hub: zenoh.Session, endpoint: str, run_name: str):
+def test_bench_ingest_and_sample_over_zenoh(
+    service: Callable[..., ServiceProcess], connect_args: list[str], hub: zenoh.Session, endpoint: str, run_name: str
+) -> None:
     spec = env_spec("FetchPush-v4")
     per_publisher = CAPACITY // spec.episode_steps // 2
     replay = service(

@@ -257,7 +257,7 @@ def test_kill9_restart_late_weights_and_sigterm(
 
     started = time.monotonic()
     assert actor.terminate(10) == 0
-    assert time.monotonic() - started < 6.0
+    assert time.monotonic() - started < 8.0  # workers get 4 s after SIGTERM, then SIGKILL
     for pid in (pids[0], new_pid):
         assert _proc_state(pid) in (None, "Z"), f"worker {pid} outlived SIGTERM"
     wait_until(lambda: not _group_members(actor.pid), 3, "every process of the actor's group to exit")

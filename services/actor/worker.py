@@ -237,6 +237,7 @@ class Worker:
         self.paused = False
         self.steps_per_s = 0.0
         self._declared: list[object] = []
+        self._parent = os.getppid()  # the supervisor; when it changes, the supervisor is gone
 
     # ---- Zenoh callbacks: parse or hand over, never block -------------------------------------
 
@@ -377,7 +378,6 @@ class Worker:
         return os.getppid() != self._parent
 
     def run(self, stop: threading.Event) -> None:
-        self._parent = os.getppid()
         self.declare()
         log.info("worker %s ready: slot %d, pid %d, restarts %d", self.actor_id, self.slot, os.getpid(), self.restarts)
         window_start, window_steps = time.monotonic(), 0

@@ -19,6 +19,8 @@ from d2sr.replay.sampler import HerSampler
 from d2sr.replay.storage import EpisodeStorage, Shapes
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 
 from d2sr.core.codec import encode
 from d2sr.core.config import ReplayConfig
@@ -481,6 +483,14 @@ def test_mcap_log_round_trip_truncation_and_no_overwrite(tmp_path: Path) -> None
     assert second.path == tmp_path / "ep-1.mcap"
     second.close()
     assert len(list(read_episodes(path))) == 30  # the first log is intact
+    # Readable by generic tools from the schema embedded in the file (as Foxglove does).
+    with open(path, "rb") as f:
+        decoded = list(make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+    assert [(c.topic, s.name, m.episode_index) for s, c, _, m in decoded][:2] == [
+        (keys.episodes("a-0"), "d2sr.v1.Episode", 0),
+        (keys.episodes("a-1"), "d2sr.v1.Episode", 1),
+    ]
+    assert decoded[25][3].stored_phase == SPARSE and list(decoded[0][3].observation.shape) == [51, 25]
     # A replay loads it with the recorded phases.
     core = ReplayCore(replay_cfg(method="d2s", rate_limit=True, samples_per_insert=2.0, min_size_to_sample=500))
     core.load((cut,))

@@ -5,16 +5,20 @@ non-switching method, method/reward mismatch), waiting for the replay, checkpoin
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import zenoh
 from support import ServiceProcess, wait_until
 
 from d2sr.core import codec
+from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE, SPARSE
-from d2sr.core.transport import fetch_latest, query_one
+from d2sr.core.transport import fetch_latest, query_one, reliable_publisher
+from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.learner_pb2 import ControlReply, ControlRequest, PolicyWeights
 from d2sr.v1.replay_pb2 import ReplayStats
 
@@ -145,3 +149,49 @@ def test_mismatched_method_or_reward_and_missing_checkpoint_are_refused(
     assert "method='d2s'" in wrong_method.log() and "refusing to start" in wrong_method.log()
     assert wrong_reward.proc.wait(60) == 2
     assert "dense_reward='r3'" in wrong_reward.log()
+
+
+def fetch_reach_episode(rng: np.random.Generator, index: int) -> Episode:
+    spec = env_spec(ENV)
+    t = spec.episode_steps
+    ep = Episode(env_id=ENV, actor_id="svc-0", episode_index=index, phase=DENSE)  # type: ignore[arg-type]
+    codec.encode(rng.normal(size=(t + 1, spec.obs_dim)).astype(np.float32), ep.observation)
+    codec.encode(rng.normal(size=(t + 1, spec.goal_dim)).astype(np.float32), ep.achieved_goal)
+    codec.encode(rng.normal(size=(t, spec.goal_dim)).astype(np.float32), ep.desired_goal)
+    codec.encode(rng.uniform(-1, 1, size=(t, spec.act_dim)).astype(np.float32), ep.action)
+    codec.encode(np.zeros(t, np.float32), ep.is_success)
+    return ep
+
+
+def publish_episodes(session: zenoh.Session, run: str, n: int, rng: np.random.Generator) -> None:
+    publisher = reliable_publisher(session, Keys(run).episodes("svc-0"))
+    wait_until(lambda: publisher.matching_status.matching, 20, "the replay's episode subscriber")
+    for i in range(n):
+        publisher.put(fetch_reach_episode(rng, i).SerializeToString())
+    publisher.undeclare()
+
+
+def test_learner_survives_a_replay_restart_and_restores_its_phase(
+    service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
+) -> None:
+    rng = np.random.default_rng(0)
+    replay_args = ("--no-rate-limit", "--min-size-to-sample", "100")
+    replay = start_replay(service, run_name, connect_args, "d2sr", *replay_args)
+    learner = start_learner(service, run_name, connect_args, tmp_path / "run", "--switch-epoch", "0")
+    publish_episodes(hub, run_name, 4, rng)
+    wait_until(lambda: control(hub, run_name, "status").updates > 0, 30, "updates on the replay's batches")
+    assert control(hub, run_name, "switch").ok
+    replay.kill()  # kill -9: the learner must neither crash nor stop answering
+    time.sleep(1.0)
+    status = control(hub, run_name, "status")
+    assert learner.alive() and status.ok and status.switched
+    updates_before = status.updates
+
+    replay = start_replay(service, run_name, connect_args, "d2sr", *replay_args)  # back in its initial phase: dense
+    publish_episodes(hub, run_name, 4, rng)
+    wait_until(lambda: replay_stats(hub, run_name).phase == SPARSE, 30, "the learner re-asserting the sparse phase")
+    wait_until(
+        lambda: control(hub, run_name, "status").updates > updates_before + 5, 30, "updates on the new replay's batches"
+    )
+    assert "setting its phase to sparse again" in learner.log()
+    assert learner.terminate() == 0

@@ -172,4 +172,6 @@ def test_bench_ingest_and_sample_over_zenoh(
                 times.append(time.perf_counter() - t1)
         assert len(reply) > batch * 4 * 25
         p50, p99 = _percentiles(times)
-        print(f"replay bench: over Zenoh B={batch} (request -> decoded reply bytes): p50 {p50:.3f} ms p99 {p99:.3f} ms")
+        print(
+            f"replay bench: over Zenoh B={batch} (query round trip to the reply payload): p50 {p50:.3f} ms p99 {p99:.3f} ms"
+        )

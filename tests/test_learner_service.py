@@ -4,7 +4,9 @@ non-switching method, method/reward mismatch), waiting for the replay, checkpoin
 
 from __future__ import annotations
 
+import csv
 import math
+import queue
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -17,9 +19,9 @@ from d2sr.core import codec
 from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE, SPARSE
-from d2sr.core.transport import fetch_latest, query_one, reliable_publisher
+from d2sr.core.transport import fetch_latest, query_one, reliable_publisher, subscribe
 from d2sr.v1.episode_pb2 import Episode
-from d2sr.v1.learner_pb2 import ControlReply, ControlRequest, PolicyWeights
+from d2sr.v1.learner_pb2 import ControlReply, ControlRequest, LearnerMetrics, PolicyWeights
 from d2sr.v1.replay_pb2 import ReplayStats
 
 ENV = "FetchReach-v4"
@@ -195,3 +197,29 @@ def test_learner_survives_a_replay_restart_and_restores_its_phase(
     )
     assert "setting its phase to sparse again" in learner.log()
     assert learner.terminate() == 0
+
+
+def test_learner_finishes_after_its_epochs_with_logs_and_no_actor(
+    service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
+) -> None:
+    got: queue.Queue[LearnerMetrics] = queue.Queue()
+    sub = subscribe(hub, Keys(run_name).metrics, lambda s: got.put(codec.parse(LearnerMetrics, s.payload.to_bytes())))
+    start_replay(service, run_name, connect_args, "d2sr", "--no-rate-limit", "--min-size-to-sample", "100")
+    out = tmp_path / "run"
+    learner = start_learner(
+        service, run_name, connect_args, out, "--epochs", "2", "--episodes-per-epoch", "3", "--eval-timeout-s", "2"
+    )
+    publish_episodes(hub, run_name, 3, np.random.default_rng(0))
+    first = got.get(timeout=30)
+    publish_episodes(hub, run_name, 3, np.random.default_rng(1))
+    second = got.get(timeout=30)
+    assert learner.proc.wait(30) == 0  # done after its epochs, on its own
+    sub.undeclare()
+    assert (first.epoch, second.epoch) == (1, 2) and second.episodes == 6 and second.env_steps == 300
+    assert second.updates > first.updates > 0 and second.method == "d2sr" and second.run == run_name
+    assert math.isnan(second.test_success)  # no actor alive: recorded as NaN, the run goes on
+    assert "no actor alive" in learner.log() and "finished 2 epochs" in learner.log()
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["epoch"] for r in rows] == ["1", "2"] and rows[1]["phase"] == "dense"
+    assert any((out / "tb").iterdir()) and (out / "checkpoint.pt").is_file()

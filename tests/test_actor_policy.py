@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+
 from d2sr.actor.policy import Exploration, Policy, WeightsError, explore, load_weights
 from d2sr.actor.supervisor import FIRST_BACKOFF_S, STABLE_S, next_backoff
 from d2sr.actor.worker import collect_episode
-
 from d2sr.core import codec
 from d2sr.core.envs import env_spec, make_env
 from d2sr.core.methods import DENSE

@@ -18,10 +18,10 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 import zenoh
-from d2sr.actor.main import main as actor_main
 from support import REPO, ServiceProcess, wait_until
 from test_actor_policy import expert_action, expert_weights
 
+from d2sr.actor.main import main as actor_main
 from d2sr.core import codec
 from d2sr.core.config import ActorConfig
 from d2sr.core.keys import Keys

@@ -9,6 +9,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from torch import nn
+
+from d2sr.core import codec
+from d2sr.core.envs import env_spec
+from d2sr.core.methods import DENSE, SPARSE, method
+from d2sr.core.normalizer import Normalizer
+from d2sr.core.rewards import reward
+from d2sr.core.transport import TransportError
 from d2sr.learner import checkpoint
 from d2sr.learner.evaluation import aggregate, split_episodes
 from d2sr.learner.feeder import decode_batch
@@ -27,14 +35,6 @@ from d2sr.learner.td3 import (
     td_target,
     time_update,
 )
-from torch import nn
-
-from d2sr.core import codec
-from d2sr.core.envs import env_spec
-from d2sr.core.methods import DENSE, SPARSE, method
-from d2sr.core.normalizer import Normalizer
-from d2sr.core.rewards import reward
-from d2sr.core.transport import TransportError
 from d2sr.v1.learner_pb2 import EvalResult
 from d2sr.v1.replay_pb2 import ReplayStats, SampleBatch
 

@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from d2sr.replay.mcap_log import read_episodes
 from support import REPO, ServiceProcess, wait_until
 from test_replay_unit import (
     _bad_inputs,
@@ -28,6 +27,7 @@ from test_replay_unit import (
     random_arrays,
 )
 
+from d2sr.core.episode_log import read_episodes
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE, METHODS, SPARSE
 from d2sr.core.transport import TransportError, query_one, reliable_publisher
@@ -391,7 +391,7 @@ def test_mcap_record_kill9_then_load(
     recorded = tmp_path / "log-1.mcap"
     assert existing.read_bytes() == b"someone else's file"
     assert "recording to" in first.log() and str(recorded) in first.log()
-    logged = [Episode.FromString(d) for _, d in read_episodes(recorded)]
+    logged = [Episode.FromString(d) for _, d, _ in read_episodes(recorded)]
     assert [e.episode_index for e in logged] == list(range(20))
     assert [e.stored_phase for e in logged] == [DENSE] * 12 + [SPARSE] * 8
 

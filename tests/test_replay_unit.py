@@ -12,11 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from d2sr.replay.core import ReplayCore, RequestError
-from d2sr.replay.mcap_log import EpisodeLog, LoadResult, free_path, read_episodes
-from d2sr.replay.rate_limiter import SampleToInsertRatio, default_error_buffer
-from d2sr.replay.sampler import HerSampler
-from d2sr.replay.storage import EpisodeStorage, Shapes
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
@@ -25,8 +20,13 @@ from mcap_protobuf.decoder import DecoderFactory
 from d2sr.core.codec import encode
 from d2sr.core.config import ReplayConfig
 from d2sr.core.envs import env_spec
+from d2sr.core.episode_log import EpisodeLog, LoadResult, free_path, read_episodes
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE, SPARSE
+from d2sr.replay.core import ReplayCore, RequestError
+from d2sr.replay.rate_limiter import SampleToInsertRatio, default_error_buffer
+from d2sr.replay.sampler import HerSampler
+from d2sr.replay.storage import EpisodeStorage, Shapes
 from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.replay_pb2 import SampleBatch, SampleRequest, SetPhase
 from d2sr.v1.tensor_pb2 import DType
@@ -473,7 +473,7 @@ def test_mcap_log_round_trip_truncation_and_no_overwrite(tmp_path: Path) -> None
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[:size_flushed] + data[size_flushed - 500 : size_flushed - 100])
     result = LoadResult(cut)
-    got = [Episode.FromString(d) for _, d in read_episodes(cut, result)]
+    got = [Episode.FromString(d) for _, d, _ in read_episodes(cut, result)]
     assert [e.episode_index for e in got] == list(range(30)) and result.truncated
     log.close()
     complete = LoadResult(path)
@@ -509,7 +509,7 @@ def test_core_records_accepted_episodes_only(tmp_path: Path) -> None:
     core.set_phase(SetPhase(phase=SPARSE).SerializeToString())
     ingest(core, make_episode(random_arrays(rng), index=2))
     core.record.close()
-    logged = [(t, Episode.FromString(d)) for t, d in read_episodes(tmp_path / "r.mcap")]
+    logged = [(t, Episode.FromString(d)) for t, d, _ in read_episodes(tmp_path / "r.mcap")]
     assert [(t, e.episode_index, e.stored_phase) for t, e in logged] == [
         (core.keys.episodes("a-0"), 1, DENSE),
         (core.keys.episodes("a-0"), 2, SPARSE),

@@ -11,7 +11,6 @@ import sys
 import threading
 
 from d2sr.actor.supervisor import Supervisor
-
 from d2sr.core.config import ActorConfig, parse_args
 from d2sr.core.logs import setup_logging
 from d2sr.core.transport import TransportError, zenoh_config

@@ -14,7 +14,6 @@ from dataclasses import dataclass, field
 from multiprocessing.context import SpawnProcess
 
 from d2sr.actor.worker import run_worker
-
 from d2sr.core.config import ActorConfig
 
 log = logging.getLogger("d2sr.actor.supervisor")

@@ -24,8 +24,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 import zenoh
-from d2sr.actor.policy import Exploration, Policy, WeightsError
 
+from d2sr.actor.policy import Exploration, Policy, WeightsError
 from d2sr.core import codec
 from d2sr.core.config import ActorConfig
 from d2sr.core.envs import EnvSpec, env_spec, make_env

@@ -21,12 +21,6 @@ from typing import Any
 import numpy as np
 import torch
 import zenoh
-from d2sr.learner import checkpoint
-from d2sr.learner.evaluation import Evaluator
-from d2sr.learner.feeder import Feeder, RawBatch
-from d2sr.learner.progress import Progress
-from d2sr.learner.switch import SwitchResult, refusal, switch_to_sparse
-from d2sr.learner.td3 import TD3, TD3Params, make_batch
 
 from d2sr.core import codec
 from d2sr.core.config import LearnerConfig, to_dict
@@ -38,6 +32,12 @@ from d2sr.core.networks import actor_to_proto
 from d2sr.core.normalizer import Normalizer
 from d2sr.core.rewards import reward
 from d2sr.core.transport import LatestValue, TransportError, query_one, reliable_publisher
+from d2sr.learner import checkpoint
+from d2sr.learner.evaluation import Evaluator
+from d2sr.learner.feeder import Feeder, RawBatch
+from d2sr.learner.progress import Progress
+from d2sr.learner.switch import SwitchResult, refusal, switch_to_sparse
+from d2sr.learner.td3 import TD3, TD3Params, make_batch
 from d2sr.v1.learner_pb2 import ControlReply, ControlRequest, LearnerMetrics, PolicyWeights
 from d2sr.v1.replay_pb2 import ReplayStats, SetPhase
 
@@ -288,8 +288,9 @@ class Learner:
                 log.info("stopped at epoch %d; checkpoint written to %s", self.progress.epoch, self.ckpt_path)
             return EXIT_OK
         finally:
-            self.feeder.stop()
             queryable.undeclare()
+            self._refuse_pending("the learner is stopping")
+            self.feeder.stop()
             self.evaluator.close()
             self.weights.undeclare()
             self.metrics_pub.undeclare()
@@ -514,6 +515,14 @@ class Learner:
             return
         self._control.put((query, request))
 
+    def _refuse_pending(self, why: str) -> None:
+        while True:
+            try:
+                query, _ = self._control.get_nowait()
+            except queue.Empty:
+                return
+            query.reply(self.keys.control, self._reply(False, why, reset_done=False).SerializeToString())
+
     def _serve_control(self, allow_switch: bool) -> None:
         deferred: list[tuple[zenoh.Query, ControlRequest]] = []
         while True:
@@ -547,7 +556,8 @@ class Learner:
         return (
             f"epoch {p.epoch}/{self.cfg.epochs}, {p.updates} updates, {p.env_steps} env steps, phase "
             f"{phase_name(p.phase)}, switched={p.switched}, weights v{p.weights_version}, "
-            f"{self.feeder.queued} batches queued"
+            f"{self.feeder.queued} batches queued; rejected: {self.control_rejected} control requests, "
+            f"{self.feeder.counts['bad_batch']} sample batches, {self.evaluator.rejected} eval results"
         )
 
     def _reply(self, ok: bool, message: str, reset_done: bool | None = None) -> ControlReply:

@@ -9,11 +9,11 @@ import sys
 import threading
 
 import torch
-from d2sr.learner.learner import EXIT_TRANSPORT, Learner
 
 from d2sr.core.config import LearnerConfig, parse_args
 from d2sr.core.logs import setup_logging
 from d2sr.core.transport import TransportError, open_session
+from d2sr.learner.learner import EXIT_TRANSPORT, Learner
 
 log = logging.getLogger("d2sr.learner")
 

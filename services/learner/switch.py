@@ -18,13 +18,12 @@ import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from d2sr.learner.feeder import Feeder
-from d2sr.learner.progress import Progress
-from d2sr.learner.td3 import TD3
-
 from d2sr.core.methods import SPARSE, Method, phase_name
 from d2sr.core.rewards import reward
 from d2sr.core.transport import TransportError
+from d2sr.learner.feeder import Feeder
+from d2sr.learner.progress import Progress
+from d2sr.learner.td3 import TD3
 from d2sr.v1.replay_pb2 import ReplayStats
 
 log = logging.getLogger(__name__)

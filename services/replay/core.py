@@ -11,17 +11,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from d2sr.replay.mcap_log import EpisodeLog, LoadResult, read_episodes
-from d2sr.replay.rate_limiter import SampleToInsertRatio
-from d2sr.replay.sampler import HerSampler
-from d2sr.replay.storage import EpisodeStorage, Shapes
 
 from d2sr.core.codec import CodecError, decode, encode, parse
 from d2sr.core.config import ReplayConfig
 from d2sr.core.envs import ENVS, EnvSpec, UnknownEnvError, env_spec
+from d2sr.core.episode_log import EpisodeLog, LoadResult, read_episodes
 from d2sr.core.keys import Keys
 from d2sr.core.logs import RateLimitedLog
 from d2sr.core.methods import DENSE, SPARSE, method, phase_name
+from d2sr.replay.rate_limiter import SampleToInsertRatio
+from d2sr.replay.sampler import HerSampler
+from d2sr.replay.storage import EpisodeStorage, Shapes
 from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.replay_pb2 import ReplayStats, SampleBatch, SampleRequest, SetPhase
 
@@ -177,7 +177,7 @@ class ReplayCore:
         for path in paths:
             result = LoadResult(Path(path))
             before = self.storage.inserted_episodes if self.storage else 0
-            for topic, data in read_episodes(path, result):
+            for topic, data, _ in read_episodes(path, result):
                 try:
                     recorded = Episode.FromString(data).stored_phase
                 except Exception:  # ingest counts the bad payload itself

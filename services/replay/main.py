@@ -7,14 +7,13 @@ import signal
 import sys
 import threading
 
-from d2sr.replay.core import ReplayCore
-from d2sr.replay.mcap_log import EpisodeLog
-from d2sr.replay.server import ReplayServer
-
 from d2sr.core.config import ReplayConfig, parse_args
+from d2sr.core.episode_log import EpisodeLog
 from d2sr.core.logs import setup_logging
 from d2sr.core.methods import phase_name
 from d2sr.core.transport import TransportError, open_session
+from d2sr.replay.core import ReplayCore
+from d2sr.replay.server import ReplayServer
 
 log = logging.getLogger("d2sr.replay")
 

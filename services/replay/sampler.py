@@ -12,10 +12,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from d2sr.replay.storage import EpisodeStorage
 
 from d2sr.core.methods import reward_name
 from d2sr.core.rewards import reward
+from d2sr.replay.storage import EpisodeStorage
 
 
 def relabel_probability(her_k: int) -> float:

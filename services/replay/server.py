@@ -19,10 +19,10 @@ from collections import deque
 from dataclasses import dataclass
 
 import zenoh
-from d2sr.replay.core import ReplayCore, RequestError
 
 from d2sr.core.methods import phase_name
 from d2sr.core.transport import reliable_publisher
+from d2sr.replay.core import ReplayCore, RequestError
 from d2sr.v1.replay_pb2 import FlowControl
 
 log = logging.getLogger("d2sr.replay")

@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-from d2sr.actor.policy import Exploration, Policy
 from support import ServiceProcess, wait_until
 
+from d2sr.actor.policy import Exploration, Policy
 from d2sr.core import codec
 from d2sr.core.envs import env_spec, make_env
 from d2sr.core.keys import Keys

@@ -15,8 +15,6 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-from d2sr.learner.feeder import Feeder
-from d2sr.learner.td3 import TD3, TD3Params, make_batch, random_batch, time_update
 from support import ServiceProcess, wait_until
 
 from d2sr.core import codec
@@ -26,6 +24,8 @@ from d2sr.core.methods import DENSE
 from d2sr.core.normalizer import Normalizer
 from d2sr.core.rewards import reward
 from d2sr.core.transport import query_one, reliable_publisher
+from d2sr.learner.feeder import Feeder
+from d2sr.learner.td3 import TD3, TD3Params, make_batch, random_batch, time_update
 from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.replay_pb2 import ReplayStats
 

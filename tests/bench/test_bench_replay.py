@@ -12,15 +12,15 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 import zenoh
-from d2sr.replay.core import ReplayCore
-from d2sr.replay.sampler import HerSampler
-from d2sr.replay.storage import EpisodeStorage
 from support import REPO, ServiceProcess, wait_until
 
 from d2sr.core.config import ReplayConfig
 from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.transport import query_one
+from d2sr.replay.core import ReplayCore
+from d2sr.replay.sampler import HerSampler
+from d2sr.replay.storage import EpisodeStorage
 from d2sr.v1.replay_pb2 import ReplayStats, SampleRequest
 
 pytestmark = pytest.mark.bench

@@ -1,4 +1,6 @@
-"""The replay's episode log: protobuf MCAP, crash-safe, and a reader that tolerates a cut-off file.
+"""Episode logs: protobuf MCAP, crash-safe, and a reader that tolerates a cut-off file.
+
+The replay writes and preloads them; `d2sr inspect` and `d2sr replay-log` read them.
 
 Every accepted episode is one MCAP message on the topic of its episode key, schema
 `d2sr.v1.Episode` from the .proto descriptors (Foxglove and the `mcap` CLI read it), with
@@ -17,7 +19,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO
+from typing import BinaryIO, NamedTuple
 
 from mcap.exceptions import McapError
 from mcap.records import Channel, Message, Schema
@@ -103,8 +105,15 @@ class LoadResult:
     """Messages that are not d2sr episodes, by reason."""
 
 
-def read_episodes(path: Path, result: LoadResult | None = None) -> Iterator[tuple[str, bytes]]:
-    """(topic, serialized Episode) of every complete message of an MCAP log, in file order.
+class LoggedEpisode(NamedTuple):
+    topic: str
+    data: bytes
+    """The serialized Episode."""
+    log_time_ns: int
+
+
+def read_episodes(path: Path, result: LoadResult | None = None) -> Iterator[LoggedEpisode]:
+    """Every complete episode message of an MCAP log, in file order.
 
     A file cut off mid-record (kill -9) or damaged after some point ends the iteration there;
     the reason is put in `result.truncated`.
@@ -128,7 +137,7 @@ def read_episodes(path: Path, result: LoadResult | None = None) -> Iterator[tupl
                         result.skipped["not_an_episode"] = result.skipped.get("not_an_episode", 0) + 1
                         continue
                     result.episodes += 1
-                    yield channel.topic, record.data
+                    yield LoggedEpisode(channel.topic, record.data, record.log_time)
             complete = True
         except (McapError, EOFError, ValueError, OSError) as err:
             result.truncated = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__

@@ -199,7 +199,7 @@ def test_learner_survives_a_replay_restart_and_restores_its_phase(
     assert learner.terminate() == 0
 
 
-def test_learner_finishes_after_its_epochs_with_logs_and_no_actor(
+def test_automatic_switch_then_finish_after_the_epochs_with_logs_and_no_actor(
     service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
 ) -> None:
     got: queue.Queue[LearnerMetrics] = queue.Queue()
@@ -207,19 +207,26 @@ def test_learner_finishes_after_its_epochs_with_logs_and_no_actor(
     start_replay(service, run_name, connect_args, "d2sr", "--no-rate-limit", "--min-size-to-sample", "100")
     out = tmp_path / "run"
     learner = start_learner(
-        service, run_name, connect_args, out, "--epochs", "2", "--episodes-per-epoch", "3", "--eval-timeout-s", "2"
+        service,
+        run_name,
+        connect_args,
+        out,
+        *("--epochs", "2", "--episodes-per-epoch", "3", "--eval-timeout-s", "2", "--switch-epoch", "1"),
     )
     publish_episodes(hub, run_name, 3, np.random.default_rng(0))
     first = got.get(timeout=30)
+    wait_until(lambda: replay_stats(hub, run_name).phase == SPARSE, 30, "the automatic switch at the start of epoch 1")
     publish_episodes(hub, run_name, 3, np.random.default_rng(1))
     second = got.get(timeout=30)
     assert learner.proc.wait(30) == 0  # done after its epochs, on its own
     sub.undeclare()
     assert (first.epoch, second.epoch) == (1, 2) and second.episodes == 6 and second.env_steps == 300
     assert second.updates > first.updates > 0 and second.method == "d2sr" and second.run == run_name
+    assert (first.phase, first.switched, second.phase, second.switched) == (DENSE, False, SPARSE, True)
+    assert "switch epoch 1 reached" in learner.log()
     assert math.isnan(second.test_success)  # no actor alive: recorded as NaN, the run goes on
     assert "no actor alive" in learner.log() and "finished 2 epochs" in learner.log()
     with open(out / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
-    assert [r["epoch"] for r in rows] == ["1", "2"] and rows[1]["phase"] == "dense"
+    assert [(r["epoch"], r["phase"], r["switched"]) for r in rows] == [("1", "dense", "0"), ("2", "sparse", "1")]
     assert any((out / "tb").iterdir()) and (out / "checkpoint.pt").is_file()

@@ -104,7 +104,8 @@ def test_fetch_reach_learns_switches_and_relearns(
     # Per-epoch logs: one CSV row per epoch, TensorBoard events, updates flowing, the wait share measured.
     with open(out / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
-    assert [int(r["epoch"]) for r in rows] == [m.epoch for m in seen]
+    # (SIGTERM may land in one more epoch's evaluation; that row is written too.)
+    assert [int(r["epoch"]) for r in rows][: len(seen)] == [m.epoch for m in seen]
     assert all(int(r["updates"]) > 0 for r in rows[1:]) and all(0.0 <= float(r["wait_share"]) <= 1.0 for r in rows)
     assert any(not math.isnan(float(r["test_success"])) for r in rows)
     assert any(p.name.startswith("events.out.tfevents") for p in (out / "tb").iterdir())

@@ -451,3 +451,18 @@ def test_missing_or_foreign_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
 def test_time_update_measures_one_update() -> None:
     seconds = time_update(64, env_id="FetchReach-v4", hidden_sizes=(32, 32), repeats=3, warmup=1)
     assert 0.0 < seconds < 5.0
+
+
+def test_a_checkpoint_of_another_method_env_or_shape_is_refused(tmp_path: Path) -> None:
+    from d2sr.core.config import LearnerConfig, to_dict
+    from d2sr.learner.learner import RefusalError, _check_checkpoint
+
+    saved = {"config": to_dict(LearnerConfig(env="FetchReach-v4", method="d2sr", hidden_sizes=(64, 64)))}
+    _check_checkpoint(LearnerConfig(env="FetchReach-v4", method="d2sr", hidden_sizes=(64, 64)), saved, tmp_path)
+    for other in (
+        LearnerConfig(env="FetchPush-v4", method="d2sr", hidden_sizes=(64, 64)),
+        LearnerConfig(env="FetchReach-v4", method="d2s", hidden_sizes=(64, 64)),
+        LearnerConfig(env="FetchReach-v4", method="d2sr", hidden_sizes=(64, 64, 64)),
+    ):
+        with pytest.raises(RefusalError, match="checkpoint"):
+            _check_checkpoint(other, saved, tmp_path)

@@ -203,8 +203,9 @@ class Learner:
             self.obs_norm.load_state_dict(state["obs_norm"])
             self.goal_norm.load_state_dict(state["goal_norm"])
             checkpoint.set_rng_state(state["rng"])
-            # Versions published after the last checkpoint (a kill -9) are above its count.
-            self.progress.weights_version = max(self.progress.weights_version, checkpoint.read_version(self.run_dir))
+        # Versions published after the last checkpoint (a kill -9), or by an earlier learner of
+        # this run directory that actors still remember, stay below the ones published now.
+        self.progress.weights_version = max(self.progress.weights_version, checkpoint.read_version(self.run_dir))
         self.progress.rebase(stats.inserted_episodes, stats.inserted_transitions)
 
     def _agree_on_phase(self, stats: ReplayStats) -> int:
@@ -227,10 +228,8 @@ class Learner:
         cfg = self.cfg
         try:
             state = checkpoint.load(self.ckpt_path) if cfg.resume else None
-            if state and state.get("method") != cfg.method:
-                raise RefusalError(
-                    f"checkpoint {self.ckpt_path} is of method {state.get('method')!r}, not {cfg.method!r}"
-                )
+            if state:
+                _check_checkpoint(cfg, state, self.ckpt_path)
             stats = self._wait_for_replay()
             if stats is None:
                 return EXIT_OK
@@ -245,6 +244,12 @@ class Learner:
             return EXIT_REFUSED
 
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        old_csv = self.run_dir / "metrics.csv"
+        if state is None and old_csv.exists():
+            # A fresh run must not append to an earlier run's rows (a resumed one does).
+            kept = old_csv.with_name(f"metrics.{time.strftime('%Y%m%d-%H%M%S')}.csv")
+            old_csv.rename(kept)
+            log.warning("fresh start in %s (no --resume): earlier metrics kept as %s", self.run_dir, kept.name)
         self.feeder = Feeder(
             self.session,
             self.keys.replay_sample,
@@ -576,6 +581,15 @@ class Learner:
             env_id=self.cfg.env,
             switched=p.switched,
         )
+
+
+def _check_checkpoint(cfg: LearnerConfig, state: dict[str, Any], path: Path) -> None:
+    """Refuse a checkpoint of another method, env or network shape (it could not load, or would mislead)."""
+    saved = state.get("config", {})
+    for name, now in (("method", cfg.method), ("env", cfg.env), ("hidden_sizes", list(cfg.hidden_sizes))):
+        was = saved.get(name)
+        if was is not None and was != now:
+            raise RefusalError(f"checkpoint {path} was trained with {name}={was!r}, this learner has {name}={now!r}")
 
 
 def _summary_writer(path: Path) -> Any:

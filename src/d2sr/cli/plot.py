@@ -53,8 +53,12 @@ def plot_curve(metrics_csv: Path, out: Path, title: str = "") -> None:
     fig, ax = plt.subplots(figsize=(6, 3.6), dpi=110)
     ax.plot(curve.env_steps, curve.test_success, marker="o", markersize=2, linewidth=1.2)
     if curve.switch_epoch is not None:
-        at = curve.env_steps[curve.epoch == curve.switch_epoch][0]
-        ax.axvline(at, color="tab:red", linestyle="--", linewidth=1, label=f"switch (epoch {curve.switch_epoch})")
+        # The switch happens at the start of its epoch: after the previous row's env steps.
+        first = int(np.argmax(curve.epoch == curve.switch_epoch))
+        at = curve.env_steps[first - 1] if first > 0 else 0.0
+        ax.axvline(
+            at, color="tab:red", linestyle="--", linewidth=1, label=f"switch (before epoch {curve.switch_epoch})"
+        )
         ax.legend(loc="lower right")
     ax.set(xlabel="env steps", ylabel="test success rate", ylim=(-0.02, 1.02), title=title)
     ax.grid(alpha=0.3)

@@ -1,0 +1,121 @@
+"""`d2sr train` end to end on FetchReach-v4 (cpu profile, tiny epochs), its run directory,
+a resume, and the MCAP tools on the log it wrote."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+import yaml
+import zenoh
+from support import ServiceProcess, free_port, wait_until
+
+from d2sr.core import codec
+from d2sr.core.episode_log import read_episodes
+from d2sr.core.keys import Keys
+from d2sr.core.transport import TransportError, query_one
+from d2sr.v1.replay_pb2 import ReplayStats
+
+BIN = Path(sys.executable).parent
+SMALL = """
+[learner]
+episodes_per_epoch = 4
+eval_episodes = 2
+batch_size = 64
+hidden_sizes = [64, 64]
+weights_every = 10
+[replay]
+samples_per_insert = 20.0
+min_size_to_sample = 200
+"""
+
+
+def train(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN / "d2sr"), "train", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def rows(run_dir: Path) -> list[dict[str, str]]:
+    with open(run_dir / "metrics.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One short run: 3 epochs, switching at epoch 2, then resumed to 5 epochs."""
+    root = tmp_path_factory.mktemp("train")
+    settings = root / "small.toml"
+    settings.write_text(SMALL)
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    common = ["--env", "FetchReach-v4", "--profile", "cpu", "--actors", "1", "--no-multicast", "--hub", hub]
+    first = train(*common, "--config", str(settings), "--run", "reach", "--runs-dir", str(root), "--epochs", "3",
+                  "--switch-epoch", "2")  # fmt: skip
+    run_dir = root / "reach"
+    assert first.returncode == 0, first.stdout + first.stderr + _logs(run_dir)
+    assert "done: 3 epochs" in first.stdout
+    assert len(rows(run_dir)) == 3
+    second = train("--resume", str(run_dir), "--epochs", "5", "--hub", hub)
+    assert second.returncode == 0, second.stdout + second.stderr + _logs(run_dir)
+    return run_dir
+
+
+def _logs(run_dir: Path) -> str:
+    return "".join(f"\n--- {p.name}\n{p.read_text()[-3000:]}" for p in sorted((run_dir / "logs").glob("*.log")))
+
+
+@pytest.mark.slow
+def test_run_directory_holds_everything(trained: Path) -> None:
+    metrics = rows(trained)
+    assert [int(r["epoch"]) for r in metrics] == [1, 2, 3, 4, 5]
+    assert [r["switched"] for r in metrics] == ["0", "0", "1", "1", "1"]
+    steps = [int(r["env_steps"]) for r in metrics]
+    assert steps == sorted(steps) and steps[-1] >= 5 * 4 * 50
+    config = yaml.safe_load((trained / "config.yaml").read_text())
+    assert config["train"]["env"] == "FetchReach-v4" and config["learner"]["batch_size"] == 64
+    assert config["replay"]["method"] == config["learner"]["method"] == "d2sr"
+    assert (trained / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (trained / "checkpoint.pt").stat().st_size > 0
+    assert any((trained / "tb").iterdir())
+    logs = sorted(trained.glob("episodes*.mcap"))
+    assert len(logs) == 2, logs  # the resumed replay never overwrites the first log
+    episodes = [e for log in logs for e in read_episodes(log)]
+    assert len(episodes) >= 5 * 4
+
+
+@pytest.mark.slow
+def test_an_existing_run_is_never_overwritten(trained: Path) -> None:
+    result = train("--run", trained.name, "--runs-dir", str(trained.parent), "--env", "FetchReach-v4")
+    assert result.returncode == 2 and "--resume" in result.stderr
+    assert len(rows(trained)) == 5
+
+
+@pytest.mark.slow
+def test_inspect_and_replay_log_into_a_fresh_replay(
+    trained: Path, service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str
+) -> None:
+    log = sorted(trained.glob("episodes*.mcap"))[0]
+    count = sum(1 for _ in read_episodes(log))
+    summary = subprocess.run([str(BIN / "d2sr"), "inspect", str(log)], capture_output=True, text=True, timeout=60)
+    assert summary.returncode == 0, summary.stderr
+    assert f"{count:,} episodes, {count * 50:,} steps" in summary.stdout
+    assert "FetchReach-v4" in summary.stdout and "success rate" in summary.stdout
+
+    replay = service("d2sr.replay.main", "--run", run_name, "--env", "FetchReach-v4", *connect_args)
+    replay.wait_for_log("replay ready", 60)
+    sent = subprocess.run(
+        [str(BIN / "d2sr"), "replay-log", str(log), "--run", run_name, "--fast", *connect_args],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert sent.returncode == 0, sent.stderr
+    assert f"sent {count:,} episodes" in sent.stdout
+
+    def inserted() -> int:
+        try:
+            return codec.parse(ReplayStats, query_one(hub, Keys(run_name).replay_stats, None, 2.0)).inserted_episodes
+        except TransportError:
+            return 0
+
+    wait_until(lambda: inserted() == count, 20, f"the fresh replay to hold all {count} episodes")

@@ -253,18 +253,24 @@ def test_clients_without_valid_credentials_cannot_connect(
         zenoh.open(conf).close()
 
 
-def test_a_service_with_bad_credentials_exits_with_a_clear_error(router_endpoint: str, tmp_path: Path) -> None:
-    bad = tmp_path / "actor-bad.json5"
-    bad.write_text(re.sub(r'password: "[^"]*"', 'password: "wrong"', (DEPLOY / "clients" / "actor.json5").read_text()))
+@pytest.mark.parametrize(
+    "command", [["d2sr.replay.main", "--run", "x"], ["d2sr.cli.main", "status"]], ids=["replay", "d2sr-status"]
+)
+def test_a_process_with_a_wrong_password_exits_with_a_clear_error(
+    router_endpoint: str, tmp_path: Path, command: list[str]
+) -> None:
+    bad = tmp_path / "replay-bad.json5"
+    text = (DEPLOY / "clients" / "replay.json5").read_text()
+    bad.write_text(re.sub(r'password: "[^"]*"', 'password: "wrong"', text))
     proc = subprocess.run(
-        [sys.executable, "-m", "d2sr.cli.main", "status", "--zenoh-config", str(bad), "--connect", router_endpoint],
+        [sys.executable, "-m", *command, "--zenoh-config", str(bad), "--connect", router_endpoint],
         capture_output=True,
         text=True,
         timeout=60,
         cwd=REPO,
     )
-    assert proc.returncode != 0
-    assert "Unable to connect" in proc.stderr, proc.stderr
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "Unable to connect" in proc.stdout + proc.stderr, proc.stdout + proc.stderr
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl not found: deploy/tls/make-certs.sh needs it")

@@ -13,7 +13,6 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import pytest
 import zenoh
 from support import ServiceProcess
 
@@ -32,7 +31,6 @@ SAMPLES_PER_INSERT = 80.0  # 80 * 50 / 256 = ~16 updates of batch 256 per episod
 TIME_LIMIT_S = 240.0
 
 
-@pytest.mark.slow
 def test_fetch_reach_learns_switches_and_relearns(
     service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
 ) -> None:

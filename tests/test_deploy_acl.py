@@ -103,6 +103,32 @@ class Server:
         query.reply(self._key, self._reply)
 
 
+def answer(session: zenoh.Session, key: str, payload: bytes | None = None, timeout_s: float = 10.0) -> bytes:
+    """The reply to a query on `key`, asking again while the queryable's declaration is still on
+    its way through the router (a query that finds no queryable is finished at once)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return query_one(session, key, payload, timeout_s=2.0)
+        except TransportError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)
+
+
+def deliver(publisher: zenoh.Publisher, payload: bytes, inboxes: list[Inbox], what: str) -> None:
+    """Put `payload` until every inbox has it: a client publisher sends nothing before it has
+    heard of a matching subscriber through the router."""
+
+    def arrived() -> bool:
+        if all(inbox.has(payload) for inbox in inboxes):
+            return True
+        publisher.put(payload)
+        return False
+
+    wait_until(arrived, 10, what, interval_s=0.2)
+
+
 def refused(session: zenoh.Session, key: str, payload: bytes | None = None) -> bool:
     """True if a query on `key` gets no answer (the router dropped it)."""
     try:
@@ -141,12 +167,11 @@ def test_actor_puts_episodes_reads_weights_and_serves_its_status(
     time.sleep(SETTLE_S)
 
     episode = Episode(actor_id="a-0", env_id="FetchReach-v4").SerializeToString()
-    reliable_publisher(actor, keys.episodes("a-0")).put(episode)
-    latest.put(b"weights v1")
-    wait_until(lambda: episodes.has(episode), 5, "the actor's episode at the replay")
-    wait_until(lambda: weights_inbox.has(b"weights v1"), 5, "the learner's weights at the actor")
-    assert fetch_latest(actor, keys.weights) == b"weights v1"  # late joiners query the weights
-    assert query_one(operator, keys.actor_status("a-0"), timeout_s=5) == b"status"
+    deliver(reliable_publisher(actor, keys.episodes("a-0")), episode, [episodes], "the actor's episode at the replay")
+    wait_until(lambda: latest.put(b"weights v1") or weights_inbox.has(b"weights v1"), 10, "weights at the actor", 0.2)
+    assert answer(actor, keys.weights) == b"weights v1"  # late joiners query the weights (fetch_latest)
+    assert fetch_latest(actor, keys.weights) == b"weights v1"
+    assert answer(operator, keys.actor_status("a-0")) == b"status"
 
 
 def test_only_learner_and_operator_may_switch(client: Callable[..., zenoh.Session], run_name: str) -> None:
@@ -158,11 +183,12 @@ def test_only_learner_and_operator_may_switch(client: Callable[..., zenoh.Sessio
     time.sleep(SETTLE_S)
     switch = ControlRequest(command="switch").SerializeToString()
 
+    assert codec.parse(ControlReply, answer(operator, keys.control, switch)).ok  # the learner is there
+    served = control.queries
     assert refused(actor, keys.control, switch)
-    assert control.queries == 0  # the router dropped it: the learner never saw it
-    for session in (operator, other_learner):
-        assert codec.parse(ControlReply, query_one(session, keys.control, switch, timeout_s=5)).ok
-    assert control.queries == 2
+    assert control.queries == served  # the router dropped it: the learner never saw it
+    assert codec.parse(ControlReply, answer(other_learner, keys.control, switch)).ok
+    assert control.queries == served + 1
 
 
 def test_only_learner_and_operator_may_set_the_replay_phase(
@@ -177,14 +203,15 @@ def test_only_learner_and_operator_may_set_the_replay_phase(
     time.sleep(SETTLE_S)
     set_phase = SetPhase(recompute=True).SerializeToString()
 
+    assert codec.parse(ReplayStats, answer(learner, keys.replay_phase, set_phase)).phase_epoch == 1
+    assert answer(learner, keys.replay_sample) == b"batch"
+    served = (phase.queries, sample.queries)
     assert refused(actor, keys.replay_phase, set_phase)
     assert refused(actor, keys.replay_sample)  # actors do not read the buffer either
-    assert phase.queries == 0 and sample.queries == 0
-    for session in (learner, operator):
-        assert codec.parse(ReplayStats, query_one(session, keys.replay_phase, set_phase, timeout_s=5)).phase_epoch == 1
-    assert query_one(learner, keys.replay_sample, timeout_s=5) == b"batch"
-    assert query_one(learner, keys.replay_stats, timeout_s=5) is not None
-    assert (phase.queries, sample.queries, stats.queries) == (2, 1, 1)
+    assert (phase.queries, sample.queries) == served  # neither reached the replay
+    assert codec.parse(ReplayStats, answer(operator, keys.replay_phase, set_phase)).phase_epoch == 1
+    assert answer(learner, keys.replay_stats) is not None and stats.queries >= 1
+    assert phase.queries == served[0] + 1
 
 
 def test_actor_cannot_publish_or_serve_weights_nor_pause_the_actors(
@@ -197,17 +224,21 @@ def test_actor_cannot_publish_or_serve_weights_nor_pause_the_actors(
     at_actor, at_operator = Inbox(other_actor, keys.weights), Inbox(operator, keys.weights)
     flow_at_actor = Inbox(other_actor, keys.replay_flow)
     fake_server = Server(actor, keys.weights, b"fake weights")  # an actor posing as the learner
-    time.sleep(SETTLE_S)
+    weights, flow = reliable_publisher(learner, keys.weights), reliable_publisher(replay, keys.replay_flow)
+    # The subscribers are reachable: the right roles' puts arrive.
+    deliver(weights, b"real weights", [at_actor, at_operator], "the learner's weights")
+    deliver(flow, b"real flow", [flow_at_actor], "the replay's flow signal")
 
-    reliable_publisher(actor, keys.weights).put(b"fake weights")
-    reliable_publisher(actor, keys.replay_flow).put(b"fake pause")
+    fake_weights, fake_flow = reliable_publisher(actor, keys.weights), reliable_publisher(actor, keys.replay_flow)
+    for _ in range(5):
+        fake_weights.put(b"fake weights")
+        fake_flow.put(b"fake pause")
+        time.sleep(0.1)
     assert fetch_latest(other_actor, keys.weights, timeout_s=REFUSED_WAIT_S) is None
     assert fake_server.queries == 0
-    # The same puts by the right roles arrive, after the refused ones were sent.
-    reliable_publisher(learner, keys.weights).put(b"real weights")
-    reliable_publisher(replay, keys.replay_flow).put(b"real flow")
-    wait_until(lambda: at_actor.has(b"real weights") and at_operator.has(b"real weights"), 5, "the learner's weights")
-    wait_until(lambda: flow_at_actor.has(b"real flow"), 5, "the replay's flow signal")
+    # Sent after the fakes: once these arrived, the fakes would have too.
+    deliver(weights, b"real weights 2", [at_actor, at_operator], "the learner's second weights")
+    deliver(flow, b"real flow 2", [flow_at_actor], "the replay's second flow signal")
     time.sleep(0.3)
     assert not at_actor.has(b"fake weights") and not at_operator.has(b"fake weights")
     assert not flow_at_actor.has(b"fake pause")
@@ -302,12 +333,10 @@ def test_tls_router_with_generated_certificates(tmp_path: Path, run_name: str) -
         try:
             inbox = Inbox(sessions["replay"], keys.all_episodes)
             control = Server(sessions["learner"], keys.control, b"ack")
-            time.sleep(SETTLE_S)
-            reliable_publisher(sessions["actor"], keys.episodes("a-0")).put(b"over tls")
-            wait_until(lambda: inbox.has(b"over tls"), 5, "an episode over TLS")
+            deliver(reliable_publisher(sessions["actor"], keys.episodes("a-0")), b"over tls", [inbox], "TLS episode")
             # The access control holds over TLS too.
-            assert refused(sessions["actor"], keys.control) and control.queries == 0
-            assert query_one(sessions["operator"], keys.control, timeout_s=5) == b"ack"
+            assert answer(sessions["operator"], keys.control) == b"ack"
+            assert refused(sessions["actor"], keys.control) and control.queries == 1
         finally:
             for session in sessions.values():
                 session.close()

@@ -214,6 +214,28 @@ def test_only_learner_and_operator_may_set_the_replay_phase(
     assert phase.queries == served[0] + 1
 
 
+def test_error_replies_reach_the_learner(client: Callable[..., zenoh.Session], run_name: str) -> None:
+    """The replay answers invalid sample requests with `reply_err("<reason>: ...")`; through the
+    router the learner gets that reason, not a time-out."""
+    keys = Keys(run_name)
+    replay, learner = client("replay"), client("learner")
+
+    def on_sample(query: zenoh.Query) -> None:
+        query.reply_err(b"bad_request: batch_size 0")
+
+    queryable = replay.declare_queryable(keys.replay_sample, on_sample, complete=True)
+
+    def reason() -> str | None:
+        try:
+            query_one(learner, keys.replay_sample, b"\x00", timeout_s=2.0)
+        except TransportError as err:
+            return str(err) if "bad_request" in str(err) else None
+        return None
+
+    assert "bad_request: batch_size 0" in str(wait_until(reason, 10, "the replay's error reply"))
+    queryable.undeclare()
+
+
 def test_actor_cannot_publish_or_serve_weights_nor_pause_the_actors(
     client: Callable[..., zenoh.Session], run_name: str
 ) -> None:

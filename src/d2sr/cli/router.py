@@ -23,8 +23,11 @@ log = logging.getLogger("d2sr.router")
 class RouterConfig(ServiceConfig):
     """Run a Zenoh router for multi-host runs.
 
+    `--config FILE.json5` is taken as the Zenoh config (the same as --zenoh-config). Set
+    RUST_LOG=zenoh::net::routing::interceptor::access_control=trace to see ACL decisions.
+
     Examples:
-      d2sr router --zenoh-config deploy/router.json5
+      d2sr router --config deploy/router.json5
       d2sr router --zenoh-config deploy/router.json5 --listen tcp/0.0.0.0:7447
     """
 
@@ -56,6 +59,11 @@ def run_router(cfg: RouterConfig, stop: threading.Event | None = None) -> int:
 
 
 def cli(argv: list[str] | None = None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    for i, arg in enumerate(argv[:-1]):
+        if arg == "--config" and argv[i + 1].endswith((".json5", ".json")):
+            argv[i] = "--zenoh-config"  # a router's config is Zenoh's own
+    zenoh.init_log_from_env_or("error")  # RUST_LOG shows the router's (ACL) decisions
     cfg = parse_args(RouterConfig, argv, prog="d2sr router", description=RouterConfig.__doc__)
     setup_logging(cfg.log_level, "d2sr-router")
     sys.exit(run_router(cfg))

@@ -28,7 +28,9 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
     if cfg.device == "cuda" and not torch.cuda.is_available():
         log.error("--device cuda: no CUDA device is available")
         return 2
-    if cfg.device == "cpu" and "OMP_NUM_THREADS" not in os.environ:
+    if cfg.torch_threads is not None:
+        torch.set_num_threads(cfg.torch_threads)
+    elif cfg.device == "cpu" and "OMP_NUM_THREADS" not in os.environ:
         # Actors and the replay share the cores: an oversubscribed torch thread pool is many
         # times slower than one thread (measured 83 ms vs 11 ms per batch-256 update on 2 cores).
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // 4))

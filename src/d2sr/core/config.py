@@ -229,6 +229,8 @@ class LearnerConfig(ServiceConfig):
     """Dense reward before the switch (must match the replay's)."""
     device: Literal["cpu", "cuda"] = "cpu"
     """Torch device of the networks."""
+    torch_threads: int | None = None
+    """Torch CPU threads (default: OMP_NUM_THREADS, else a quarter of the cores, leaving the rest to actors and replay)."""
     seed: int = 0
     """Seed of the network initialisation and TD3 noise."""
     epochs: int = 300
@@ -284,6 +286,8 @@ class LearnerConfig(ServiceConfig):
             raise ConfigError(f"gamma must be in (0, 1), got {self.gamma}")
         if not 0.0 <= self.polyak < 1.0:
             raise ConfigError(f"polyak must be in [0, 1), got {self.polyak}")
+        if self.torch_threads is not None and self.torch_threads <= 0:
+            raise ConfigError(f"torch_threads must be > 0, got {self.torch_threads}")
         if not self.hidden_sizes or min(self.hidden_sizes) <= 0:
             raise ConfigError(f"hidden_sizes must be positive widths, got {list(self.hidden_sizes)}")
         if self.device == "cuda":

@@ -178,6 +178,8 @@ def test_episodes_weights_bad_weights_pause_and_eval(
     st = status(hub, run_name, aid)
     assert st.paused and st.episodes == paused_count and st.weights_version == 5 and st.env_id == ENV
     assert st.env_steps == T * (paused_count + 5) and st.restarts == 0 and st.steps_per_s > 0
+    assert st.pid > 0 and st.pid != actor.pid  # the worker process, not its supervisor
+    assert {f"weights:{r}" for r in reasons} <= set(st.rejected), dict(st.rejected)
 
     # Resume.
     flow.put(FlowControl(pause=False).SerializeToString())

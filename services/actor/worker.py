@@ -159,6 +159,10 @@ class Rejections:
         self._log = RateLimitedLog(logger)
         self.counts: Counter[str] = Counter()
 
+    def snapshot(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self.counts)
+
     def reject(self, what: str, reason: str, message: str) -> None:
         with self._lock:
             self.counts[f"{what}:{reason}"] += 1
@@ -269,7 +273,7 @@ class Worker:
 
     def status(self) -> ActorStatus:
         with self._status_lock:
-            return ActorStatus(
+            status = ActorStatus(
                 actor_id=self.actor_id,
                 env_id=self.cfg.env,
                 episodes=self.episodes,
@@ -278,7 +282,10 @@ class Worker:
                 weights_version=self.policy.version,
                 restarts=self.restarts,
                 paused=self.paused,
+                pid=os.getpid(),
             )
+        status.rejected.update(self.rejections.snapshot())
+        return status
 
     # ---- the loop ------------------------------------------------------------------------------
 

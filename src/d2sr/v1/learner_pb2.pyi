@@ -150,7 +150,14 @@ class LearnerMetrics(_message.Message):
     def __init__(self, epoch: _Optional[int] = ..., env_steps: _Optional[int] = ..., episodes: _Optional[int] = ..., updates: _Optional[int] = ..., test_success: _Optional[float] = ..., critic_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., mean_q: _Optional[float] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., wait_share: _Optional[float] = ..., wall_time_s: _Optional[float] = ..., weights_version: _Optional[int] = ..., updates_per_s: _Optional[float] = ..., switched: _Optional[bool] = ..., method: _Optional[str] = ..., run: _Optional[str] = ..., test_final_distance: _Optional[float] = ...) -> None: ...
 
 class ActorStatus(_message.Message):
-    __slots__ = ("actor_id", "env_id", "episodes", "env_steps", "steps_per_s", "weights_version", "restarts", "paused")
+    __slots__ = ("actor_id", "env_id", "episodes", "env_steps", "steps_per_s", "weights_version", "restarts", "paused", "rejected", "pid")
+    class RejectedEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: int
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[int] = ...) -> None: ...
     ACTOR_ID_FIELD_NUMBER: _ClassVar[int]
     ENV_ID_FIELD_NUMBER: _ClassVar[int]
     EPISODES_FIELD_NUMBER: _ClassVar[int]
@@ -159,6 +166,8 @@ class ActorStatus(_message.Message):
     WEIGHTS_VERSION_FIELD_NUMBER: _ClassVar[int]
     RESTARTS_FIELD_NUMBER: _ClassVar[int]
     PAUSED_FIELD_NUMBER: _ClassVar[int]
+    REJECTED_FIELD_NUMBER: _ClassVar[int]
+    PID_FIELD_NUMBER: _ClassVar[int]
     actor_id: str
     env_id: str
     episodes: int
@@ -167,4 +176,6 @@ class ActorStatus(_message.Message):
     weights_version: int
     restarts: int
     paused: bool
-    def __init__(self, actor_id: _Optional[str] = ..., env_id: _Optional[str] = ..., episodes: _Optional[int] = ..., env_steps: _Optional[int] = ..., steps_per_s: _Optional[float] = ..., weights_version: _Optional[int] = ..., restarts: _Optional[int] = ..., paused: _Optional[bool] = ...) -> None: ...
+    rejected: _containers.ScalarMap[str, int]
+    pid: int
+    def __init__(self, actor_id: _Optional[str] = ..., env_id: _Optional[str] = ..., episodes: _Optional[int] = ..., env_steps: _Optional[int] = ..., steps_per_s: _Optional[float] = ..., weights_version: _Optional[int] = ..., restarts: _Optional[int] = ..., paused: _Optional[bool] = ..., rejected: _Optional[_Mapping[str, int]] = ..., pid: _Optional[int] = ...) -> None: ...

@@ -156,7 +156,8 @@ def status(cfg: OperatorConfig) -> int:
         for s in sorted(statuses, key=lambda s: s.actor_id):
             lines.append(
                 f"actor    {s.actor_id}: {s.steps_per_s:,.0f} steps/s, {s.episodes:,} episodes, "
-                f"weights v{s.weights_version}, {s.restarts} restarts{', paused' if s.paused else ''}"
+                f"weights v{s.weights_version}, {s.restarts} restarts, {sum(s.rejected.values()):,} inputs rejected"
+                f"{', paused' if s.paused else ''}"
             )
         if statuses:
             lines.append(f"actors   {sum(s.steps_per_s for s in statuses):,.0f} env steps/s in all")

@@ -7,6 +7,7 @@ reason (a counter key) and a message, and never changes the policy.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -52,6 +53,12 @@ class LoadedWeights:
     goal_norm: FrozenNormalizer
 
 
+def actor_parameter_count(spec: EnvSpec, hidden_sizes: Sequence[int]) -> int:
+    """Weights and biases of the actor MLP with these widths (Python ints: no overflow)."""
+    widths = [spec.obs_dim + spec.goal_dim, *(int(w) for w in hidden_sizes), spec.act_dim]
+    return sum(a * b + b for a, b in zip(widths, widths[1:], strict=False))
+
+
 def load_weights(payload: bytes, *, run: str, spec: EnvSpec, current_version: int) -> LoadedWeights:
     """Parse and check a PolicyWeights payload; WeightsError naming the reason otherwise.
 
@@ -70,6 +77,16 @@ def load_weights(payload: bytes, *, run: str, spec: EnvSpec, current_version: in
         raise WeightsError("stale_version", f"version {weights.version} is not newer than {current_version}")
     if weights.phase not in RewardPhase.values():
         raise WeightsError("bad_phase", f"unknown reward phase {weights.phase}")
+    # The network is allocated from hidden_sizes before its tensors are checked: a few bytes
+    # asking for huge layers must not allocate gigabytes. Every parameter travels as float32,
+    # so an honest payload is larger than 4 bytes per parameter.
+    params = actor_parameter_count(spec, weights.hidden_sizes)
+    if params * 4 > len(payload):
+        raise WeightsError(
+            "bad_shape",
+            f"version {weights.version}: hidden_sizes {list(weights.hidden_sizes)[:8]} need {params} parameters, "
+            f"more than a payload of {len(payload)} bytes holds",
+        )
     try:
         actor = actor_from_proto(weights, spec.obs_dim, spec.goal_dim, spec.act_dim)
         obs_norm = FrozenNormalizer.from_proto(

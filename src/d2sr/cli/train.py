@@ -20,7 +20,7 @@ from typing import Any
 import yaml
 import zenoh
 
-from d2sr.cli.plot import plot_curve
+from d2sr.cli.plot import plot_curve, read_curve
 from d2sr.core.codec import CodecError, parse
 from d2sr.core.config import (
     ActorConfig,
@@ -164,16 +164,15 @@ def write_run_config(cfg: TrainConfig, services: Services) -> Path:
 class Progress:
     """The live progress bar, fed by LearnerMetrics, and curve.png refreshed every epoch."""
 
-    def __init__(self, cfg: TrainConfig, start_epoch: int) -> None:
+    def __init__(self, cfg: TrainConfig, start_epoch: int, start_steps: int) -> None:
         from tqdm import tqdm
 
         self.cfg = cfg
         self.bar = tqdm(total=cfg.epochs, initial=start_epoch, unit="epoch", dynamic_ncols=True, desc=cfg.run)
         self.lock = threading.Lock()
         self.last: LearnerMetrics | None = None
-        self.done = threading.Event()
         self._t0 = time.monotonic()
-        self._steps0: int | None = None
+        self._steps0 = start_steps
 
     def on_metrics(self, sample: zenoh.Sample) -> None:
         try:
@@ -182,9 +181,6 @@ class Progress:
             log.warning("ignoring bad learner metrics: %s", err)
             return
         with self.lock:
-            if self._steps0 is None:
-                self._steps0 = m.env_steps
-                self._t0 = time.monotonic()
             rate = (m.env_steps - self._steps0) / max(time.monotonic() - self._t0, 1e-6)
             self.bar.n = min(m.epoch, self.cfg.epochs)
             success = "n/a" if math.isnan(m.test_success) else f"{m.test_success:.2f}"
@@ -246,8 +242,8 @@ def train(cfg: TrainConfig) -> int:
         print(f"d2sr train: {err}; is another `d2sr train` running? pick another --hub endpoint", file=sys.stderr)
         return 1
 
-    start_epoch = _epochs_done(run_dir / "metrics.csv") if resuming else 0
-    progress = Progress(cfg, start_epoch)
+    start_epoch, start_steps = _done_so_far(run_dir / "metrics.csv") if resuming else (0, 0)
+    progress = Progress(cfg, start_epoch, start_steps)
     metrics_sub = subscribe(hub, Keys(cfg.run).metrics, progress.on_metrics)
     procs = {
         name: _start(f"d2sr.{name}.main", config_path, name, run_dir / "logs" / f"{name}.log")
@@ -298,10 +294,13 @@ def train(cfg: TrainConfig) -> int:
     return 0 if stopping.is_set() else code
 
 
-def _epochs_done(metrics_csv: Path) -> int:
-    if not metrics_csv.is_file():
-        return 0
-    return max(0, len(metrics_csv.read_text().splitlines()) - 1)
+def _done_so_far(metrics_csv: Path) -> tuple[int, int]:
+    """(epochs, env steps) a resumed run had done, from its metrics.csv."""
+    try:
+        curve = read_curve(metrics_csv)
+    except (OSError, ValueError):
+        return 0, 0
+    return int(curve.epoch[-1]), int(curve.env_steps[-1])
 
 
 def cli(argv: list[str] | None = None) -> None:

@@ -58,6 +58,23 @@ def wait_for_role(session: zenoh.Session, keys: Keys, role: str, timeout_s: floa
         time.sleep(0.2)
 
 
+def discover(session: zenoh.Session, keys: Keys, timeout_s: float, settle_s: float = 1.0) -> list[tuple[str, str]]:
+    """(role, id) of every service alive. A new peer meets the others one by one (gossip),
+    so wait until the set has not grown for `settle_s`, or until `timeout_s`."""
+    deadline = time.monotonic() + timeout_s
+    found: set[tuple[str, str]] = set()
+    changed = time.monotonic()
+    while time.monotonic() < deadline:
+        now = {p for k in alive(session, keys.all_alive, 0.5) if (p := keys.parse_alive(k))}
+        if not now <= found:
+            found |= now
+            changed = time.monotonic()
+        elif found and time.monotonic() - changed >= settle_s:
+            break
+        time.sleep(0.1)
+    return sorted(found)
+
+
 def switch(cfg: OperatorConfig) -> int:
     keys = Keys(cfg.run)
     session = open_operator_session(cfg)
@@ -100,17 +117,12 @@ def status(cfg: OperatorConfig) -> int:
     keys = Keys(cfg.run)
     session = open_operator_session(cfg)
     try:
-        tokens = []
-        deadline = time.monotonic() + cfg.timeout
-        while not tokens and time.monotonic() < deadline:
-            tokens = [p for k in alive(session, keys.all_alive, 0.5) if (p := keys.parse_alive(k))]
-            if not tokens:
-                time.sleep(0.2)
+        tokens = discover(session, keys, cfg.timeout)
         if not tokens:
             print(f"run {cfg.run!r}: no service alive (waited {cfg.timeout:g} s; check --run and --connect)")
             return 1
         roles: dict[str, list[str]] = {}
-        for role, ident in sorted(tokens):
+        for role, ident in tokens:
             roles.setdefault(role, []).append(ident)
         lines = [f"run {cfg.run!r}: " + ", ".join(f"{len(ids)} {role}" for role, ids in roles.items()) + " alive"]
 

@@ -1,0 +1,52 @@
+"""`d2sr status` and `d2sr switch` against real replay, learner and actor processes."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import zenoh
+from support import ServiceProcess, wait_until
+
+BIN = Path(sys.executable).parent
+ENV = "FetchReach-v4"
+
+
+def d2sr(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN / "d2sr"), *args], capture_output=True, text=True, timeout=60)
+
+
+def test_status_then_switch_then_a_second_switch(
+    service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
+) -> None:
+    common = ["--run", run_name, "--env", ENV, "--profile", "cpu", *connect_args]
+    replay = service("d2sr.replay.main", *common, "--min-size-to-sample", "200", "--samples-per-insert", "20")
+    replay.wait_for_log("replay ready", 60)
+    learner = service(
+        "d2sr.learner.main", *common, "--out-dir", str(tmp_path / "run"), "--episodes-per-epoch", "4",
+        "--eval-episodes", "1", "--switch-epoch", "0", "--batch-size", "64",
+    )  # fmt: skip
+    actor = service("d2sr.actor.main", *common, "--n", "1", "--id-prefix", "ops")
+    learner.wait_for_log("learner ready", 90)
+    actor.wait_for_log("actor ready", 60)
+    wait_until(lambda: "epoch 1/" in learner.log(), 120, "the learner's first epoch")
+
+    status = d2sr("status", "--run", run_name, *connect_args)
+    assert status.returncode == 0, status.stdout + status.stderr
+    lines = status.stdout.splitlines()
+    assert lines[0] == f"run '{run_name}': 1 actor, 1 learner, 1 replay alive", status.stdout
+    assert any(line.startswith("replay ") and "phase dense" in line and "method d2sr/r3" in line for line in lines)
+    assert any(line.startswith("learner ") and f"d2sr on {ENV}" in line for line in lines)
+    assert any(line.startswith("actor    ops-0:") and "steps/s" in line for line in lines)
+
+    switched = d2sr("switch", "--run", run_name, *connect_args)
+    assert switched.returncode == 0, switched.stderr
+    assert switched.stdout.startswith(f"switched run '{run_name}' to sparse at ")
+    assert "networks reset: yes" in switched.stdout
+    again = d2sr("switch", "--run", run_name, *connect_args)
+    assert again.returncode == 1 and "not switched: already switched" in again.stderr
+
+    after = d2sr("status", "--run", run_name, *connect_args)
+    assert "(switched)" in after.stdout and "phase sparse" in after.stdout

@@ -23,8 +23,9 @@ test: $(STAMP)  ## lint, format check and the whole test suite
 	$(PY) -m ruff format --check .
 	$(PY) -m pytest -m "not bench" $(ARGS)
 
-bench: $(STAMP)  ## benchmarks: each prints what it measured
-	$(PY) -m pytest -m bench -s $(ARGS)
+bench: $(STAMP)  ## benchmarks: each prints what it measured (about 15 min on 2 cores; SB3 for the end-to-end one)
+	$(PY) -m pip install --quiet "$(TORCH)" -e ".[dev,sb3]"
+	$(PY) -m pytest -m bench -s tests/bench $(ARGS)
 
 format: $(STAMP)
 	$(PY) -m ruff format .

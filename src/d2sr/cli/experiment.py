@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from d2sr.cli.args import positional
 from d2sr.cli.plot import plot_runs, read_curve
 from d2sr.cli.train import CONFIG_FILE, TrainConfig, train
 from d2sr.core.config import ConfigError, parse_args
@@ -102,9 +103,8 @@ def run_experiment(cfg: ExperimentConfig) -> int:
 
 
 def cli(argv: list[str] | None = None) -> None:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and not argv[0].startswith("-"):
-        argv = ["--experiment", *argv]
-    cfg = parse_args(ExperimentConfig, argv, prog="d2sr experiment", description=ExperimentConfig.__doc__)
+    cfg = parse_args(
+        ExperimentConfig, positional(argv, "--experiment"), prog="d2sr experiment", description=ExperimentConfig.__doc__
+    )
     setup_logging("warning", "d2sr")
     sys.exit(run_experiment(cfg))

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from d2sr.cli.args import positional
 from d2sr.core.codec import CodecError, decode, parse
 from d2sr.core.config import ConfigError, ServiceConfig, parse_args
 from d2sr.core.episode_log import LoadResult, read_episodes
@@ -18,12 +19,6 @@ from d2sr.core.logs import setup_logging
 from d2sr.core.methods import phase_name
 from d2sr.core.transport import LOCAL_HUB, TransportError, alive, open_session, reliable_publisher
 from d2sr.v1.episode_pb2 import Episode
-
-
-def _positional(argv: list[str] | None, flag: str) -> list[str]:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    flags_at = next((i for i, a in enumerate(argv) if a.startswith("-")), len(argv))
-    return [flag, *argv[:flags_at], *argv[flags_at:]] if flags_at else argv
 
 
 def _check_files(files: tuple[Path, ...]) -> None:
@@ -94,9 +89,7 @@ def inspect(files: list[Path]) -> str:
 
 
 def inspect_cli(argv: list[str] | None = None) -> None:
-    cfg = parse_args(
-        InspectConfig, _positional(argv, "--files"), prog="d2sr inspect", description=InspectConfig.__doc__
-    )
+    cfg = parse_args(InspectConfig, positional(argv, "--files"), prog="d2sr inspect", description=InspectConfig.__doc__)
     print(inspect(list(cfg.files)))
 
 
@@ -186,7 +179,7 @@ def replay_log(cfg: ReplayLogConfig) -> int:
 
 def replay_log_cli(argv: list[str] | None = None) -> None:
     cfg = parse_args(
-        ReplayLogConfig, _positional(argv, "--files"), prog="d2sr replay-log", description=ReplayLogConfig.__doc__
+        ReplayLogConfig, positional(argv, "--files"), prog="d2sr replay-log", description=ReplayLogConfig.__doc__
     )
     setup_logging("warning")
     sys.exit(replay_log(cfg))

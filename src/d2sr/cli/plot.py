@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import sys
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,6 +14,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import yaml
 
+from d2sr.cli.args import positional
 from d2sr.core.config import ConfigError, ServiceConfig, parse_args
 from d2sr.core.methods import METHODS
 
@@ -133,11 +133,6 @@ class PlotConfig(ServiceConfig):
 
 
 def cli(argv: list[str] | None = None) -> None:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    # Run directories are positional for the user; tyro takes them as --run-dirs.
-    flags_at = next((i for i, a in enumerate(argv) if a.startswith("-")), len(argv))
-    if flags_at:
-        argv = ["--run-dirs", *argv[:flags_at], *argv[flags_at:]]
-    cfg = parse_args(PlotConfig, argv, prog="d2sr plot", description=PlotConfig.__doc__)
+    cfg = parse_args(PlotConfig, positional(argv, "--run-dirs"), prog="d2sr plot", description=PlotConfig.__doc__)
     counts = plot_runs([Path(d) for d in cfg.run_dirs], cfg.out, cfg.title, cfg.label_by)
     print(f"wrote {cfg.out}: " + ", ".join(f"{k} ({v} seeds)" for k, v in sorted(counts.items())))

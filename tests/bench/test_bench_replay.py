@@ -1,9 +1,12 @@
 """Replay benchmark (make bench): sample latency from a full 1e6-transition FetchPush buffer,
-in-process and over Zenoh, ingest throughput from two publisher processes, bytes per stored
-transition. Prints figures; asserts only correctness (no loss), never timings."""
+in-process and over Zenoh, each as a ratio to one TD3 update of the same batch measured in the
+same test (`time_update`, one torch thread as the learner runs on this 2-core machine; goal
+<= 5 %), ingest throughput from two publisher processes, bytes per stored transition. Prints
+figures; asserts only correctness (no loss), never timings."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import time
@@ -11,6 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+import torch
 import zenoh
 from support import REPO, ServiceProcess, wait_until
 
@@ -18,6 +22,7 @@ from d2sr.core.config import ReplayConfig
 from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.transport import query_one
+from d2sr.learner.td3 import time_update
 from d2sr.replay.core import ReplayCore
 from d2sr.replay.sampler import HerSampler
 from d2sr.replay.storage import EpisodeStorage
@@ -72,6 +77,17 @@ def _percentiles(samples_s: list[float]) -> tuple[float, float]:
     return float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
 
 
+def update_ms(batch: int) -> float:
+    """One TD3 update of `batch` FetchPush transitions (3 x 256), in ms, with one torch thread
+    as the learner uses on a 2-core machine (its default is cpu_count // 4, at least 1)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // 4))
+    try:
+        return time_update(batch, env_id="FetchPush-v4") * 1e3
+    finally:
+        torch.set_num_threads(threads)
+
+
 def _fill(storage: EpisodeStorage, rng: np.random.Generator) -> None:
     spec = storage.shapes
     for _ in range(storage.slots):
@@ -93,6 +109,7 @@ def test_bench_sample_latency_in_process() -> None:
     print(f"\nreplay bench: {core.storage.bytes_per_transition:.2f} bytes per stored FetchPush transition (raw 140)")
     sampler = HerSampler("r3", 4, 0.0, 0)
     for batch in BATCHES:
+        update = update_ms(batch)
         draw, full = [], []
         for _ in range(200):
             t0 = time.perf_counter()
@@ -106,7 +123,8 @@ def test_bench_sample_latency_in_process() -> None:
         q50, q99 = _percentiles(full)
         print(
             f"replay bench: in-process B={batch}: sample+HER+reward p50 {p50:.3f} ms p99 {p99:.3f} ms; "
-            f"with SampleBatch encoding p50 {q50:.3f} ms p99 {q99:.3f} ms"
+            f"with SampleBatch encoding p50 {q50:.3f} ms ({q50 / update:.1%} of an update) p99 {q99:.3f} ms "
+            f"({q99 / update:.1%}); one TD3 update {update:.2f} ms (goal <= 5 %)"
         )
 
 
@@ -163,6 +181,7 @@ def test_bench_ingest_and_sample_over_zenoh(
     )
     assert final.transitions == CAPACITY
     for batch in BATCHES:
+        update = update_ms(batch)
         payload = SampleRequest(batch_size=batch).SerializeToString()
         times = []
         for i in range(120):
@@ -173,5 +192,7 @@ def test_bench_ingest_and_sample_over_zenoh(
         assert len(reply) > batch * 4 * 25
         p50, p99 = _percentiles(times)
         print(
-            f"replay bench: over Zenoh B={batch} (query round trip to the reply payload): p50 {p50:.3f} ms p99 {p99:.3f} ms"
+            f"replay bench: over Zenoh B={batch} (query round trip to the reply payload): p50 {p50:.3f} ms "
+            f"= {p50 / update:.1%} of one TD3 update ({update:.2f} ms), p99 {p99:.3f} ms = {p99 / update:.1%} "
+            "(goal <= 5 %)"
         )

@@ -24,6 +24,9 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGINT):
             signal.signal(sig, lambda *_: stop.set())
+    if cfg.listen and cfg.n > 1:
+        log.error("--listen %s with --n %d: every worker would bind the same endpoint; use --n 1", cfg.listen, cfg.n)
+        return 2
     try:
         zenoh_config(cfg)  # a bad Zenoh config fails here, before any worker starts
     except TransportError as err:
@@ -42,6 +45,9 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
         )
         while not stop.wait(0.1):
             supervisor.poll()
+            if supervisor.fatal is not None:
+                log.error("actor: %s; stopping", supervisor.fatal)
+                return 1
     finally:
         supervisor.stop()
     return 0

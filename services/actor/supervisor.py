@@ -13,7 +13,7 @@ import time
 from dataclasses import dataclass, field
 from multiprocessing.context import SpawnProcess
 
-from d2sr.actor.worker import run_worker
+from d2sr.actor.worker import EXIT_NO_SESSION, run_worker
 from d2sr.core.config import ActorConfig
 
 log = logging.getLogger("d2sr.actor.supervisor")
@@ -50,6 +50,8 @@ class Supervisor:
         self.cfg = cfg
         self._ctx = mp.get_context("spawn")
         self.slots = [Slot(i, cfg.actor_id(i)) for i in range(cfg.n)]
+        self.fatal: str | None = None
+        """Why the actor cannot run at all (set by poll); the caller stops and exits 1."""
 
     def _spawn(self, slot: Slot) -> None:
         process = self._ctx.Process(
@@ -81,6 +83,14 @@ class Supervisor:
                 slot.restart_at = now + wait
                 slot.process = None
                 process.close()
+                if slot.exit_codes[-1] == EXIT_NO_SESSION and self.cfg.listen:
+                    # Binding a --listen endpoint fails the same way on every restart: a
+                    # configuration error (the port is taken), not a crash to retry.
+                    self.fatal = (
+                        f"worker {slot.actor_id} could not open its Zenoh session listening on "
+                        f"{', '.join(self.cfg.listen)} (see its error above)"
+                    )
+                    return
                 log.warning(
                     "worker %s died (exit code %s after %.1f s); restart %d in %.1f s",
                     slot.actor_id,

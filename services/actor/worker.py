@@ -43,6 +43,8 @@ RATE_LOG_S = 10.0
 EVAL_WEIGHTS_WAIT_S = 5.0
 """How long an evaluation waits for the requested weights version before using the newest."""
 MAX_EVAL_EPISODES = 1000
+EXIT_NO_SESSION = 3
+"""Exit code of a worker that could not open its Zenoh session (the supervisor may give up)."""
 MAX_CONTROL_BYTES = 64 * 1024
 IDLE_S = 0.05
 """Poll period while paused."""
@@ -461,7 +463,7 @@ def run_worker(cfg: ActorConfig, slot: int, restarts: int) -> None:
         session = open_session(cfg)
     except TransportError as err:
         log.error("%s", err)
-        raise SystemExit(1) from None
+        raise SystemExit(EXIT_NO_SESSION) from None
     worker: Worker | None = None
     try:
         worker = Worker(cfg, slot, restarts, session)

@@ -1,5 +1,8 @@
 """The replay service on Zenoh: one worker thread owns the ReplayCore; Zenoh callbacks only
-copy payloads into a queue (DESIGN §2; wire contract in the team's shared rules).
+copy payloads into a queue (DESIGN §2; wire contract in the team's shared rules). One
+exception, for latency: a sample query that finds the core idle is answered on the Zenoh
+thread at once (a few hundred microseconds; see `_on_sample`), under the lock the worker holds
+whenever it touches the core.
 
 - subscriber `episodes/*`: episodes in; rejected ones are counted by reason
 - queryable `replay/sample`: SampleRequest -> SampleBatch; held while the rate limiter says
@@ -11,6 +14,7 @@ copy payloads into a queue (DESIGN §2; wire contract in the team's shared rules
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import threading
@@ -58,6 +62,8 @@ class ReplayServer:
         self._last_stats_log = time.monotonic()
         self._last_counts = (0, 0, time.monotonic())
         self._declared: list = []
+        self._core_lock = threading.Lock()
+        """Held by whoever touches the core: the worker, or a sample callback on the fast path."""
 
     # -- Zenoh side: copy and enqueue, never block long ----------------------------------
 
@@ -75,7 +81,33 @@ class ReplayServer:
         self._enqueue(("episode", str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_sample(self, query: zenoh.Query) -> None:
-        self._enqueue(("sample", query, _payload(query), time.monotonic()))
+        payload, since = _payload(query), time.monotonic()
+        # Fast path: waking the worker thread costs ~0.5 ms on a busy 2-core machine, several
+        # times the sampling itself (B = 256: ~0.13 ms). Never waits for the lock: when the
+        # worker is busy the query is queued as before.
+        if self._core_lock.acquire(blocking=False):
+            try:
+                if self._closing.is_set():
+                    return  # dropped unanswered, as a query arriving at shutdown always was
+                data = self._admit(query, payload, since)
+                limiter = self.core.limiter
+                flips = (not limiter.can_insert(self.core.stored_transitions)) != limiter.paused
+            except Exception:
+                # As in the worker: a bug must not escape into Zenoh's thread; the query ends unanswered.
+                log.exception("replay: serving a sample query failed")
+                return
+            finally:
+                self._core_lock.release()
+            if data is not None:
+                self._reply(query, self.keys.replay_sample, data)
+            if flips:  # the worker publishes the new pause signal (a put may block: not on this thread)
+                self._wake()
+            return
+        self._enqueue(("sample", query, payload, since))
+
+    def _wake(self) -> None:
+        with contextlib.suppress(queue.Full):  # a full queue: the worker is busy and ticks soon anyway
+            self._events.put_nowait(("tick",))
 
     def _on_stats(self, query: zenoh.Query) -> None:
         self._enqueue(("stats", query))
@@ -107,18 +139,19 @@ class ReplayServer:
                 event = self._events.get(timeout=0.05)
             except queue.Empty:
                 event = None
-            handled = 0
-            while event is not None:
-                self._handle(event)
-                handled += 1
-                if handled >= 256:
-                    break
-                try:
-                    event = self._events.get_nowait()
-                except queue.Empty:
-                    event = None
-            self._serve_pending()
-            self._tick()
+            with self._core_lock:
+                handled = 0
+                while event is not None:
+                    self._handle(event)
+                    handled += 1
+                    if handled >= 256:
+                        break
+                    try:
+                        event = self._events.get_nowait()
+                    except queue.Empty:
+                        event = None
+                self._serve_pending()
+                self._tick()
 
     def _handle(self, event: tuple) -> None:
         kind = event[0]
@@ -126,7 +159,12 @@ class ReplayServer:
             if kind == "episode":
                 self.core.ingest(event[1], event[2])
             elif kind == "sample":
-                self._sample(event[1], event[2], event[3])
+                data = self._admit(event[1], event[2], event[3])
+                if data is not None:
+                    self._reply(event[1], self.keys.replay_sample, data)
+                    self._update_flow()
+            elif kind == "tick":
+                pass  # a fast-path sample will flip the pause signal: the loop's _tick publishes it
             elif kind == "stats":
                 self._reply(event[1], self.keys.replay_stats, self.core.stats().SerializeToString())
             elif kind == "phase":
@@ -141,17 +179,19 @@ class ReplayServer:
             # A bug must not take the replay down with its data; it is logged with its trace.
             log.exception("replay: handling a %s event failed", kind)
 
-    def _sample(self, query: zenoh.Query, payload: bytes, since: float) -> None:
+    def _admit(self, query: zenoh.Query, payload: bytes, since: float) -> bytes | None:
+        """A serialised SampleBatch to reply now, or None: refused (error replied) or held for
+        the rate limiter (in `_pending`, served by the worker). Caller holds the core lock."""
         try:
             size = self.core.parse_sample_request(payload)
         except RequestError as err:
             self._reply_err(query, str(err))
-            return
+            return None
         if self._pending or not self.core.can_sample(size):
             self.core.limiter.stats.sample_waits += 1
             self._pending.append(_Pending(query, size, since))
-            return
-        self._serve(query, size)
+            return None
+        return self.core.sample(size).SerializeToString()
 
     def _serve(self, query: zenoh.Query, size: int) -> None:
         batch = self.core.sample(size)
@@ -243,20 +283,22 @@ class ReplayServer:
 
     def close(self) -> None:
         """Undeclare everything and answer the held queries, so the session closes at once."""
-        self._closing.set()
+        with self._core_lock:  # a fast-path sample in flight finishes first
+            self._closing.set()
         for entity in reversed(self._declared):
             try:
                 entity.undeclare()
             except zenoh.ZError as err:
                 log.debug("undeclare failed: %s", err)
-        while self._pending:
-            self._reply_err(self._pending.popleft().query, "unavailable: the replay is shutting down")
-        while True:
-            try:
-                event = self._events.get_nowait()
-            except queue.Empty:
-                break
-            if event[0] == "episode":
-                self.core.ingest(event[1], event[2])  # already received: keep it
-            else:
-                self._reply_err(event[1], "unavailable: the replay is shutting down")
+        with self._core_lock:
+            while self._pending:
+                self._reply_err(self._pending.popleft().query, "unavailable: the replay is shutting down")
+            while True:
+                try:
+                    event = self._events.get_nowait()
+                except queue.Empty:
+                    break
+                if event[0] == "episode":
+                    self.core.ingest(event[1], event[2])  # already received: keep it
+                elif event[0] != "tick":
+                    self._reply_err(event[1], "unavailable: the replay is shutting down")

@@ -142,7 +142,10 @@ def test_bench_learner_fed_by_remote_replay_vs_bare_loop(
         return stats.inserted_episodes >= EPISODES
 
     wait_until(stored, 30, "the episodes in the replay")
-    print(f"\ndevice {DEVICE}, torch threads {torch.get_num_threads()}, {ROUNDS} interleaved rounds per batch size")
+    gpu = "" if DEVICE == "cuda" else " (no CUDA GPU here, so no --device cuda run)"
+    print(
+        f"\ndevice {DEVICE}{gpu}, torch threads {torch.get_num_threads()}, {ROUNDS} interleaved rounds per batch size"
+    )
     spec = env_spec(ENV)
     for batch_size, updates in UPDATES.items():
         feeder = Feeder(hub, keys.replay_sample, spec, batch_size, prefetch=4, phase=DENSE)

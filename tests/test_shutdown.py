@@ -10,7 +10,6 @@ from __future__ import annotations
 import os
 import signal
 import socket
-import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -36,6 +35,26 @@ def group_members(pgid: int) -> list[int]:
         if int(fields[2]) == pgid and fields[0] != "Z":
             pids.append(int(name))
     return pids
+
+
+def descendants(pid: int) -> list[int]:
+    """Live processes below `pid` (children in their own sessions included), from /proc."""
+    parent: dict[int, int] = {}
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            try:
+                with open(f"/proc/{name}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except (FileNotFoundError, ProcessLookupError):
+                continue
+            if fields[0] != "Z":
+                parent[int(name)] = int(fields[1])
+    found, frontier = [], [pid]
+    while frontier:
+        kids = [c for c, p in parent.items() if p in frontier]
+        found += kids
+        frontier = kids
+    return found
 
 
 def stop_cleanly(proc: ServiceProcess, within_s: float) -> float:
@@ -83,8 +102,14 @@ def test_d2sr_train_stops_on_sigterm_with_every_child(
         *("train", "--env", ENV, "--run", run_name, "--actors", "1", "--runs-dir", str(tmp_path / "runs")),
         *("--hub", hub, "--no-multicast", "--profile", "cpu", "--epochs", "50"),
     )
-    train.wait_for_log("learner ready", 120)
+    learner_log = tmp_path / "runs" / run_name / "logs" / "learner.log"
+    wait_until(
+        lambda: learner_log.is_file() and "learner ready" in learner_log.read_text(), 120, "the run's learner ready"
+    )
+    children = wait_until(lambda: len(d := descendants(train.pid)) >= 4 and d, 30, "replay, learner, actor, worker")
     took = stop_cleanly(train, 20.0)
+    wait_until(lambda: not [c for c in children if os.path.exists(f"/proc/{c}")], 5, "every child of d2sr train gone")
+    assert "continue with: d2sr train --resume" in train.log_path.read_text(errors="replace")
     print(f"\nd2sr train: SIGTERM -> exit 0 in {took:.1f} s, no child left")
 
 
@@ -133,4 +158,4 @@ def test_sigint_to_the_group_stops_a_replay_too(
     replay.wait_for_log("replay ready", 60)
     os.killpg(replay.pid, signal.SIGINT)  # Ctrl-C in a terminal
     assert replay.proc.wait(8) == 0
-    assert sys.platform != "linux" or not group_members(replay.pid)
+    wait_until(lambda: not group_members(replay.pid), 3, "every process of the replay to exit")

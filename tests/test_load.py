@@ -35,6 +35,7 @@ CAPACITY = 200_000  # transitions: 4000 FetchReach episodes, filled in seconds, 
 QUEUE_SIZE = 4096  # the replay server's event queue (services/replay/server.py)
 ZENOH_DEFAULTS = os.environ.get("D2SR_LOAD_ZENOH_DEFAULTS") == "1"
 OVERLOAD_SETTINGS = {
+    "transport/shared_memory/enabled": "false",
     "transport/link/tx/lease": "60000",
     "transport/link/tx/queue/congestion_control/block/wait_before_close": "3600000000",
 }
@@ -42,8 +43,11 @@ OVERLOAD_SETTINGS = {
 its queue is full (backpressure), so a publisher's BLOCK put can wait longer than
 `wait_before_close` (5 s: "Unable to push non droppable network message ... Closing transport!")
 and keep-alives can miss the 10 s lease; the transport closes and what is in flight is lost.
-Here every session raises both (lease 60 s, BLOCK wait 1 h), as core/transport.zenoh_config
-should for every session (docs/reliability.md). D2SR_LOAD_ZENOH_DEFAULTS=1 shows the loss."""
+Zenoh's shared-memory transport (on by default) also lost whole batches (12-34 consecutive
+episodes, no warning; its watchdog reports "timer overrun" on a starved CPU). Here every session
+raises the lease to 60 s and the BLOCK wait to 1 h and turns shared memory off, as
+core/transport.zenoh_config should for every session (docs/reliability.md).
+D2SR_LOAD_ZENOH_DEFAULTS=1 runs with Zenoh's defaults and shows the loss."""
 
 # One publisher: valid episodes as fast as the replay takes them, for `seconds`; prints how many
 # it sent, then keeps its session open until the test says the replay has them all (closing a
@@ -92,6 +96,18 @@ session.close()
 """
 
 
+def nested(settings: dict[str, str]) -> dict:
+    """{"a/b": "1"} -> {"a": {"b": 1}}: the same settings as a Zenoh JSON5 file for the replay."""
+    out: dict = {}
+    for path, value in settings.items():
+        *parents, leaf = path.split("/")
+        node = out
+        for name in parents:
+            node = node.setdefault(name, {})
+        node[leaf] = json.loads(value)
+    return out
+
+
 def rss_bytes(pid: int) -> int:
     with open(f"/proc/{pid}/status") as f:
         for line in f:
@@ -111,20 +127,7 @@ def test_eight_publishers_at_full_rate_lose_nothing_in_bounded_memory(
     direct = f"tcp/127.0.0.1:{free_port()}"  # publishers connect to the replay itself: its ingest is measured
     settings = {} if ZENOH_DEFAULTS else OVERLOAD_SETTINGS
     zenoh_file = tmp_path / "zenoh.json5"
-    zenoh_file.write_text(
-        json.dumps(
-            {
-                "transport": {
-                    "link": {
-                        "tx": {
-                            "lease": 60000,
-                            "queue": {"congestion_control": {"block": {"wait_before_close": 3600000000}}},
-                        }
-                    }
-                }
-            }
-        )
-    )
+    zenoh_file.write_text(json.dumps(nested(OVERLOAD_SETTINGS)))
     replay_config = [] if ZENOH_DEFAULTS else ["--zenoh-config", str(zenoh_file)]
     replay = service(
         "d2sr.replay.main",

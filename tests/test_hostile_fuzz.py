@@ -492,7 +492,6 @@ def test_sample_batches_decode_or_raise_codec_error(mutations: list[tuple], how:
 # -- the shared codec, shape-free decoding (used by `d2sr inspect` on MCAP files) ----------------
 
 
-@pytest.mark.xfail(strict=True, reason="core codec: np.prod overflow on huge dims (reported; core is not ours)")
 def test_shape_free_decode_of_huge_dims_raises_codec_error() -> None:
     tensor = Tensor(dtype=1, shape=[2**32, 2**32], data=b"")  # 2**64 elements wrap to 0 in int64
     with pytest.raises(codec.CodecError):

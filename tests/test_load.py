@@ -33,21 +33,8 @@ PUBLISHERS = 8
 SECONDS = float(os.environ.get("D2SR_LOAD_SECONDS", "30"))
 CAPACITY = 200_000  # transitions: 4000 FetchReach episodes, filled in seconds, then evicting
 QUEUE_SIZE = 4096  # the replay server's event queue (services/replay/server.py)
-ZENOH_DEFAULTS = os.environ.get("D2SR_LOAD_ZENOH_DEFAULTS") == "1"
-OVERLOAD_SETTINGS = {
-    "transport/shared_memory/enabled": "false",
-    "transport/link/tx/lease": "60000",
-    "transport/link/tx/queue/congestion_control/block/wait_before_close": "3600000000",
-}
-"""With Zenoh's defaults this load loses episodes: the replay blocks its subscriber callback while
-its queue is full (backpressure), so a publisher's BLOCK put can wait longer than
-`wait_before_close` (5 s: "Unable to push non droppable network message ... Closing transport!")
-and keep-alives can miss the 10 s lease; the transport closes and what is in flight is lost.
-Zenoh's shared-memory transport (on by default) also lost whole batches (12-34 consecutive
-episodes, no warning; its watchdog reports "timer overrun" on a starved CPU). Here every session
-raises the lease to 60 s and the BLOCK wait to 1 h and turns shared memory off, as
-core/transport.zenoh_config should for every session (docs/reliability.md).
-D2SR_LOAD_ZENOH_DEFAULTS=1 runs with Zenoh's defaults and shows the loss."""
+# Every session here, publishers and replay, runs with d2sr's lossless Zenoh settings
+# (core/transport.LOSSLESS): with Zenoh's defaults this load lost episodes (docs/reliability.md).
 
 # One publisher: valid episodes as fast as the replay takes them, for `seconds`; prints how many
 # it sent, then keeps its session open until the test says the replay has them all (closing a
@@ -62,7 +49,7 @@ from d2sr.core.transport import reliable_publisher, zenoh_config
 from d2sr.v1.episode_pb2 import Episode
 import zenoh
 
-endpoint, run, actor, seconds, settings = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4]), sys.argv[5]
+endpoint, run, actor, seconds = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
 spec = env_spec("FetchReach-v4")
 t = spec.episode_steps
 rng = np.random.default_rng(abs(hash(actor)) % 2**32)
@@ -75,10 +62,7 @@ for _ in range(8):
     codec.encode(rng.uniform(-1, 1, size=(t, spec.act_dim)).astype(np.float32), ep.action)
     codec.encode(rng.integers(0, 2, t).astype(np.float32), ep.is_success)
     templates.append(ep)
-conf = zenoh_config(ServiceConfig(connect=(endpoint,), no_multicast=True))
-for key, value in json.loads(settings).items():
-    conf.insert_json5(key, value)
-session = zenoh.open(conf)
+session = zenoh.open(zenoh_config(ServiceConfig(connect=(endpoint,), no_multicast=True)))
 pub = reliable_publisher(session, f"d2sr/{run}/episodes/{actor}")
 while not pub.matching_status.matching:
     time.sleep(0.05)
@@ -94,18 +78,6 @@ sys.stdin.readline()
 pub.undeclare()
 session.close()
 """
-
-
-def nested(settings: dict[str, str]) -> dict:
-    """{"a/b": "1"} -> {"a": {"b": 1}}: the same settings as a Zenoh JSON5 file for the replay."""
-    out: dict = {}
-    for path, value in settings.items():
-        *parents, leaf = path.split("/")
-        node = out
-        for name in parents:
-            node = node.setdefault(name, {})
-        node[leaf] = json.loads(value)
-    return out
 
 
 def rss_bytes(pid: int) -> int:
@@ -125,14 +97,9 @@ def test_eight_publishers_at_full_rate_lose_nothing_in_bounded_memory(
     service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
 ) -> None:
     direct = f"tcp/127.0.0.1:{free_port()}"  # publishers connect to the replay itself: its ingest is measured
-    settings = {} if ZENOH_DEFAULTS else OVERLOAD_SETTINGS
-    zenoh_file = tmp_path / "zenoh.json5"
-    zenoh_file.write_text(json.dumps(nested(OVERLOAD_SETTINGS)))
-    replay_config = [] if ZENOH_DEFAULTS else ["--zenoh-config", str(zenoh_file)]
     replay = service(
         "d2sr.replay.main",
         *("--run", run_name, "--env", ENV, "--capacity", str(CAPACITY), "--no-rate-limit", "--listen", direct),
-        *replay_config,
         *("--min-size-to-sample", "0", "--max-batch-size", "4096"),
         *connect_args,
     )
@@ -143,7 +110,7 @@ def test_eight_publishers_at_full_rate_lose_nothing_in_bounded_memory(
 
     publishers = [
         subprocess.Popen(
-            [sys.executable, "-c", PUBLISHER, direct, run_name, f"l-{i}", str(SECONDS), json.dumps(settings)],
+            [sys.executable, "-c", PUBLISHER, direct, run_name, f"l-{i}", str(SECONDS)],
             cwd=REPO,
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,

@@ -11,6 +11,7 @@ from support import free_port, wait_until
 
 from d2sr.core.config import ServiceConfig
 from d2sr.core.transport import (
+    LOSSLESS,
     LatestValue,
     TransportError,
     fetch_latest,
@@ -95,3 +96,16 @@ def _try(fn):
         return fn()
     except TransportError:
         return None
+
+
+def test_lossless_settings_apply_where_the_file_keeps_zenoh_defaults(tmp_path: Path) -> None:
+    conf = zenoh_config(ServiceConfig())
+    for key, value in LOSSLESS.items():
+        assert json.loads(conf.get_json(key)) == json.loads(value), key
+    path = tmp_path / "own.json5"
+    path.write_text("{ transport: { link: { tx: { lease: 20000 } } } }")
+    own = zenoh_config(ServiceConfig(zenoh_config=path))
+    assert json.loads(own.get_json("transport/link/tx/lease")) == 20000  # the file's own value stays
+    assert json.loads(own.get_json("transport/shared_memory/enabled")) is False
+    key = "transport/link/tx/queue/congestion_control/block/wait_before_close"
+    assert json.loads(own.get_json(key)) == json.loads(LOSSLESS[key])

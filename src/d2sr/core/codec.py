@@ -7,6 +7,7 @@ field, so a service can reject and count a bad payload without touching its stat
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import TypeVar
 
@@ -86,7 +87,7 @@ def decode(
     ):
         want = ", ".join("*" if s is None else str(s) for s in shape)
         raise CodecError(field, f"shape {list(dims)}, expected [{want}]", "bad_shape")
-    count = int(np.prod(dims, dtype=np.int64)) if dims else 1
+    count = math.prod(dims)  # Python ints: huge dims must not wrap around as int64 would
     expected = count * np_dtype.itemsize
     if len(tensor.data) != expected:
         raise CodecError(

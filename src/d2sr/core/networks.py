@@ -45,6 +45,17 @@ class Critic(nn.Module):
         return self.net(torch.cat([obs, goal, action], dim=-1)).squeeze(-1)
 
 
+def expected_shapes(in_dim: int, hidden_sizes: Sequence[int], out_dim: int) -> dict[str, tuple[int, ...]]:
+    """The state-dict shapes of `mlp(in_dim, hidden_sizes, out_dim)` inside an Actor, in order."""
+    shapes: dict[str, tuple[int, ...]] = {}
+    widths = [in_dim, *hidden_sizes, out_dim]
+    for layer, (n_in, n_out) in enumerate(zip(widths, widths[1:], strict=False)):
+        index = 2 * layer  # Linear, ReLU, Linear, ReLU, ...
+        shapes[f"net.{index}.weight"] = (n_out, n_in)
+        shapes[f"net.{index}.bias"] = (n_out,)
+    return shapes
+
+
 def actor_to_proto(actor: Actor, weights: PolicyWeights) -> None:
     """Write the actor's architecture and state dict (float32, in order) into `weights`."""
     del weights.hidden_sizes[:]
@@ -61,11 +72,19 @@ def actor_from_proto(weights: PolicyWeights, obs_dim: int, goal_dim: int, act_di
         raise codec.CodecError(
             "PolicyWeights.hidden_sizes", f"invalid widths {list(weights.hidden_sizes)}", "bad_shape"
         )
+    got = {item.name: item for item in weights.actor}
+    shapes = expected_shapes(obs_dim + goal_dim, list(weights.hidden_sizes), act_dim)
+    if list(got) != list(shapes):
+        raise codec.CodecError("PolicyWeights.actor", f"parameters {list(got)}, expected {list(shapes)}", "bad_shape")
+    for name, shape in shapes.items():  # before allocating anything of the claimed size
+        if tuple(got[name].tensor.shape) != shape:
+            raise codec.CodecError(
+                f"PolicyWeights.actor[{name}]",
+                f"shape {list(got[name].tensor.shape)}, expected {list(shape)}",
+                "bad_shape",
+            )
     actor = Actor(obs_dim, goal_dim, act_dim, list(weights.hidden_sizes))
     expected = actor.state_dict()
-    got = {item.name: item for item in weights.actor}
-    if list(got) != list(expected):
-        raise codec.CodecError("PolicyWeights.actor", f"parameters {list(got)}, expected {list(expected)}", "bad_shape")
     state = {
         name: torch.from_numpy(
             np.array(

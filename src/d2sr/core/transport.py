@@ -26,10 +26,28 @@ class TransportError(RuntimeError):
     pass
 
 
+LOSSLESS: dict[str, str] = {
+    # Shared memory lost whole batches of episodes (12-34 in a row, silently) on a starved CPU.
+    "transport/shared_memory/enabled": "false",
+    # A BLOCK put to a slow subscriber must wait, not close the transport after Zenoh's 5 s
+    # (closing drops everything in flight); keep-alives can then also be late: a longer lease.
+    "transport/link/tx/queue/congestion_control/block/wait_before_close": "3600000000",
+    "transport/link/tx/lease": "60000",
+}
+"""Settings under which no episode is lost under load (docs/reliability.md, tests/test_load.py).
+Applied to every session wherever its JSON5 file leaves Zenoh's default value in place (a file
+that spells out Zenoh's default gets d2sr's value too)."""
+
+
 def zenoh_config(cfg: ServiceConfig) -> zenoh.Config:
-    """The Zenoh config of a service: its JSON5 file, then the command-line overrides."""
+    """The Zenoh config of a service: its JSON5 file, d2sr's lossless settings where the file
+    keeps Zenoh's defaults, then the command-line overrides."""
     try:
         conf = zenoh.Config.from_file(str(cfg.zenoh_config)) if cfg.zenoh_config else zenoh.Config()
+        defaults = zenoh.Config()
+        for key, value in LOSSLESS.items():
+            if conf.get_json(key) == defaults.get_json(key):
+                conf.insert_json5(key, value)
         if cfg.mode is not None:
             conf.insert_json5("mode", json.dumps(cfg.mode))
         if cfg.connect:

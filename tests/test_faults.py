@@ -135,6 +135,13 @@ def test_actor_kill9_then_replay_kill9_and_reload_during_a_run(
     )
     respawn_s = time.monotonic() - killed_at
     assert int(line.group(1)) != pids[1]  # type: ignore[union-attr]
+    # Back: the new worker has its env and session and serves again, within 5 s of the kill.
+    wait_until(
+        lambda: re.search(r"worker f-1 ready: slot 1, pid \d+, restarts 1", actor.log()),
+        max(0.1, 5.0 - (time.monotonic() - killed_at)),
+        "the worker back (ready) within 5 s of the kill",
+    )
+    ready_s = time.monotonic() - killed_at
     before = updates(hub, run_name)
     wait_until(
         lambda: (s := actor_status(hub, run_name, "f-1")) is not None and s.restarts == 1 and s.episodes > 0,
@@ -145,7 +152,10 @@ def test_actor_kill9_then_replay_kill9_and_reload_during_a_run(
     wait_until(lambda: updates(hub, run_name) > before + 20, 60, "training going on after the worker's death")
     s = stats(hub, run_name)
     assert dict(s.rejected) == {}, "a partial episode of the killed worker reached the replay"
-    print(f"\nworker kill -9: respawned after {respawn_s:.2f} s, collecting again after {collecting_s:.1f} s")
+    print(
+        f"\nworker kill -9: respawned after {respawn_s:.2f} s, ready after {ready_s:.2f} s, "
+        f"collecting again after {collecting_s:.1f} s"
+    )
 
     # 2. kill -9 of the recording replay; restart it with --load.
     safe, t_safe = stats(hub, run_name).inserted_episodes, time.time()

@@ -1,8 +1,11 @@
-"""Starts N worker processes (multiprocessing spawn), restarts the ones that die with
-exponential back-off, and stops them all on request.
+"""Starts N worker processes, restarts the ones that die with exponential back-off, and stops
+them all on request.
 
-The supervisor opens no Zenoh session: Zenoh runs its own threads, and a process must never
-fork after opening one, so every worker is spawned fresh and opens its own.
+Zenoh runs its own threads and a process must never fork after opening a session, so the
+supervisor opens none, and workers come from a multiprocessing forkserver: a fresh process that
+imports the heavy modules (torch, MuJoCo, the Fetch envs) once, then forks each worker before any
+Zenoh import. Each worker opens its own session. A restarted worker is then collecting in about
+a second instead of the several seconds a spawned interpreter needs to import everything again.
 """
 
 from __future__ import annotations
@@ -11,12 +14,15 @@ import logging
 import multiprocessing as mp
 import time
 from dataclasses import dataclass, field
-from multiprocessing.context import SpawnProcess
+from multiprocessing.context import ForkServerProcess
 
 from d2sr.actor.worker import EXIT_NO_SESSION, run_worker
 from d2sr.core.config import ActorConfig
 
 log = logging.getLogger("d2sr.actor.supervisor")
+
+PRELOAD = ["numpy", "torch", "mujoco", "gymnasium", "gymnasium_robotics", "d2sr.core.envs", "d2sr.core.networks"]
+"""Imported once by the forkserver; never zenoh (nor anything that imports it)."""
 
 FIRST_BACKOFF_S = 0.5
 STABLE_S = 30.0
@@ -29,7 +35,7 @@ class Slot:
 
     index: int
     actor_id: str
-    process: SpawnProcess | None = None
+    process: ForkServerProcess | None = None
     started_at: float = 0.0
     restarts: int = 0
     backoff_s: float = FIRST_BACKOFF_S
@@ -48,7 +54,8 @@ def next_backoff(current_s: float, ran_s: float, max_s: float) -> tuple[float, f
 class Supervisor:
     def __init__(self, cfg: ActorConfig) -> None:
         self.cfg = cfg
-        self._ctx = mp.get_context("spawn")
+        self._ctx = mp.get_context("forkserver")
+        self._ctx.set_forkserver_preload(PRELOAD)
         self.slots = [Slot(i, cfg.actor_id(i)) for i in range(cfg.n)]
         self.fatal: str | None = None
         """Why the actor cannot run at all (set by poll); the caller stops and exits 1."""

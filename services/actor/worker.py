@@ -450,7 +450,7 @@ class Worker:
 
 
 def run_worker(cfg: ActorConfig, slot: int, restarts: int) -> None:
-    """Entry point of a worker process (multiprocessing spawn target)."""
+    """Entry point of a worker process (forked by the supervisor's forkserver)."""
     actor_id = cfg.actor_id(slot)
     setup_logging(cfg.log_level, name=f"[{actor_id}]")
     torch.set_num_threads(1)

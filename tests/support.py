@@ -11,6 +11,12 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import numpy as np
+
+from d2sr.core import codec
+from d2sr.core.envs import env_spec
+from d2sr.v1.episode_pb2 import Episode
+
 REPO = Path(__file__).resolve().parent.parent
 
 
@@ -89,3 +95,32 @@ def wait_until(predicate: Callable[[], object], timeout_s: float, what: str, int
             return value
         time.sleep(interval_s)
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def group_members(pgid: int) -> list[int]:
+    """Live (non-zombie) processes of a process group, from /proc."""
+    pids = []
+    for name in os.listdir("/proc"):
+        if not name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{name}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":
+            pids.append(int(name))
+    return pids
+
+
+def random_episode(rng: np.random.Generator, env_id: str, actor_id: str, index: int, phase: int = 1) -> Episode:
+    """A valid Episode of `env_id` shapes with random content (is_success all 0)."""
+    spec = env_spec(env_id)
+    t = spec.episode_steps
+    ep = Episode(env_id=env_id, actor_id=actor_id, episode_index=index, phase=phase)  # type: ignore[arg-type]
+    codec.encode(rng.normal(size=(t + 1, spec.obs_dim)).astype(np.float32), ep.observation)
+    codec.encode(rng.normal(size=(t + 1, spec.goal_dim)).astype(np.float32), ep.achieved_goal)
+    codec.encode(rng.normal(size=(t, spec.goal_dim)).astype(np.float32), ep.desired_goal)
+    codec.encode(rng.uniform(-1, 1, size=(t, spec.act_dim)).astype(np.float32), ep.action)
+    codec.encode(np.zeros(t, np.float32), ep.is_success)
+    return ep

@@ -18,7 +18,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 import zenoh
-from support import REPO, ServiceProcess, wait_until
+from support import REPO, ServiceProcess, group_members, wait_until
 from test_actor_policy import expert_action, expert_weights
 
 from d2sr.actor.main import main as actor_main
@@ -210,20 +210,6 @@ def _proc_state(pid: int) -> str | None:
         return None
 
 
-def _group_members(pgid: int) -> list[int]:
-    pids = []
-    for name in os.listdir("/proc"):
-        if name.isdigit():
-            try:
-                with open(f"/proc/{name}/stat") as f:
-                    fields = f.read().rsplit(")", 1)[1].split()
-            except (FileNotFoundError, ProcessLookupError):
-                continue
-            if int(fields[2]) == pgid and fields[0] != "Z":
-                pids.append(int(name))
-    return pids
-
-
 def test_kill9_restart_late_weights_and_sigterm(
     hub: zenoh.Session, run_name: str, connect_args: list[str], service: Callable[..., ServiceProcess]
 ) -> None:
@@ -262,7 +248,7 @@ def test_kill9_restart_late_weights_and_sigterm(
     assert time.monotonic() - started < 8.0  # workers get 4 s after SIGTERM, then SIGKILL
     for pid in (pids[0], new_pid):
         assert _proc_state(pid) in (None, "Z"), f"worker {pid} outlived SIGTERM"
-    wait_until(lambda: not _group_members(actor.pid), 3, "every process of the actor's group to exit")
+    wait_until(lambda: not group_members(actor.pid), 3, "every process of the actor's group to exit")
     token.undeclare()
 
 
@@ -308,5 +294,5 @@ def test_ctrl_c_stops_every_process(
     wait_until(lambda: actor.log().count("ready: slot") == 2, 60, "both workers ready")
     os.killpg(actor.pid, signal.SIGINT)  # what Ctrl-C in a terminal does: the whole group gets it
     assert actor.proc.wait(8) == 0
-    wait_until(lambda: not _group_members(actor.pid), 3, "every process of the actor's group to exit")
+    wait_until(lambda: not group_members(actor.pid), 3, "every process of the actor's group to exit")
     assert "Traceback" not in actor.log()

@@ -13,14 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
-from support import ServiceProcess, wait_until
+from support import ServiceProcess, random_episode, wait_until
 
 from d2sr.core import codec
-from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE, SPARSE
 from d2sr.core.transport import fetch_latest, query_one, reliable_publisher, subscribe
-from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.learner_pb2 import ControlReply, ControlRequest, LearnerMetrics, PolicyWeights
 from d2sr.v1.replay_pb2 import ReplayStats
 
@@ -153,23 +151,11 @@ def test_mismatched_method_or_reward_and_missing_checkpoint_are_refused(
     assert "dense_reward='r3'" in wrong_reward.log()
 
 
-def fetch_reach_episode(rng: np.random.Generator, index: int) -> Episode:
-    spec = env_spec(ENV)
-    t = spec.episode_steps
-    ep = Episode(env_id=ENV, actor_id="svc-0", episode_index=index, phase=DENSE)  # type: ignore[arg-type]
-    codec.encode(rng.normal(size=(t + 1, spec.obs_dim)).astype(np.float32), ep.observation)
-    codec.encode(rng.normal(size=(t + 1, spec.goal_dim)).astype(np.float32), ep.achieved_goal)
-    codec.encode(rng.normal(size=(t, spec.goal_dim)).astype(np.float32), ep.desired_goal)
-    codec.encode(rng.uniform(-1, 1, size=(t, spec.act_dim)).astype(np.float32), ep.action)
-    codec.encode(np.zeros(t, np.float32), ep.is_success)
-    return ep
-
-
 def publish_episodes(session: zenoh.Session, run: str, n: int, rng: np.random.Generator) -> None:
     publisher = reliable_publisher(session, Keys(run).episodes("svc-0"))
     wait_until(lambda: publisher.matching_status.matching, 20, "the replay's episode subscriber")
     for i in range(n):
-        publisher.put(fetch_reach_episode(rng, i).SerializeToString())
+        publisher.put(random_episode(rng, ENV, "svc-0", i).SerializeToString())
     publisher.undeclare()
 
 

@@ -16,25 +16,9 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from support import ServiceProcess, free_port, wait_until
+from support import ServiceProcess, free_port, group_members, wait_until
 
 ENV = "FetchReach-v4"
-
-
-def group_members(pgid: int) -> list[int]:
-    """Live (non-zombie) processes of a process group, from /proc."""
-    pids = []
-    for name in os.listdir("/proc"):
-        if not name.isdigit():
-            continue
-        try:
-            with open(f"/proc/{name}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except (FileNotFoundError, ProcessLookupError):
-            continue
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            pids.append(int(name))
-    return pids
 
 
 def descendants(pid: int) -> list[int]:

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-from support import REPO, ServiceProcess, wait_until
+from support import REPO, ServiceProcess, random_episode, wait_until
 
 from d2sr.core import codec
 from d2sr.core.envs import env_spec
@@ -37,25 +37,12 @@ from d2sr.core.rewards import reward
 from d2sr.core.transport import LatestValue, TransportError, query_one, reliable_publisher
 from d2sr.learner.feeder import Feeder
 from d2sr.learner.td3 import TD3, TD3Params, make_batch, random_batch, time_update
-from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.learner_pb2 import ActorStatus, PolicyWeights
 from d2sr.v1.replay_pb2 import ReplayStats
 
 ENV = "FetchReach-v4"
 EPISODES = 60
 UPDATES = {256: 150, 2048: 25}
-
-
-def episode(rng: np.random.Generator, index: int) -> Episode:
-    spec = env_spec(ENV)
-    t = spec.episode_steps
-    ep = Episode(env_id=ENV, actor_id="bench-0", episode_index=index, phase=DENSE)  # type: ignore[arg-type]
-    codec.encode(rng.normal(size=(t + 1, spec.obs_dim)).astype(np.float32), ep.observation)
-    codec.encode(rng.normal(size=(t + 1, spec.goal_dim)).astype(np.float32), ep.achieved_goal)
-    codec.encode(rng.normal(size=(t, spec.goal_dim)).astype(np.float32), ep.desired_goal)
-    codec.encode(rng.uniform(-1, 1, size=(t, spec.act_dim)).astype(np.float32), ep.action)
-    codec.encode(np.zeros(t, np.float32), ep.is_success)
-    return ep
 
 
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
@@ -135,7 +122,7 @@ def test_bench_learner_fed_by_remote_replay_vs_bare_loop(
     wait_until(lambda: publisher.matching_status.matching, 20, "the replay's episode subscriber")
     rng = np.random.default_rng(1)
     for i in range(EPISODES):
-        publisher.put(episode(rng, i).SerializeToString())
+        publisher.put(random_episode(rng, ENV, "bench-0", i).SerializeToString())
 
     def stored() -> bool:
         stats = codec.parse(ReplayStats, query_one(hub, keys.replay_stats, timeout_s=5))

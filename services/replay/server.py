@@ -2,7 +2,8 @@
 copy payloads into a queue (DESIGN §2; wire contract in the team's shared rules). One
 exception, for latency: a sample query that finds the core idle is answered on the Zenoh
 thread at once (a few hundred microseconds; see `_on_sample`), under the lock the worker holds
-whenever it touches the core.
+whenever it touches the core; one that finds it busy waits in its own queue, which the worker
+serves before each queued event, so a flood of episodes never starves the learner.
 
 - subscriber `episodes/*`: episodes in; rejected ones are counted by reason
 - queryable `replay/sample`: SampleRequest -> SampleBatch; held while the rate limiter says
@@ -64,6 +65,9 @@ class ReplayServer:
         self._declared: list = []
         self._core_lock = threading.Lock()
         """Held by whoever touches the core: the worker, or a sample callback on the fast path."""
+        self._queries: deque[tuple[zenoh.Query, bytes, float]] = deque()
+        """Sample queries that found the core busy: served before the next queued event, so a
+        flood of episodes cannot delay the learner (a batch needs no ordering against puts)."""
 
     # -- Zenoh side: copy and enqueue, never block long ----------------------------------
 
@@ -103,7 +107,8 @@ class ReplayServer:
             if flips:  # the worker publishes the new pause signal (a put may block: not on this thread)
                 self._wake()
             return
-        self._enqueue(("sample", query, payload, since))
+        self._queries.append((query, payload, since))
+        self._wake()
 
     def _wake(self) -> None:
         with contextlib.suppress(queue.Full):  # a full queue: the worker is busy and ticks soon anyway
@@ -141,8 +146,10 @@ class ReplayServer:
                 event = None
             with self._core_lock:
                 handled = 0
+                self._serve_queries()
                 while event is not None:
                     self._handle(event)
+                    self._serve_queries()
                     handled += 1
                     if handled >= 256:
                         break
@@ -152,6 +159,11 @@ class ReplayServer:
                         event = None
                 self._serve_pending()
                 self._tick()
+
+    def _serve_queries(self) -> None:
+        while self._queries:
+            query, payload, since = self._queries.popleft()
+            self._handle(("sample", query, payload, since))
 
     def _handle(self, event: tuple) -> None:
         kind = event[0]
@@ -293,6 +305,8 @@ class ReplayServer:
         with self._core_lock:
             while self._pending:
                 self._reply_err(self._pending.popleft().query, "unavailable: the replay is shutting down")
+            while self._queries:
+                self._reply_err(self._queries.popleft()[0], "unavailable: the replay is shutting down")
             while True:
                 try:
                     event = self._events.get_nowait()

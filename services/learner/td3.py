@@ -24,22 +24,25 @@ import numpy as np
 import torch
 from torch import nn
 
+from d2sr.core.config import LearnerConfig
 from d2sr.core.networks import Actor, Critic
 from d2sr.core.normalizer import Normalizer
+
+_PAPER = LearnerConfig()  # the paper's settings live in one place: the learner's config
 
 
 @dataclass(frozen=True)
 class TD3Params:
-    """The TD3 hyper-parameters (paper values as defaults)."""
+    """The TD3 hyper-parameters (the paper's, from LearnerConfig, as defaults)."""
 
-    gamma: float = 0.98
-    polyak: float = 0.95
-    actor_lr: float = 1e-3
-    critic_lr: float = 1e-3
-    policy_delay: int = 2
-    target_noise: float = 0.2
-    target_noise_clip: float = 0.5
-    action_l2: float = 1.0
+    gamma: float = _PAPER.gamma
+    polyak: float = _PAPER.polyak
+    actor_lr: float = _PAPER.actor_lr
+    critic_lr: float = _PAPER.critic_lr
+    policy_delay: int = _PAPER.policy_delay
+    target_noise: float = _PAPER.target_noise
+    target_noise_clip: float = _PAPER.target_noise_clip
+    action_l2: float = _PAPER.action_l2
 
 
 @dataclass

@@ -1,11 +1,21 @@
-"""Learning curves: one run's curve.png, and the paper-style mean ± std over seeds per method."""
+"""Learning curves: one run's curve.png, and the paper-style mean ± std over seeds per variant.
+
+A run may be a branch: its config.yaml's `train.branch_from` names the prefix run that trained
+the dense phase up to the switch, and its metrics.csv starts after it. `read_run_curve` joins
+the two, so every figure and table sees a branch's whole curve from epoch 1.
+"""
 
 from __future__ import annotations
 
 import csv
+import logging
+import re
+import warnings
 from collections import defaultdict
 from dataclasses import dataclass
+from functools import reduce
 from pathlib import Path
+from typing import Any, Literal
 
 import matplotlib
 
@@ -13,10 +23,22 @@ matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt
 import numpy as np
 import yaml
+from matplotlib.figure import Figure
 
 from d2sr.cli.args import positional
 from d2sr.core.config import ConfigError, ServiceConfig, parse_args
 from d2sr.core.methods import METHODS
+
+log = logging.getLogger("d2sr.plot")
+
+CONFIG_FILE = "config.yaml"
+METRICS_FILE = "metrics.csv"
+REQUIRED_COLUMNS = ("epoch", "env_steps", "test_success", "switched")
+
+XAxis = Literal["epoch", "env_steps"]
+LabelBy = Literal["label", "method", "dense_reward", "noise"]
+
+_RUN_NAME = re.compile(r"^(?P<label>.+)-s(?P<seed>\d+)$")
 
 
 @dataclass
@@ -26,15 +48,27 @@ class Curve:
     test_success: np.ndarray
     switch_epoch: int | None
     """First epoch trained in the sparse phase after a switch, if any."""
+    wall_time_s: np.ndarray | None = None
+    """Cumulative wall time per row (NaN where the CSV has none); None if built without it."""
+    prefix_rows: int = 0
+    """Leading rows that come from the prefix run a branch continues (0: not branched)."""
+    prefix: Path | None = None
+    """The prefix run directory those rows came from."""
+
+
+def _float(text: str | None) -> float:
+    """A CSV cell as a float; blank or missing cells are NaN (an epoch without a test)."""
+    return float(text) if text not in (None, "") else float("nan")
 
 
 def read_curve(metrics_csv: Path) -> Curve:
-    """The learner's metrics.csv as arrays; ValueError naming what is missing."""
+    """The learner's metrics.csv as arrays; ValueError naming what is missing. Columns are read
+    by name, so columns added later are ignored and optional ones (wall_time_s) may be absent."""
     with open(metrics_csv, newline="") as f:
         rows = list(csv.DictReader(f))
     if not rows:
         raise ValueError(f"{metrics_csv}: no epochs yet")
-    for column in ("epoch", "env_steps", "test_success", "switched"):
+    for column in REQUIRED_COLUMNS:
         if column not in rows[0]:
             raise ValueError(f"{metrics_csv}: no {column!r} column")
     switched = [r["switched"].strip().lower() in ("1", "true") for r in rows]
@@ -42,74 +76,251 @@ def read_curve(metrics_csv: Path) -> Curve:
     return Curve(
         epoch=np.array([int(r["epoch"]) for r in rows]),
         env_steps=np.array([float(r["env_steps"]) for r in rows]),
-        test_success=np.array([float(r["test_success"]) if r["test_success"] else np.nan for r in rows]),
+        test_success=np.array([_float(r["test_success"]) for r in rows]),
         switch_epoch=first,
+        wall_time_s=np.array([_float(r.get("wall_time_s")) for r in rows]),
     )
 
 
-def plot_curve(metrics_csv: Path, out: Path, title: str = "") -> None:
-    """Test success vs env steps of one run, the switch marked; written atomically to `out`."""
-    curve = read_curve(metrics_csv)
-    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=110)
-    ax.plot(curve.env_steps, curve.test_success, marker="o", markersize=2, linewidth=1.2)
-    if curve.switch_epoch is not None:
-        # The switch happens at the start of its epoch: after the previous row's env steps.
-        first = int(np.argmax(curve.epoch == curve.switch_epoch))
-        at = curve.env_steps[first - 1] if first > 0 else 0.0
-        ax.axvline(
-            at, color="tab:red", linestyle="--", linewidth=1, label=f"switch (before epoch {curve.switch_epoch})"
-        )
-        ax.legend(loc="lower right")
-    ax.set(xlabel="env steps", ylabel="test success rate", ylim=(-0.02, 1.02), title=title)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    tmp = out.with_suffix(".tmp.png")
-    fig.savefig(tmp)
+def run_label(run_dir: Path) -> str:
+    """The variant label of a run directory named `<label>-s<seed>` (the whole name otherwise)."""
+    match = _RUN_NAME.match(Path(run_dir).name)
+    return match["label"] if match else Path(run_dir).name
+
+
+def display_name(label: str) -> str:
+    """The paper's name for a label that is a method name (`d2sr` -> `D2SR`), else the label."""
+    return METHODS[label].paper_name if label in METHODS else label
+
+
+def group_order(name: str) -> tuple[int, str]:
+    """Sort key of a group: the paper's methods in the method table's order, then the rest by name."""
+    order = [m.paper_name for m in METHODS.values()]
+    return (order.index(name), "") if name in order else (len(order), name)
+
+
+def read_run_config(run_dir: Path) -> dict[str, Any]:
+    """A run directory's config.yaml ({} when it has none); ValueError if it is not a mapping."""
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.is_file():
+        return {}
+    data = yaml.safe_load(path.read_text())
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: not a mapping of tables")
+    return data
+
+
+def branch_source(run_dir: Path) -> Path | None:
+    """The prefix run directory a branch continues (config.yaml's `train.branch_from`), or None.
+
+    The path is tried as written, then as a sibling of `run_dir` with the same name, so a copy
+    of a whole experiment folder (docs/results/<exp>/) still finds its prefix. ValueError,
+    naming the prefix, when neither exists.
+    """
+    train = read_run_config(run_dir).get("train") or {}
+    branch_from = train.get("branch_from")
+    if not branch_from:
+        return None
+    given = Path(branch_from)
+    if given.is_dir():
+        return given
+    sibling = Path(run_dir).parent / given.name
+    if sibling.is_dir():
+        return sibling
+    raise ValueError(f"{run_dir}: its prefix run {branch_from} (train.branch_from) is missing, nor is there {sibling}")
+
+
+def read_run_curve(run_dir: Path, _seen: frozenset[Path] = frozenset()) -> Curve:
+    """A run's metrics joined to its prefix's: for a branch, the prefix's rows with an epoch
+    before the branch's first, then the branch's own. ValueError naming a missing prefix."""
+    run_dir = Path(run_dir)
+    own = read_curve(run_dir / METRICS_FILE)
+    prefix_dir = branch_source(run_dir)
+    if prefix_dir is None:
+        return own
+    if prefix_dir.resolve() in _seen | {run_dir.resolve()}:
+        raise ValueError(f"{run_dir}: train.branch_from forms a cycle through {prefix_dir}")
+    if not (prefix_dir / METRICS_FILE).is_file():
+        raise ValueError(f"{run_dir}: its prefix run {prefix_dir} has no {METRICS_FILE}")
+    # A prefix may itself be a branch; its joined curve is what this branch continues.
+    prefix = read_run_curve(prefix_dir, _seen | {run_dir.resolve()})
+    keep = prefix.epoch < own.epoch[0]
+    n = int(keep.sum())
+    switch = prefix.switch_epoch if prefix.switch_epoch is not None and prefix.switch_epoch < own.epoch[0] else None
+    return Curve(
+        epoch=np.concatenate([prefix.epoch[keep], own.epoch]),
+        env_steps=np.concatenate([prefix.env_steps[keep], own.env_steps]),
+        test_success=np.concatenate([prefix.test_success[keep], own.test_success]),
+        switch_epoch=switch if switch is not None else own.switch_epoch,
+        wall_time_s=np.concatenate([_walls(prefix)[keep], _walls(own)]),
+        prefix_rows=n,
+        prefix=prefix_dir,
+    )
+
+
+def _walls(curve: Curve) -> np.ndarray:
+    return curve.wall_time_s if curve.wall_time_s is not None else np.full(len(curve.epoch), np.nan)
+
+
+def _save(fig: Figure, out: Path) -> None:
+    """Write the figure atomically, so a reader (or a crash mid-write) never sees half a PNG."""
+    out = Path(out)
+    tmp = out.with_name(f".{out.stem}.tmp.png")
+    fig.savefig(tmp, format="png")
     plt.close(fig)
     tmp.replace(out)
 
 
-def plot_runs(run_dirs: list[Path], out: Path, title: str = "", label_by: str = "method") -> dict[str, int]:
-    """Mean ± std of test success over the runs of each label vs epoch (as the paper's
-    figures); returns the number of seeds per label."""
+def _switch_at(curve: Curve, x: XAxis) -> float | None:
+    """Where the switch goes on the x axis: it happens at the start of its epoch, that is
+    right after the previous row (the last dense epoch's point)."""
+    if curve.switch_epoch is None:
+        return None
+    if x == "epoch":
+        return float(curve.switch_epoch - 1)
+    first = int(np.argmax(curve.epoch == curve.switch_epoch))
+    return float(curve.env_steps[first - 1]) if first > 0 else 0.0
+
+
+def _draw_curve(curve: Curve, out: Path, title: str) -> None:
+    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=110)
+    n = curve.prefix_rows
+    if n:
+        # The shared dense phase, lighter and dashed; the run's own line starts at its last
+        # point so the two read as one curve.
+        ax.plot(
+            curve.env_steps[:n],
+            curve.test_success[:n],
+            color="tab:blue",
+            alpha=0.45,
+            linestyle="--",
+            marker="o",
+            markersize=2,
+            linewidth=1.2,
+            label=f"prefix {curve.prefix.name if curve.prefix else ''}",
+        )
+    start = max(n - 1, 0)
+    ax.plot(
+        curve.env_steps[start:],
+        curve.test_success[start:],
+        color="tab:blue",
+        marker="o",
+        markersize=2,
+        linewidth=1.2,
+        label="this run" if n else None,
+    )
+    at = _switch_at(curve, "env_steps")
+    if at is not None:
+        ax.axvline(
+            at, color="tab:red", linestyle="--", linewidth=1, label=f"switch (before epoch {curve.switch_epoch})"
+        )
+    if n or at is not None:
+        ax.legend(loc="lower right", fontsize=8)
+    ax.set(xlabel="env steps", ylabel="test success rate", ylim=(-0.02, 1.02), title=title)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    _save(fig, out)
+
+
+def plot_curve(metrics_csv: Path, out: Path, title: str = "") -> None:
+    """Test success vs env steps of one metrics.csv, the switch marked; written atomically."""
+    _draw_curve(read_curve(metrics_csv), out, title)
+
+
+def plot_run(run_dir: Path, out: Path, title: str = "") -> None:
+    """Test success vs env steps of one run joined to its prefix (drawn lighter and dashed),
+    the switch marked; written atomically to `out`."""
+    _draw_curve(read_run_curve(run_dir), out, title)
+
+
+def prefix_runs(run_dirs: list[Path]) -> set[Path]:
+    """The resolved run directories among `run_dirs` that another of them branches from."""
+    given = {Path(d).resolve() for d in run_dirs}
+    sources = set()
+    for run_dir in run_dirs:
+        source = branch_source(Path(run_dir))
+        if source is not None:
+            sources.add(source.resolve())
+    return given & sources
+
+
+def _group_label(run_dir: Path, label_by: LabelBy) -> str:
+    if label_by == "label":
+        return display_name(run_label(run_dir))
+    config = read_run_config(run_dir).get("train") or {}
+    name = METHODS[config["method"]].paper_name
+    if label_by == "method":
+        return name
+    if label_by == "dense_reward":
+        return f"{name} {config['dense_reward']}"
+    return f"{name}{' + noise' if config['noise'] > 0 else ''}"
+
+
+def plot_runs(
+    run_dirs: list[Path], out: Path, title: str = "", label_by: LabelBy = "label", x: XAxis = "epoch"
+) -> dict[str, int]:
+    """Mean ± std (over seeds) of test success per group vs epoch or env steps, as the paper's
+    figures, the switch marked; written atomically. Branches are joined to their prefix, and
+    prefix runs (those another given run branches from) are not drawn on their own. Groups are
+    the run-directory label (`<label>-s<seed>`, method names shown as the paper's), or the
+    config's method / dense reward / noise. Returns the number of seeds per group."""
+    if label_by not in ("label", "method", "dense_reward", "noise"):
+        raise ValueError(f"label_by must be label, method, dense_reward or noise, got {label_by!r}")
+    if x not in ("epoch", "env_steps"):
+        raise ValueError(f"x must be epoch or env_steps, got {x!r}")
+    prefixes = prefix_runs(run_dirs)
     groups: dict[str, list[Curve]] = defaultdict(list)
     for run_dir in run_dirs:
-        config = yaml.safe_load((run_dir / "config.yaml").read_text())["train"]
-        if label_by == "method":
-            label = METHODS[config["method"]].paper_name
-        elif label_by == "dense_reward":
-            label = f"{METHODS[config['method']].paper_name} {config['dense_reward']}"
-        else:
-            label = f"{METHODS[config['method']].paper_name}{' + noise' if config['noise'] > 0 else ''}"
-        groups[label].append(read_curve(run_dir / "metrics.csv"))
+        if Path(run_dir).resolve() not in prefixes:
+            groups[_group_label(Path(run_dir), label_by)].append(read_run_curve(Path(run_dir)))
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
-    switch_epochs = set()
-    for label, curves in sorted(groups.items()):
-        n = min(len(c.epoch) for c in curves)
-        success = np.stack([c.test_success[:n] for c in curves])
-        epochs = curves[0].epoch[:n]
-        mean, std = np.nanmean(success, axis=0), np.nanstd(success, axis=0)
-        ax.plot(epochs, mean, label=f"{label} (n={len(curves)})", linewidth=1.4)
-        ax.fill_between(epochs, mean - std, mean + std, alpha=0.2)
-        switch_epochs |= {c.switch_epoch for c in curves if c.switch_epoch is not None}
-    for epoch in sorted(switch_epochs):
-        ax.axvline(epoch, color="grey", linestyle="--", linewidth=0.8)
-    ax.set(xlabel="epoch", ylabel="test success rate", ylim=(-0.02, 1.02), title=title)
+    switches: set[float] = set()
+    for label, curves in sorted(groups.items(), key=lambda item: group_order(item[0])):
+        # Seeds are aligned on the epochs they all have (a run still going is shorter).
+        epochs = reduce(np.intersect1d, [c.epoch for c in curves])
+        index = [{int(e): i for i, e in enumerate(c.epoch)} for c in curves]
+        rows = [[at[int(e)] for e in epochs] for at in index]
+        success = np.stack([c.test_success[r] for c, r in zip(curves, rows, strict=True)])
+        xs = epochs if x == "epoch" else np.mean([c.env_steps[r] for c, r in zip(curves, rows, strict=True)], axis=0)
+        with warnings.catch_warnings():  # an epoch no seed tested is NaN, not a warning
+            warnings.simplefilter("ignore", RuntimeWarning)
+            mean, std = np.nanmean(success, axis=0), np.nanstd(success, axis=0)
+        # Branches share their prefix's dense phase: drawn dashed and lighter up to the branch
+        # point, so lines lying on one another there read as shared, not as a coincidence.
+        shared = (
+            int(np.sum(epochs < min(c.epoch[c.prefix_rows] for c in curves)))
+            if all(c.prefix_rows for c in curves)
+            else 0
+        )
+        (line,) = ax.plot(
+            xs[max(shared - 1, 0) :], mean[max(shared - 1, 0) :], label=f"{label} (n={len(curves)})", linewidth=1.4
+        )
+        if shared:
+            ax.plot(xs[:shared], mean[:shared], color=line.get_color(), linestyle="--", alpha=0.5, linewidth=1.2)
+        ax.fill_between(xs, mean - std, mean + std, alpha=0.2)
+        switches |= {at for c in curves if (at := _switch_at(c, x)) is not None}
+    for i, at in enumerate(sorted(switches)):
+        ax.axvline(at, color="grey", linestyle="--", linewidth=0.8, label="switch" if i == 0 else None)
+    ax.set(xlabel="epoch" if x == "epoch" else "env steps", ylabel="test success rate", ylim=(-0.02, 1.02), title=title)
     ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
+    if groups:
+        ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
+    _save(fig, out)
     return {label: len(curves) for label, curves in groups.items()}
 
 
 @dataclass
 class PlotConfig(ServiceConfig):
-    """Plot mean ± std test success over seeds per method, as the paper's figures.
+    """Plot mean ± std test success over seeds per variant, as the paper's figures. Branches
+    are joined to their prefix run, which is not drawn on its own.
 
     Examples:
-      d2sr plot runs/baselines/* --out baselines.png
-      d2sr plot runs/dense-rewards/* --label-by dense_reward --out rewards.png
+      d2sr plot runs/baselines/*/ --out baselines.png
+      d2sr plot runs/baselines/*/ --x env_steps --out baselines-steps.png
+      d2sr plot runs/dense-rewards/*/ --label-by dense_reward --out rewards.png
     """
 
     run_dirs: tuple[Path, ...] = ()
@@ -118,21 +329,32 @@ class PlotConfig(ServiceConfig):
     """PNG file to write."""
     title: str = ""
     """Figure title."""
-    label_by: str = "method"
-    """Group runs by: method, dense_reward or noise."""
+    label_by: LabelBy = "label"
+    """Group runs by: label (the run directory's name without -s<seed>), method, dense_reward or noise."""
+    x: XAxis = "epoch"
+    """x axis: epoch or env_steps."""
 
     def validate(self) -> None:
+        # A shell glob over an experiment folder (runs/baselines/*) also matches its figure and
+        # report.md; those are files, not runs, and are passed over.
+        files = [d for d in self.run_dirs if Path(d).is_file()]
+        if files:
+            log.warning("not run directories, left out: %s", ", ".join(map(str, files)))
+        self.run_dirs = tuple(d for d in self.run_dirs if not Path(d).is_file())
         if not self.run_dirs:
             raise ConfigError("give at least one run directory")
         for run_dir in self.run_dirs:
-            for name in ("config.yaml", "metrics.csv"):
+            for name in (CONFIG_FILE, METRICS_FILE):
                 if not (Path(run_dir) / name).is_file():
                     raise ConfigError(f"{run_dir}: no {name} (not a finished or running d2sr run directory)")
-        if self.label_by not in ("method", "dense_reward", "noise"):
-            raise ConfigError(f"label_by must be method, dense_reward or noise, got {self.label_by!r}")
+        if self.label_by not in ("label", "method", "dense_reward", "noise"):
+            raise ConfigError(f"label_by must be label, method, dense_reward or noise, got {self.label_by!r}")
 
 
 def cli(argv: list[str] | None = None) -> None:
     cfg = parse_args(PlotConfig, positional(argv, "--run-dirs"), prog="d2sr plot", description=PlotConfig.__doc__)
-    counts = plot_runs([Path(d) for d in cfg.run_dirs], cfg.out, cfg.title, cfg.label_by)
+    try:
+        counts = plot_runs([Path(d) for d in cfg.run_dirs], cfg.out, cfg.title, cfg.label_by, cfg.x)
+    except ValueError as err:
+        raise SystemExit(f"d2sr plot: error: {err}") from None
     print(f"wrote {cfg.out}: " + ", ".join(f"{k} ({v} seeds)" for k, v in sorted(counts.items())))

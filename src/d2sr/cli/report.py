@@ -1,0 +1,406 @@
+"""`d2sr report DIR`: an experiment folder's figure and tables, every number read from its run
+directories (config.yaml, metrics.csv, evaluation.json), none typed in.
+
+Writes DIR/<DIR name>.png (as `d2sr plot`) and DIR/report.md, and prints the markdown. A run
+directory is a subfolder with a config.yaml; one without metrics (yet) is skipped with a
+warning, so a report of a half-finished experiment still covers what has finished. A branch
+whose prefix run is missing, or a file that cannot be read, is an error (exit 1).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+from collections import Counter, defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from d2sr.cli.args import positional
+from d2sr.cli.plot import (
+    CONFIG_FILE,
+    METRICS_FILE,
+    Curve,
+    XAxis,
+    display_name,
+    group_order,
+    plot_runs,
+    read_run_config,
+    read_run_curve,
+    run_label,
+)
+from d2sr.core.config import ConfigError, ServiceConfig, parse_args
+from d2sr.core.logs import setup_logging
+
+log = logging.getLogger("d2sr.report")
+
+EVALUATION_FILE = "evaluation.json"
+REPORT_FILE = "report.md"
+SOON_AFTER = 5
+"""The default middle column: this many epochs after the last dense epoch."""
+
+
+@dataclass
+class Evaluation:
+    """A run's evaluation.json (written by `d2sr evaluate`)."""
+
+    success_rate: float
+    ci95: tuple[float, float] | None
+    episodes: int | None
+    mean_final_distance: float | None
+
+
+@dataclass
+class Run:
+    """One run directory as the report sees it."""
+
+    run_dir: Path
+    train: dict[str, Any]
+    """config.yaml's train table."""
+    curve: Curve
+    """metrics.csv joined to the prefix's (see read_run_curve)."""
+    evaluation: Evaluation | None
+    is_prefix: bool = False
+    """Another run of the folder branches from this one."""
+
+    @property
+    def name(self) -> str:
+        return self.run_dir.name
+
+    @property
+    def label(self) -> str:
+        return run_label(self.run_dir)
+
+    @property
+    def own(self) -> slice:
+        """The rows of this run's own metrics.csv within its joined curve."""
+        return slice(self.curve.prefix_rows, None)
+
+
+@dataclass
+class Experiment:
+    experiment_dir: Path
+    runs: list[Run]
+    skipped: list[str]
+    """Run directories left out, with why."""
+
+    @property
+    def variants(self) -> dict[str, list[Run]]:
+        """The non-prefix runs by variant label, in label order."""
+        groups: dict[str, list[Run]] = defaultdict(list)
+        for run in self.runs:
+            if not run.is_prefix:
+                groups[run.label].append(run)
+        return dict(sorted(groups.items(), key=lambda item: group_order(display_name(item[0]))))
+
+
+def run_dirs(experiment_dir: Path) -> list[Path]:
+    """The subfolders of `experiment_dir` that hold a config.yaml, by name."""
+    return sorted(p for p in Path(experiment_dir).iterdir() if p.is_dir() and (p / CONFIG_FILE).is_file())
+
+
+def read_evaluation(path: Path) -> Evaluation:
+    """evaluation.json; ValueError naming the file when it is unreadable or has no success_rate."""
+    try:
+        data = json.loads(path.read_text())
+        ci = data.get("ci95")
+        return Evaluation(
+            success_rate=float(data["success_rate"]),
+            ci95=(float(ci[0]), float(ci[1])) if ci is not None else None,
+            episodes=int(data["episodes"]) if data.get("episodes") is not None else None,
+            mean_final_distance=(
+                float(data["mean_final_distance"]) if data.get("mean_final_distance") is not None else None
+            ),
+        )
+    except (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError) as err:
+        raise ValueError(f"{path}: not a d2sr evaluation ({type(err).__name__}: {err})") from None
+
+
+def _has_rows(metrics_csv: Path) -> bool:
+    with open(metrics_csv) as f:
+        return sum(1 for line in f if line.strip()) > 1  # a header and at least one epoch
+
+
+def collect(experiment_dir: Path) -> Experiment:
+    """Every run directory under `experiment_dir`, read. ValueError when there is none with metrics."""
+    experiment_dir = Path(experiment_dir)
+    if not experiment_dir.is_dir():
+        raise ValueError(f"{experiment_dir}: no such directory")
+    dirs = run_dirs(experiment_dir)
+    if not dirs:
+        raise ValueError(f"{experiment_dir}: no run directories (subfolders with a {CONFIG_FILE})")
+    runs, skipped = [], []
+    for run_dir in dirs:
+        metrics = run_dir / METRICS_FILE
+        if not metrics.is_file() or not _has_rows(metrics):
+            why = f"no {METRICS_FILE}" if not metrics.is_file() else f"no epochs in {METRICS_FILE} yet"
+            log.warning("%s: %s; left out of the report", run_dir, why)
+            skipped.append(f"{run_dir.name} ({why})")
+            continue
+        evaluation = run_dir / EVALUATION_FILE
+        runs.append(
+            Run(
+                run_dir=run_dir,
+                train=read_run_config(run_dir).get("train") or {},
+                curve=read_run_curve(run_dir),
+                evaluation=read_evaluation(evaluation) if evaluation.is_file() else None,
+            )
+        )
+    if not runs:
+        raise ValueError(f"{experiment_dir}: no run directory has metrics yet ({', '.join(skipped)})")
+    prefixes = {r.curve.prefix.resolve() for r in runs if r.curve.prefix is not None}
+    for run in runs:
+        run.is_prefix = run.run_dir.resolve() in prefixes
+    return Experiment(experiment_dir, runs, skipped)
+
+
+def last_dense_epoch(experiment: Experiment) -> int | None:
+    """The epoch after which the switching runs switched: seen in their metrics (the epoch
+    before the first switched one), else the configs' switch_epoch; None if neither says."""
+    seen = Counter(r.curve.switch_epoch - 1 for r in experiment.runs if r.curve.switch_epoch is not None)
+    if seen:
+        if len(seen) > 1:
+            log.warning("runs switched after different epochs %s; using the most common", sorted(seen))
+        return seen.most_common(1)[0][0]
+    configured = Counter(int(r.train.get("switch_epoch") or 0) for r in experiment.runs)
+    configured.pop(0, None)  # 0: switch only on `d2sr switch`
+    return configured.most_common(1)[0][0] if configured else None
+
+
+def default_epochs(experiment: Experiment) -> list[int]:
+    """The last epoch before the switch, SOON_AFTER epochs later, and the final epoch reached."""
+    final = max(int(r.curve.epoch[-1]) for r in experiment.runs if not r.is_prefix)
+    switch = last_dense_epoch(experiment)
+    wanted = [] if switch is None else [switch, switch + SOON_AFTER]
+    return sorted({e for e in wanted if 1 <= e <= final} | {final})
+
+
+def success_at(run: Run, epoch: int) -> float | None:
+    """Test success of the run's joined curve at `epoch`; None when it has not reached it or
+    did not test then."""
+    at = np.flatnonzero(run.curve.epoch == epoch)
+    if not at.size:
+        return None
+    value = float(run.curve.test_success[at[-1]])
+    return None if math.isnan(value) else value
+
+
+def _mean_std(values: list[float], of: int) -> str:
+    """'mean ± std' over seeds (population std, as the figure's band), noting missing seeds."""
+    if not values:
+        return "—"
+    # One seed has no spread to show.
+    text = f"{values[0]:.3f}" if len(values) == 1 else f"{np.mean(values):.3f} ± {np.std(values):.3f}"
+    return text if len(values) == of else f"{text} (n={len(values)} of {of})"
+
+
+def _num(value: float | None, digits: int = 3) -> str:
+    return "—" if value is None or math.isnan(value) else f"{value:.{digits}f}"
+
+
+def _duration(seconds: float | None) -> str:
+    if seconds is None or math.isnan(seconds):
+        return "—"
+    s = round(seconds)
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+def _evaluation(e: Evaluation | None) -> str:
+    if e is None:
+        return "—"
+    text = f"{e.success_rate:.3f}"
+    if e.ci95 is not None:
+        text += f" [{e.ci95[0]:.3f}, {e.ci95[1]:.3f}]"
+    if e.episodes is not None:
+        text += f" (n={e.episodes})"
+    return text
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return [
+        "| " + " | ".join(header) + " |",
+        "|" + "|".join(" --- " for _ in header) + "|",
+        *("| " + " | ".join(row) + " |" for row in rows),
+    ]
+
+
+def _branched_from(run: Run) -> str:
+    prefix = run.curve.prefix
+    if prefix is None:
+        return "—"
+    # A sibling is named by its folder name; a prefix elsewhere by the path found.
+    return prefix.name if prefix.resolve().parent == run.run_dir.resolve().parent else str(prefix)
+
+
+def variant_rows(experiment: Experiment, epochs: list[int]) -> list[list[str]]:
+    """Per variant label: paper name, label, seeds, success mean ± std at each epoch, evaluation mean ± std."""
+    rows = []
+    for label, runs in experiment.variants.items():
+        seeds = [str(s) for s in sorted(r.train.get("seed", -1) for r in runs)]
+        row = [display_name(label), f"`{label}`", f"{len(runs)} ({', '.join(seeds)})"]
+        for epoch in epochs:
+            row.append(_mean_std([v for r in runs if (v := success_at(r, epoch)) is not None], len(runs)))
+        row.append(_mean_std([r.evaluation.success_rate for r in runs if r.evaluation is not None], len(runs)))
+        rows.append(row)
+    return rows
+
+
+def run_rows(experiment: Experiment) -> list[list[str]]:
+    """Per run directory: what it is, how far it got, what it cost, how well it does."""
+    rows = []
+    for run in experiment.runs:
+        c, own = run.curve, run.own
+        walls = c.wall_time_s if c.wall_time_s is not None else np.full(len(c.epoch), np.nan)
+        total = float(walls[-1])
+        # wall_time_s of a branch continues its prefix's, so its own share is the difference.
+        own_wall = total - float(walls[c.prefix_rows - 1]) if c.prefix_rows else total
+        rows.append(
+            [
+                f"{run.name} (prefix)" if run.is_prefix else run.name,
+                str(run.train.get("method", "—")),
+                str(run.train.get("dense_reward", "—")),
+                str(run.train.get("seed", "—")),
+                _branched_from(run),
+                f"{int(c.epoch[own][0])}–{int(c.epoch[own][-1])}",
+                f"{int(c.env_steps[-1]):,}",
+                _duration(own_wall),
+                _duration(total),
+                _num(float(c.test_success[-1])),
+                _evaluation(run.evaluation),
+            ]
+        )
+    return rows
+
+
+def render(experiment: Experiment, epochs: list[int], figure: Path) -> str:
+    """report.md's text."""
+    runs = experiment.runs
+    envs = sorted({str(r.train.get("env", "?")) for r in runs})
+    n_prefix = sum(r.is_prefix for r in runs)
+    switch = last_dense_epoch(experiment)
+    lines = [
+        f"# {experiment.experiment_dir.name}",
+        "",
+        f"Env {', '.join(envs)}; switch after epoch {switch if switch is not None else '— (none)'}; "
+        f"{len(runs)} run directories ({n_prefix} prefix). Generated by `d2sr report` from each run's "
+        f"{CONFIG_FILE}, {METRICS_FILE} and {EVALUATION_FILE}.",
+        "",
+        f"![{experiment.experiment_dir.name}]({figure.name})",
+        "",
+        "## Test success by variant",
+        "",
+        "The learner's test success (mean ± std over seeds; population std, as the figure's band) at "
+        "fixed epochs, a branch's epochs before its own coming from its prefix run; then the independent "
+        f"`d2sr evaluate` success rate ({EVALUATION_FILE}), mean ± std over the seeds that have one.",
+        "",
+        *_table(
+            ["variant", "label", "seeds", *(f"success @ epoch {e}" for e in epochs), "evaluate success"],
+            variant_rows(experiment, epochs),
+        ),
+        "",
+        "## Runs",
+        "",
+        "Epochs are the run's own rows; env steps and wall time with prefix are cumulative from epoch 1 "
+        "(a branch continues its prefix's); final success is the last epoch's test; evaluate is "
+        "success [95 % CI] (episodes).",
+        "",
+        *_table(
+            [
+                "run",
+                "method",
+                "dense reward",
+                "seed",
+                "branched from",
+                "epochs",
+                "env steps",
+                "wall time (own)",
+                "wall time (with prefix)",
+                "final test success",
+                "evaluate success",
+            ],
+            run_rows(experiment),
+        ),
+    ]
+    if experiment.skipped:
+        lines += ["", f"Left out: {', '.join(experiment.skipped)}."]
+    return "\n".join(lines) + "\n"
+
+
+def report(experiment_dir: Path, epochs: list[int] | None = None, x: XAxis = "epoch") -> str:
+    """Regenerate DIR/<DIR name>.png and DIR/report.md; returns the markdown. ValueError on
+    unreadable inputs (see collect)."""
+    experiment = collect(experiment_dir)
+    epochs = sorted(set(epochs)) if epochs else default_epochs(experiment)
+    figure = Path(experiment_dir) / f"{Path(experiment_dir).resolve().name}.png"
+    envs = sorted({str(r.train.get("env", "?")) for r in experiment.runs})
+    plot_runs([r.run_dir for r in experiment.runs], figure, title=f"{figure.stem} on {', '.join(envs)}", x=x)
+    text = render(experiment, epochs, figure)
+    out = Path(experiment_dir) / REPORT_FILE
+    tmp = out.with_name(f".{REPORT_FILE}.tmp")
+    tmp.write_text(text)
+    tmp.replace(out)  # atomically, like the figure
+    return text
+
+
+@dataclass
+class ReportConfig(ServiceConfig):
+    """Summarise an experiment folder: the paper-style figure and report.md (test success per
+    variant at fixed epochs, and one row per run), every number read from the run directories.
+
+    Default epochs: the last before the switch, 5 after it, and the final one. A subfolder
+    without metrics.csv is left out with a warning; a branch whose prefix is missing is an error.
+
+    Examples:
+      d2sr report runs/baselines
+      d2sr report docs/results/baselines --epochs 20,25,60
+      d2sr report runs/ablation --x env_steps
+    """
+
+    experiment_dir: Path = Path()
+    """Experiment folder: one run directory per (variant, seed), prefix runs beside their branches."""
+    epochs: str = ""
+    """Comma-separated epochs for the variant table, e.g. 20,25,60 (default: before, soon after the switch, final)."""
+    x: XAxis = "epoch"
+    """x axis of the figure: epoch or env_steps."""
+
+    def validate(self) -> None:
+        d = Path(self.experiment_dir)
+        if not d.is_dir():
+            raise ConfigError(f"{d}: no such directory")
+        if not run_dirs(d):
+            raise ConfigError(f"{d}: no run directories (subfolders with a {CONFIG_FILE})")
+        self.epoch_list()
+
+    def epoch_list(self) -> list[int] | None:
+        """--epochs as numbers; ConfigError if one is not a positive integer."""
+        if not self.epochs.strip():
+            return None
+        try:
+            epochs = [int(e) for e in self.epochs.replace(" ", "").split(",") if e]
+        except ValueError:
+            raise ConfigError(f"--epochs takes comma-separated whole numbers, got {self.epochs!r}") from None
+        if not epochs or min(epochs) < 1:
+            raise ConfigError(f"--epochs must be >= 1, got {self.epochs!r}")
+        return epochs
+
+
+def cli(argv: list[str] | None = None) -> None:
+    cfg = parse_args(
+        ReportConfig, positional(argv, "--experiment-dir"), prog="d2sr report", description=ReportConfig.__doc__
+    )
+    setup_logging("warning", "d2sr")
+    try:
+        text = report(cfg.experiment_dir, cfg.epoch_list(), cfg.x)
+    except (OSError, ValueError) as err:
+        print(f"d2sr report: error: {err}", file=sys.stderr)
+        sys.exit(1)
+    sys.stdout.write(text)
+    name = Path(cfg.experiment_dir).resolve().name
+    print(
+        f"wrote {Path(cfg.experiment_dir) / f'{name}.png'} and {Path(cfg.experiment_dir) / REPORT_FILE}",
+        file=sys.stderr,
+    )

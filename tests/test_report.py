@@ -1,0 +1,244 @@
+"""`d2sr report` and the joined curves of branched runs, on a small hand-made experiment
+(tests/fixtures/report/exp: a prefix, two branches of it, an unbranched label with two seeds).
+
+Expected numbers are computed here from the fixture's CSVs and JSON with the stdlib, never
+copied from the report's output."""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from d2sr.cli.plot import plot_curve, plot_run, plot_runs, read_run_curve
+from d2sr.cli.report import report
+
+BIN = Path(sys.executable).parent
+FIXTURE = Path(__file__).parent / "fixtures" / "report" / "exp"
+PAPER = {"d2sr": "D2SR", "d2s": "D2S", "sparse": "Sparse"}
+
+
+def d2sr(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([str(BIN / "d2sr"), *args], capture_output=True, text=True, timeout=120)
+
+
+@pytest.fixture
+def exp(tmp_path: Path) -> Path:
+    """A writable copy of the fixture experiment."""
+    return Path(shutil.copytree(FIXTURE, tmp_path / "exp"))
+
+
+def rows(run_dir: Path) -> list[dict[str, str]]:
+    with open(run_dir / "metrics.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def joined(run_dir: Path) -> list[dict[str, str]]:
+    """The test's own join: the sibling prefix's rows before the branch's first epoch, then the branch's."""
+    train = yaml.safe_load((run_dir / "config.yaml").read_text())["train"]
+    own = rows(run_dir)
+    if not train.get("branch_from"):
+        return own
+    prefix = rows(run_dir.parent / Path(train["branch_from"]).name)
+    return [r for r in prefix if int(r["epoch"]) < int(own[0]["epoch"])] + own
+
+
+def table(markdown: str, first_header: str) -> list[dict[str, str]]:
+    """The markdown table whose header starts with `first_header`, as dicts by column."""
+    lines = markdown.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(f"| {first_header} |"))
+    header = [c.strip() for c in lines[start].strip("|").split("|")]
+    out = []
+    for line in lines[start + 2 :]:
+        if not line.startswith("|"):
+            break
+        out.append(dict(zip(header, (c.strip() for c in line.strip("|").split("|")), strict=True)))
+    return out
+
+
+def mean_std(cell: str) -> tuple[float, float]:
+    """'0.150 ± 0.050' (or '0.300' for one seed) as numbers."""
+    m = re.match(r"([0-9.]+)(?: ± ([0-9.]+))?", cell)
+    assert m, cell
+    return float(m[1]), float(m[2] or 0.0)
+
+
+def seconds(cell: str) -> int:
+    h, m, s = (int(x) for x in cell.split(":"))
+    return h * 3600 + m * 60 + s
+
+
+RUNS = ("prefix-s0", "d2sr-s0", "d2s-s0", "sparse-s0", "sparse-s1")
+
+
+def test_report_tables_match_the_csvs_and_the_figure_is_written(exp: Path) -> None:
+    result = d2sr("report", str(exp))
+    assert result.returncode == 0, result.stderr
+    assert result.stdout == (exp / "report.md").read_text()
+    assert (exp / "exp.png").read_bytes()[:4] == b"\x89PNG"
+
+    curves = {name: joined(exp / name) for name in RUNS}
+    # Default epochs: the last before the first switched row, five later, and the final one.
+    first_switched = min(int(r["epoch"]) for c in curves.values() for r in c if r["switched"] == "1")
+    final = max(int(c[-1]["epoch"]) for c in curves.values())
+    epochs = sorted({first_switched - 1, first_switched + 4, final})
+    assert epochs == [4, 9, 10]  # the fixture is built so all three are distinct
+
+    variants = table(result.stdout, "variant")
+    assert [v["label"] for v in variants] == ["`sparse`", "`d2s`", "`d2sr`"]  # the prefix is no variant
+    for v in variants:
+        label = v["label"].strip("`")
+        assert v["variant"] == PAPER[label]
+        names = [n for n in RUNS if n.rsplit("-s", 1)[0] == label]
+        assert v["seeds"].startswith(f"{len(names)} (")
+        for epoch in epochs:
+            values = [float(r["test_success"]) for n in names for r in curves[n] if int(r["epoch"]) == epoch]
+            mean, std = mean_std(v[f"success @ epoch {epoch}"])
+            assert mean == pytest.approx(statistics.fmean(values), abs=5e-4)
+            assert std == pytest.approx(statistics.pstdev(values), abs=5e-4)
+            assert ("of" in v[f"success @ epoch {epoch}"]) == (len(values) < len(names))
+    evaluation = json.loads((exp / "d2sr-s0" / "evaluation.json").read_text())
+    by_label = {v["label"].strip("`"): v for v in variants}
+    assert mean_std(by_label["d2sr"]["evaluate success"])[0] == pytest.approx(evaluation["success_rate"], abs=5e-4)
+    assert by_label["sparse"]["evaluate success"] == "—"
+
+    per_run = {r["run"].removesuffix(" (prefix)"): r for r in table(result.stdout, "run")}
+    assert set(per_run) == set(RUNS) and per_run["prefix-s0"]["run"] == "prefix-s0 (prefix)"
+    prefix_rows = rows(exp / "prefix-s0")
+    for name in RUNS:
+        own, whole, row = rows(exp / name), curves[name], per_run[name]
+        train = yaml.safe_load((exp / name / "config.yaml").read_text())["train"]
+        assert (row["method"], row["seed"]) == (train["method"], str(train["seed"]))
+        assert row["epochs"] == f"{own[0]['epoch']}–{own[-1]['epoch']}"
+        assert int(row["env steps"].replace(",", "")) == int(whole[-1]["env_steps"])
+        total = float(whole[-1]["wall_time_s"])
+        branched = bool(train.get("branch_from"))
+        assert row["branched from"] == ("prefix-s0" if branched else "—")
+        before = [float(r["wall_time_s"]) for r in prefix_rows if int(r["epoch"]) < int(own[0]["epoch"])]
+        assert abs(seconds(row["wall time (with prefix)"]) - total) <= 0.5
+        assert abs(seconds(row["wall time (own)"]) - (total - before[-1] if branched else total)) <= 0.5
+        assert float(row["final test success"]) == pytest.approx(float(own[-1]["test_success"]), abs=5e-4)
+    low, high = evaluation["ci95"]
+    assert per_run["d2sr-s0"]["evaluate success"] == (
+        f"{evaluation['success_rate']:.3f} [{low:.3f}, {high:.3f}] (n={evaluation['episodes']})"
+    )
+
+
+def test_epochs_option_picks_the_columns(exp: Path) -> None:
+    text = report(exp, [7, 2])
+    variants = {v["label"].strip("`"): v for v in table(text, "variant")}
+    assert [k for k in variants["sparse"] if k.startswith("success @")] == ["success @ epoch 2", "success @ epoch 7"]
+    # Epoch 2 of a branch is its prefix's epoch 2.
+    prefix_2 = next(float(r["test_success"]) for r in rows(exp / "prefix-s0") if r["epoch"] == "2")
+    assert mean_std(variants["d2sr"]["success @ epoch 2"])[0] == pytest.approx(prefix_2, abs=5e-4)
+
+
+def test_joined_curve_is_prefix_first_without_duplicate_epochs(exp: Path) -> None:
+    # The prefix trained past the branch point: its later rows are not the branch's.
+    prefix_csv = exp / "prefix-s0" / "metrics.csv"
+    extra = dict(rows(exp / "prefix-s0")[-1], epoch="5", test_success="0.99")
+    with open(prefix_csv, "a", newline="") as f:
+        csv.DictWriter(f, fieldnames=list(extra)).writerow(extra)
+    curve = read_run_curve(exp / "d2sr-s0")
+    prefix, own = rows(exp / "prefix-s0"), rows(exp / "d2sr-s0")
+    assert curve.prefix_rows == sum(int(r["epoch"]) < int(own[0]["epoch"]) for r in prefix) == 4
+    assert list(curve.epoch) == list(range(1, int(own[-1]["epoch"]) + 1))  # 1..10, each once
+    assert list(curve.test_success[:4]) == [float(r["test_success"]) for r in prefix[:4]]
+    assert list(curve.env_steps[4:]) == [float(r["env_steps"]) for r in own]
+    assert curve.switch_epoch == next(int(r["epoch"]) for r in own if r["switched"] == "1")
+    # An unbranched run is its own metrics.csv.
+    sparse = read_run_curve(exp / "sparse-s0")
+    assert sparse.prefix_rows == 0 and sparse.prefix is None and len(sparse.epoch) == len(rows(exp / "sparse-s0"))
+
+
+def test_prefix_is_found_as_given_else_as_a_sibling(tmp_path: Path) -> None:
+    # A copy committed under docs/results/<exp>/: branch_from names a path that no longer exists.
+    moved = Path(shutil.copytree(FIXTURE, tmp_path / "docs" / "results" / "exp"))
+    given = yaml.safe_load((moved / "d2sr-s0" / "config.yaml").read_text())["train"]["branch_from"]
+    assert not Path(given).exists()
+    curve = read_run_curve(moved / "d2sr-s0")
+    assert curve.prefix == moved / "prefix-s0" and curve.prefix_rows == 4
+
+    # A path that exists is used as written, even with a sibling of the same name beside it.
+    elsewhere = Path(shutil.copytree(FIXTURE / "prefix-s0", tmp_path / "elsewhere" / "prefix-s0"))
+    first = rows(elsewhere)
+    first[0]["test_success"] = "0.77"
+    with open(elsewhere / "metrics.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(first[0]))
+        writer.writeheader()
+        writer.writerows(first)
+    config = yaml.safe_load((moved / "d2sr-s0" / "config.yaml").read_text())
+    config["train"]["branch_from"] = str(elsewhere)
+    (moved / "d2sr-s0" / "config.yaml").write_text(yaml.safe_dump(config))
+    curve = read_run_curve(moved / "d2sr-s0")
+    assert curve.prefix == elsewhere and curve.test_success[0] == 0.77
+
+    shutil.rmtree(elsewhere)
+    shutil.rmtree(moved / "prefix-s0")
+    with pytest.raises(ValueError, match="prefix-s0"):
+        read_run_curve(moved / "d2sr-s0")
+
+
+def test_prefix_runs_are_not_plotted_as_their_own_label(exp: Path, tmp_path: Path) -> None:
+    all_runs = sorted(p for p in exp.iterdir() if p.is_dir())
+    for x in ("epoch", "env_steps"):
+        out = tmp_path / f"all-{x}.png"
+        assert plot_runs(all_runs, out, x=x) == {"D2S": 1, "D2SR": 1, "Sparse": 2}
+        assert out.read_bytes()[:4] == b"\x89PNG"
+    # Grouping by the config's method (the experiment command's way) skips it too.
+    assert plot_runs(all_runs, tmp_path / "m.png", label_by="method") == {"D2S": 1, "D2SR": 1, "Sparse": 2}
+    # Alone, nothing branches from it, so it is a run like any other.
+    assert plot_runs([exp / "prefix-s0"], tmp_path / "p.png") == {"prefix": 1}
+
+
+def test_one_run_curves_are_written(exp: Path, tmp_path: Path) -> None:
+    plot_run(exp / "d2sr-s0", tmp_path / "branch.png", title="d2sr-s0")
+    plot_curve(exp / "d2sr-s0" / "metrics.csv", tmp_path / "own.png")
+    for name in ("branch.png", "own.png"):
+        assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
+    assert sorted(p.name for p in tmp_path.iterdir() if p.suffix == ".png") == ["branch.png", "own.png"]  # no tmp left
+
+
+def test_report_errors(exp: Path, tmp_path: Path) -> None:
+    result = d2sr("report", str(tmp_path / "missing"))
+    assert result.returncode == 2 and "no such directory" in result.stderr
+    (tmp_path / "empty" / "not-a-run").mkdir(parents=True)
+    result = d2sr("report", str(tmp_path / "empty"))
+    assert result.returncode == 2 and "no run directories" in result.stderr
+    result = d2sr("report", str(exp), "--epochs", "4,x")
+    assert result.returncode == 2 and "--epochs" in result.stderr
+
+    # A run that has not written metrics yet is left out, with a warning, and said so.
+    (exp / "d2sr-s1").mkdir()
+    shutil.copy(exp / "d2sr-s0" / "config.yaml", exp / "d2sr-s1" / "config.yaml")
+    result = d2sr("report", str(exp))
+    assert result.returncode == 0, result.stderr
+    assert "WARNING" in result.stderr and "d2sr-s1" in result.stderr
+    assert "Left out: d2sr-s1 (no metrics.csv)" in result.stdout
+    assert "d2sr-s1" not in {r["run"] for r in table(result.stdout, "run")}
+
+    # A branch whose prefix is gone is an error naming the prefix.
+    shutil.rmtree(exp / "prefix-s0")
+    result = d2sr("report", str(exp))
+    assert result.returncode == 1 and "prefix-s0" in result.stderr and "missing" in result.stderr
+
+
+def test_report_is_a_d2sr_command_with_help() -> None:
+    result = d2sr("report", "--help")
+    assert result.returncode == 0 and "Examples" in result.stdout
+    assert "report" in d2sr("--help").stdout
+
+
+def test_curve_arrays_are_numeric(exp: Path) -> None:
+    curve = read_run_curve(exp / "d2s-s0")  # a CSV with columns added after CSV_FIELDS
+    assert curve.wall_time_s is not None and not np.isnan(curve.wall_time_s).any()
+    assert np.all(np.diff(curve.env_steps) > 0) and np.all(np.diff(curve.wall_time_s) > 0)

@@ -124,3 +124,56 @@ def random_episode(rng: np.random.Generator, env_id: str, actor_id: str, index: 
     codec.encode(rng.uniform(-1, 1, size=(t, spec.act_dim)).astype(np.float32), ep.action)
     codec.encode(np.zeros(t, np.float32), ep.is_success)
     return ep
+
+
+def random_batch(
+    batch_size: int, obs_dim: int, goal_dim: int, act_dim: int, rng: np.random.Generator
+) -> dict[str, np.ndarray]:
+    """A synthetic raw TD3 batch of the right shapes, sparse rewards and the sparse target clip."""
+    from d2sr.core.methods import SPARSE
+    from d2sr.core.target_clip import TargetClip
+
+    f = np.float32
+    low, high = TargetClip.of("reward", "r3", 0.98).bounds(np.full(batch_size, SPARSE))
+    return {
+        "obs": rng.normal(size=(batch_size, obs_dim)).astype(f),
+        "goal": rng.normal(size=(batch_size, goal_dim)).astype(f),
+        "action": rng.uniform(-1, 1, size=(batch_size, act_dim)).astype(f),
+        "reward": -rng.integers(0, 2, size=batch_size).astype(f),
+        "next_obs": rng.normal(size=(batch_size, obs_dim)).astype(f),
+        "target_low": low,
+        "target_high": high,
+    }
+
+
+def time_update(
+    batch_size: int,
+    *,
+    env_id: str = "FetchPush-v4",
+    hidden_sizes: Sequence[int] = (256, 256, 256),
+    device: str = "cpu",
+    repeats: int = 20,
+    warmup: int = 3,
+) -> float:
+    """Seconds one TD3 update of `batch_size` takes here (normalisation included), median of
+    `repeats`. The replay benchmark divides its sample latency by it."""
+    import torch
+
+    from d2sr.core.normalizer import Normalizer
+    from d2sr.learner.td3 import TD3, TD3Params, make_batch
+
+    spec = env_spec(env_id)
+    td3 = TD3(spec.obs_dim, spec.goal_dim, spec.act_dim, hidden_sizes, TD3Params(), device)
+    obs_norm, goal_norm = Normalizer(spec.obs_dim), Normalizer(spec.goal_dim)
+    raw = random_batch(batch_size, spec.obs_dim, spec.goal_dim, spec.act_dim, np.random.default_rng(0))
+    times = []
+    for i in range(warmup + repeats):
+        start = time.perf_counter()
+        obs_norm.update(raw["obs"])
+        goal_norm.update(raw["goal"])
+        td3.update(make_batch(**raw, obs_norm=obs_norm, goal_norm=goal_norm, device=device))
+        if device == "cuda":
+            torch.cuda.synchronize()
+        if i >= warmup:
+            times.append(time.perf_counter() - start)
+    return float(np.median(times))

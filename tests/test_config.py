@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from d2sr.core import config
 from d2sr.core.config import (
     ActorConfig,
     ConfigError,
@@ -28,7 +29,8 @@ def test_paper_defaults() -> None:
     assert (actor.action_noise, actor.random_eps, actor.env) == (0.2, 0.3, "FetchPush-v4")
     replay = ReplayConfig()
     assert replay.capacity == 1_000_000 and replay.her_k == 4
-    assert replay.samples_per_insert == pytest.approx(40 * 2048 / 50)
+    assert (replay.updates_per_episode, replay.batch_size) == (40.0, 2048)
+    assert replay.samples_per_insert(50) == pytest.approx(40 * 2048 / 50)
 
 
 def test_cpu_profile_changes_only_the_batch() -> None:
@@ -37,7 +39,33 @@ def test_cpu_profile_changes_only_the_batch() -> None:
     assert {k: v for k, v in vars(cpu).items() if k not in ("batch_size", "profile")} == {
         k: v for k, v in vars(paper).items() if k not in ("batch_size", "profile")
     }
-    assert resolve(ReplayConfig, profile="cpu").samples_per_insert == pytest.approx(40 * 256 / 50)
+    replay = resolve(ReplayConfig, profile="cpu")
+    assert replay.updates_per_episode == 40.0 and replay.samples_per_insert(50) == pytest.approx(40 * 256 / 50)
+
+
+def test_batch_size_alone_keeps_the_updates_per_episode(tmp_path: Path) -> None:
+    """`d2sr train --batch-size 512` must not change the paper's 40 updates per episode: the
+    replay's limiter is told the learner's batch, so its transition ratio follows it."""
+    from d2sr.cli.train import TrainConfig, service_configs
+
+    toml = tmp_path / "b.toml"
+    toml.write_text("[learner]\nbatch_size = 512\n")
+    for cfg, batch, upe in (
+        (parse_args(TrainConfig, ["--config", str(toml), "--profile", "cpu"], prog="t"), 512, 40.0),
+        (parse_args(TrainConfig, ["--profile", "cpu", "--updates-per-episode", "20"], prog="t"), 256, 20.0),
+    ):
+        services = service_configs(cfg, resuming=False)
+        assert services.learner.batch_size == services.replay.batch_size == batch
+        assert services.replay.updates_per_episode == upe
+        assert services.replay.samples_per_insert(50) == pytest.approx(upe * batch / 50)
+
+
+def test_train_profile_follows_the_device() -> None:
+    from d2sr.cli.train import TrainConfig
+
+    assert parse_args(TrainConfig, [], prog="t").profile == "cpu"
+    assert parse_args(TrainConfig, ["--profile", "paper"], prog="t").profile == "paper"
+    assert config.auto_profile("cuda") == "paper" and config.auto_profile("cpu") == "cpu"
 
 
 def test_file_then_cli_precedence(tmp_path: Path) -> None:

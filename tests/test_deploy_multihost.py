@@ -180,7 +180,9 @@ def test_router_replay_learner_and_actors_on_separate_hosts(hosts: Hosts, tmp_pa
             *run,
             "--min-size-to-sample",
             "200",
-            "--samples-per-insert",
+            "--batch-size",
+            "50",
+            "--updates-per-episode",
             "50",
             *client("replay"),
         )

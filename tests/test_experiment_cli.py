@@ -18,8 +18,9 @@ episodes_per_epoch = 2
 eval_episodes = 1
 batch_size = 32
 hidden_sizes = [32]
+[train]
+updates_per_episode = 6.25  # 4 sampled transitions per inserted one at batch 32
 [replay]
-samples_per_insert = 4.0
 min_size_to_sample = 100
 """
 

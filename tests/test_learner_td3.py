@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from support import random_batch, time_update
 from torch import nn
 
 from d2sr.core import codec
@@ -16,6 +17,7 @@ from d2sr.core.envs import env_spec
 from d2sr.core.methods import DENSE, SPARSE, method
 from d2sr.core.normalizer import Normalizer
 from d2sr.core.rewards import reward
+from d2sr.core.target_clip import TargetClip
 from d2sr.core.transport import TransportError
 from d2sr.learner import checkpoint
 from d2sr.learner.evaluation import aggregate, split_episodes
@@ -30,10 +32,8 @@ from d2sr.learner.td3 import (
     critic_loss,
     make_batch,
     polyak_update,
-    random_batch,
     smoothed_target_action,
     td_target,
-    time_update,
 )
 from d2sr.v1.learner_pb2 import EvalResult
 from d2sr.v1.replay_pb2 import ReplayStats, SampleBatch
@@ -60,7 +60,7 @@ class ConstCritic(nn.Module):
         return torch.full((obs.shape[0],), self.value)
 
 
-def tiny_batch(n: int = 4, reward_value: float = -1.0) -> Batch:
+def tiny_batch(n: int = 4, reward_value: float = -1.0, bounds: tuple[float, float] = (-50.0, 0.0)) -> Batch:
     g = torch.Generator().manual_seed(0)
     return Batch(
         obs=torch.randn(n, OBS, generator=g),
@@ -68,12 +68,14 @@ def tiny_batch(n: int = 4, reward_value: float = -1.0) -> Batch:
         action=torch.rand(n, ACT, generator=g) * 2 - 1,
         reward=torch.full((n,), reward_value),
         next_obs=torch.randn(n, OBS, generator=g),
+        target_low=torch.full((n,), bounds[0]),
+        target_high=torch.full((n,), bounds[1]),
     )
 
 
-def make_td3(return_range: tuple[float, float] = (-50.0, 0.0), **params: float) -> TD3:
+def make_td3(**params: float) -> TD3:
     torch.manual_seed(0)
-    return TD3(OBS, GOAL, ACT, (16, 16), TD3Params(**params), return_range)  # type: ignore[arg-type]
+    return TD3(OBS, GOAL, ACT, (16, 16), TD3Params(**params))  # type: ignore[arg-type]
 
 
 # --- target policy smoothing ---------------------------------------------------------------
@@ -107,7 +109,8 @@ def test_smoothing_noise_has_the_configured_std_below_the_clip() -> None:
 
 
 def y(r: float, q1: float, q2: float, rng: tuple[float, float]) -> float:
-    return td_target(torch.tensor([r]), torch.tensor([q1]), torch.tensor([q2]), GAMMA, rng).item()
+    low, high = torch.tensor([rng[0]]), torch.tensor([rng[1]])
+    return td_target(torch.tensor([r]), torch.tensor([q1]), torch.tensor([q2]), GAMMA, low, high).item()
 
 
 def test_td_target_takes_the_min_of_the_twin_targets() -> None:
@@ -139,25 +142,54 @@ def test_unbounded_side_of_r1_is_not_clipped() -> None:
     assert y(0.0, 5.0, 5.0, rng) == 0.0
 
 
+def mixed_d2s_batch(mode: str) -> tuple[Batch, np.ndarray]:
+    """After a D2S switch: rows of old episodes keep R_d^3 (1.9 here), new ones are sparse (-1)."""
+    phases = np.array([DENSE, SPARSE, DENSE, SPARSE, DENSE, SPARSE], np.uint8)
+    low, high = TargetClip.of(mode, "r3", GAMMA).bounds(phases)
+    rewards = np.where(phases == DENSE, 1.9, -1.0).astype(np.float32)
+    n = len(phases)
+    zeros = np.zeros((n, OBS), np.float32)
+    batch = make_batch(
+        zeros, np.zeros((n, GOAL), np.float32), np.zeros((n, ACT), np.float32), rewards, zeros, low, high,
+        Normalizer(OBS), Normalizer(GOAL),
+    )  # fmt: skip
+    return batch, phases
+
+
+def d2s_targets(mode: str, q_next: float) -> tuple[np.ndarray, np.ndarray]:
+    batch, phases = mixed_d2s_batch(mode)
+    q = torch.full((len(phases),), q_next)
+    return td_target(batch.reward, q, q, GAMMA, batch.target_low, batch.target_high).numpy(), phases
+
+
+def test_d2s_targets_are_clipped_per_row_to_the_reward_that_produced_them() -> None:
+    # Critics that learned the dense return (~90): dense rows keep a positive target, sparse rows <= 0.
+    y_rows, phases = d2s_targets("reward", 90.0)
+    assert (y_rows[phases == DENSE] > 0).all()
+    assert y_rows[phases == DENSE] == pytest.approx(1.9 + GAMMA * 90.0)
+    assert (y_rows[phases == SPARSE] <= 0).all() and y_rows[phases == SPARSE] == pytest.approx(0.0)
+    # Far below: sparse rows are held at -1/(1-gamma), dense rows at 0 (R_d^3 >= 0).
+    y_rows, phases = d2s_targets("reward", -500.0)
+    assert y_rows[phases == SPARSE] == pytest.approx(-50.0) and y_rows[phases == DENSE] == pytest.approx(0.0)
+
+
+def test_target_clip_sparse_cuts_every_row_at_zero_and_none_clips_nothing() -> None:
+    y_rows, _ = d2s_targets("sparse", 90.0)  # the authors' code: dense targets cut at 0 too
+    assert y_rows == pytest.approx(np.zeros(len(y_rows)))
+    y_rows, phases = d2s_targets("none", 90.0)
+    assert y_rows[phases == SPARSE] == pytest.approx(-1.0 + GAMMA * 90.0)
+    with pytest.raises(ValueError, match="unknown target clip"):
+        TargetClip.of("tight", "r3", GAMMA)
+
+
 def test_critic_loss_by_hand() -> None:
     # Q1 = 1, Q2 = 3 online; targets 2 and 4 -> y = r + gamma * 2 = -1 + 1.96 = 0.96, clipped to 0 (sparse).
-    batch = tiny_batch(reward_value=-1.0)
     params = TD3Params(gamma=GAMMA)
-    loss, info = critic_loss(
-        batch, ConstCritic(1.0), ConstCritic(3.0), ConstActor(0.0), ConstCritic(2.0), ConstCritic(4.0), params, (-50, 0)
-    )
+    nets = (ConstCritic(1.0), ConstCritic(3.0), ConstActor(0.0), ConstCritic(2.0), ConstCritic(4.0))
+    loss, info = critic_loss(tiny_batch(reward_value=-1.0), *nets, params)
     assert loss.item() == pytest.approx((1.0 - 0.0) ** 2 + (3.0 - 0.0) ** 2)
     assert info["mean_q"] == pytest.approx(1.0) and info["mean_target"] == 0.0
-    loss, _ = critic_loss(
-        batch,
-        ConstCritic(1.0),
-        ConstCritic(3.0),
-        ConstActor(0.0),
-        ConstCritic(2.0),
-        ConstCritic(4.0),
-        params,
-        (-math.inf, math.inf),
-    )
+    loss, _ = critic_loss(tiny_batch(reward_value=-1.0, bounds=(-math.inf, math.inf)), *nets, params)
     assert loss.item() == pytest.approx((1.0 - 0.96) ** 2 + (3.0 - 0.96) ** 2)
 
 
@@ -219,7 +251,7 @@ def test_targets_follow_by_polyak_after_the_delayed_step() -> None:
 
 def test_td3_learns_a_constant_reward_within_the_clip() -> None:
     # r = -1 forever: Q -> -1/(1-gamma) = -50 with gamma 0.98; the clip keeps it within [-50, 0].
-    td3 = make_td3(return_range=(-50.0, 0.0), gamma=0.5, critic_lr=1e-2)
+    td3 = make_td3(gamma=0.5, critic_lr=1e-2)
     batch = tiny_batch(32, reward_value=-1.0)
     for _ in range(400):
         metrics = td3.update(batch)
@@ -283,12 +315,12 @@ class FakeReplay:
 
 def switch(name: str, td3: TD3, progress: Progress, replay: FakeReplay, feeder: FakeFeeder, published: list[int]):
     return switch_to_sparse(
-        method(name), progress, td3, GAMMA, feeder, replay.set_phase, lambda: published.append(progress.phase)
+        method(name), progress, td3, feeder, replay.set_phase, lambda: published.append(progress.phase)
     )  # type: ignore[arg-type]
 
 
-def test_d2sr_switch_resets_networks_keeps_normaliser_and_clips_sparse() -> None:
-    td3 = make_td3(return_range=reward("r3").return_range(GAMMA))
+def test_d2sr_switch_resets_networks_and_keeps_the_normaliser() -> None:
+    td3 = make_td3()
     for _ in range(2):
         td3.update(tiny_batch(16))
     norm = Normalizer(OBS)
@@ -302,7 +334,6 @@ def test_d2sr_switch_resets_networks_keeps_normaliser_and_clips_sparse() -> None
     assert result.ok and result.reset_done
     assert replay.calls == [(SPARSE, True)]  # recompute for D2SR; the replay keeps its buffer
     assert not same(actor_before, params_of(td3.actor)) and not td3.actor_opt.state
-    assert td3.return_range == pytest.approx((-50.0, 0.0))
     assert feeder.expected == [(SPARSE, 1)]
     assert progress.switched and progress.phase == SPARSE and progress.resets == 1 and progress.switch_updates == 100
     assert published == [SPARSE]  # weights went out after the phase changed
@@ -318,14 +349,13 @@ def test_d2sr_switch_resets_networks_keeps_normaliser_and_clips_sparse() -> None
     ("name", "recompute", "resets"), [("d2s", False, False), ("d2s-recompute", True, False), ("d2s-reset", False, True)]
 )
 def test_each_switching_method_does_what_the_table_says(name: str, recompute: bool, resets: bool) -> None:
-    td3 = make_td3(return_range=reward("r3").return_range(GAMMA))
+    td3 = make_td3()
     before = params_of(td3.critic1)
     progress, replay, feeder = Progress(phase=DENSE), FakeReplay(), FakeFeeder()
     result = switch(name, td3, progress, replay, feeder, [])
     assert result.ok and result.reset_done is resets
     assert replay.calls == [(SPARSE, recompute)]
     assert same(before, params_of(td3.critic1)) is not resets
-    assert td3.return_range == pytest.approx((-50.0, 0.0))
 
 
 @pytest.mark.parametrize("name", ["dense", "sparse"])
@@ -338,12 +368,12 @@ def test_methods_without_a_switch_refuse(name: str) -> None:
 
 
 def test_switch_without_replay_acknowledgement_changes_nothing() -> None:
-    td3 = make_td3(return_range=(0.0, 100.0))
+    td3 = make_td3()
     before = params_of(td3.actor)
     progress, replay, feeder = Progress(phase=DENSE), FakeReplay(fail=True), FakeFeeder()
     result = switch("d2sr", td3, progress, replay, feeder, [])
     assert not result.ok and "did not acknowledge" in result.message
-    assert same(before, params_of(td3.actor)) and td3.return_range == (0.0, 100.0)
+    assert same(before, params_of(td3.actor))
     assert not progress.switched and progress.phase == DENSE and feeder.expected == []
 
 
@@ -378,6 +408,20 @@ def test_decode_batch_checks_shapes_strictly() -> None:
         decode_batch(bad.SerializeToString(), spec, 8)
     with pytest.raises(codec.CodecError):
         decode_batch(b"\xff\xff\xff", spec, 8)
+
+
+def test_decode_batch_reads_each_rows_reward_phase() -> None:
+    spec = env_spec("FetchReach-v4")
+    assert (decode_batch(sample_batch(4).SerializeToString(), spec, 4).reward_phase == DENSE).all()  # absent
+    msg = sample_batch(4)
+    codec.encode(np.array([DENSE, SPARSE, SPARSE, DENSE], np.uint8), msg.reward_phase)
+    assert decode_batch(msg.SerializeToString(), spec, 4).reward_phase.tolist() == [DENSE, SPARSE, SPARSE, DENSE]
+    codec.encode(np.array([DENSE, 7, SPARSE, DENSE], np.uint8), msg.reward_phase)
+    with pytest.raises(codec.CodecError, match="reward_phase"):
+        decode_batch(msg.SerializeToString(), spec, 4)
+    codec.encode(np.array([DENSE, SPARSE], np.uint8), msg.reward_phase)
+    with pytest.raises(codec.CodecError, match="reward_phase"):
+        decode_batch(msg.SerializeToString(), spec, 4)
 
 
 def test_make_batch_normalises_and_clips_without_grad() -> None:
@@ -448,7 +492,7 @@ def test_missing_or_foreign_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
         checkpoint.load(checkpoint.path_in(tmp_path))
 
 
-def test_time_update_measures_one_update() -> None:
+def test_time_update_measures_one_update() -> None:  # the benchmarks' yardstick
     seconds = time_update(64, env_id="FetchReach-v4", hidden_sizes=(32, 32), repeats=3, warmup=1)
     assert 0.0 < seconds < 5.0
 
@@ -466,3 +510,23 @@ def test_a_checkpoint_of_another_method_env_or_shape_is_refused(tmp_path: Path) 
     ):
         with pytest.raises(RefusalError, match="checkpoint"):
             _check_checkpoint(other, saved, tmp_path)
+    # A branch may change the method, but only from a prefix still in its dense phase.
+    prefix = {**saved, "progress": {"phase": DENSE, "switched": False}}
+    _check_checkpoint(
+        LearnerConfig(env="FetchReach-v4", method="d2s", hidden_sizes=(64, 64)), prefix, tmp_path, branch=True
+    )
+    for cfg, state, why in (
+        (
+            LearnerConfig(env="FetchReach-v4", method="d2s", hidden_sizes=(64, 64)),
+            {**prefix, "progress": {"phase": SPARSE, "switched": True}},
+            "switched already",
+        ),
+        (LearnerConfig(env="FetchReach-v4", method="sparse", hidden_sizes=(64, 64)), prefix, "does not start"),
+        (
+            LearnerConfig(env="FetchReach-v4", method="d2s", dense_reward="r2", hidden_sizes=(64, 64)),
+            prefix,
+            "dense_reward",
+        ),
+    ):
+        with pytest.raises(RefusalError, match=why):
+            _check_checkpoint(cfg, state, tmp_path, branch=True)

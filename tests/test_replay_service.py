@@ -309,7 +309,9 @@ def test_rate_limiter_holds_samples_and_pauses_actors(
         run_name,
         "--env",
         "FetchPush-v4",
-        "--samples-per-insert",
+        "--batch-size",
+        "50",
+        "--updates-per-episode",
         "4",
         "--min-size-to-sample",
         "100",
@@ -361,7 +363,9 @@ def test_rate_limiter_holds_samples_and_pauses_actors(
 def test_refuses_deadlocking_rate_limiter_at_start(
     service: Callable[..., ServiceProcess], connect_args: list[str], run_name: str
 ) -> None:
-    proc = start_replay(service, connect_args, run_name, "--samples-per-insert", "100", "--error-buffer", "10")
+    proc = start_replay(
+        service, connect_args, run_name, "--batch-size", "50", "--updates-per-episode", "100", "--error-buffer", "10"
+    )
     assert proc.proc.wait(30) == 2
     assert "would deadlock" in proc.log()
 
@@ -415,7 +419,7 @@ def test_real_actor_episodes_rewarded_and_paused(
     """Episodes of real MuJoCo FetchReach envs from the actor service: accepted, rewarded by the
     table (no object: d1 = 0), and the actor stops while the replay says pause."""
     replay = start_replay(
-        service, connect_args, run_name, "--samples-per-insert", "4", "--min-size-to-sample", "100",
+        service, connect_args, run_name, "--batch-size", "50", "--updates-per-episode", "4", "--min-size-to-sample", "100",
         "--max-batch-size", "256",
     )  # fmt: skip
     replay.wait_for_log("replay ready")

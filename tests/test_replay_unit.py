@@ -105,7 +105,16 @@ def make_episode(
 def decode_batch(batch: SampleBatch) -> dict[str, np.ndarray]:
     from d2sr.core.codec import decode
 
-    names = ("observation", "action", "reward", "next_observation", "goal", "next_achieved_goal", "relabeled")
+    names = (
+        "observation",
+        "action",
+        "reward",
+        "next_observation",
+        "goal",
+        "next_achieved_goal",
+        "relabeled",
+        "reward_phase",
+    )
     return {n: decode(getattr(batch, n), n) for n in names}
 
 
@@ -289,6 +298,8 @@ def test_d2s_keeps_old_rewards_d2sr_recomputes(recompute: bool) -> None:
     want = np.where(old & (not recompute), dense, sparse)
     np.testing.assert_allclose(b["reward"], want, rtol=1e-5, atol=1e-5)
     assert 0.3 < old.mean() < 0.7
+    # Each row says which reward produced it: the learner clips its target to that reward's range.
+    np.testing.assert_array_equal(b["reward_phase"], np.where(old & (not recompute), DENSE, SPARSE))
     assert core.storage is not None and core.storage.phase_counts() == (
         {SPARSE: 8} if recompute else {DENSE: 4, SPARSE: 4}
     )
@@ -331,7 +342,7 @@ def test_rate_limiter_refuses_deadlocking_settings_with_numbers() -> None:
 
 def test_core_refuses_deadlock_and_unreachable_min_size() -> None:
     with pytest.raises(ValueError, match="deadlock"):
-        ReplayCore(replay_cfg(rate_limit=True, samples_per_insert=10.0, error_buffer=10.0))
+        ReplayCore(replay_cfg(rate_limit=True, batch_size=50, updates_per_episode=10.0, error_buffer=10.0))
     with pytest.raises(ValueError, match="min_size_to_sample"):
         ReplayCore(replay_cfg(min_size_to_sample=20_000, capacity=10_000))
 
@@ -492,7 +503,9 @@ def test_mcap_log_round_trip_truncation_and_no_overwrite(tmp_path: Path) -> None
     ]
     assert decoded[25][3].stored_phase == SPARSE and list(decoded[0][3].observation.shape) == [51, 25]
     # A replay loads it with the recorded phases.
-    core = ReplayCore(replay_cfg(method="d2s", rate_limit=True, samples_per_insert=2.0, min_size_to_sample=500))
+    core = ReplayCore(
+        replay_cfg(method="d2s", rate_limit=True, batch_size=50, updates_per_episode=2.0, min_size_to_sample=500)
+    )
     core.load((cut,))
     assert core.storage.episodes == 30 and core.storage.phase_counts() == {DENSE: 20, SPARSE: 10}
     # The limiter restarts at its neutral point: both sides may go, neither floods.

@@ -28,8 +28,9 @@ eval_episodes = 2
 batch_size = 64
 hidden_sizes = [64, 64]
 weights_every = 10
+[train]
+updates_per_episode = 15.625  # 20 sampled transitions per inserted one at batch 64
 [replay]
-samples_per_insert = 20.0
 min_size_to_sample = 200
 """
 

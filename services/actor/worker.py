@@ -226,8 +226,10 @@ class Worker:
         self.spec = env_spec(cfg.env)
         self.env = make_env(cfg.env)
         # Independent streams for actions, episode seeds and evaluation seeds; a restarted
-        # worker takes new streams, so it does not replay the episodes it already sent.
-        seeds = np.random.SeedSequence([cfg.seed + slot, restarts]).spawn(3)
+        # worker (or a branch of a run, by its seed stream) takes new streams, so it does not
+        # replay the episodes already sent.
+        entropy = [cfg.seed + slot, restarts] + ([cfg.seed_stream] if cfg.seed_stream else [])
+        seeds = np.random.SeedSequence(entropy).spawn(3)
         self.rng = np.random.default_rng(seeds[0])
         self.train_seeds = np.random.default_rng(seeds[1])
         self.eval_seeds = np.random.default_rng(seeds[2])

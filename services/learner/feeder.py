@@ -24,6 +24,7 @@ import zenoh
 from d2sr.core import codec
 from d2sr.core.envs import EnvSpec
 from d2sr.core.logs import RateLimitedLog
+from d2sr.core.methods import DENSE, SPARSE
 from d2sr.v1.replay_pb2 import SampleBatch, SampleRequest
 
 log = logging.getLogger(__name__)
@@ -42,6 +43,8 @@ class RawBatch:
     reward: np.ndarray
     next_obs: np.ndarray
     goal: np.ndarray
+    reward_phase: np.ndarray
+    """[B] uint8: the RewardPhase whose reward produced each row (its TD target's clip)."""
     phase: int
     phase_epoch: int
     inserted_episodes: int
@@ -56,12 +59,21 @@ def decode_batch(payload: bytes, spec: EnvSpec, batch_size: int) -> RawBatch:
     def get(field: str, shape: tuple[int, ...]) -> np.ndarray:
         return codec.decode(getattr(msg, field), f"SampleBatch.{field}", dtype=np.float32, shape=shape, finite=True)
 
+    if msg.HasField("reward_phase"):
+        reward_phase = codec.decode(msg.reward_phase, "SampleBatch.reward_phase", dtype=np.uint8, shape=(b,))
+        if not np.isin(reward_phase, (DENSE, SPARSE)).all():
+            raise codec.CodecError(
+                "SampleBatch.reward_phase", "values other than dense (1) and sparse (2)", "bad_value"
+            )
+    else:  # a replay that does not say: every row has the batch's phase
+        reward_phase = np.full(b, msg.phase, np.uint8)
     return RawBatch(
         obs=get("observation", (b, o)),
         action=get("action", (b, a)),
         reward=get("reward", (b,)),
         next_obs=get("next_observation", (b, o)),
         goal=get("goal", (b, g)),
+        reward_phase=reward_phase,
         phase=int(msg.phase),
         phase_epoch=int(msg.phase_epoch),
         inserted_episodes=int(msg.inserted_episodes),

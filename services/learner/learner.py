@@ -9,6 +9,7 @@ thread, in `run`.
 from __future__ import annotations
 
 import csv
+import json
 import logging
 import math
 import queue
@@ -27,10 +28,10 @@ from d2sr.core.config import LearnerConfig, to_dict
 from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.logs import RateLimitedLog
-from d2sr.core.methods import SPARSE, method, phase_name, reward_name
+from d2sr.core.methods import SPARSE, method, phase_name
 from d2sr.core.networks import actor_to_proto
 from d2sr.core.normalizer import Normalizer
-from d2sr.core.rewards import reward
+from d2sr.core.target_clip import TargetClip
 from d2sr.core.transport import LatestValue, TransportError, query_one, reliable_publisher
 from d2sr.learner import checkpoint
 from d2sr.learner.evaluation import Evaluator
@@ -64,6 +65,7 @@ CSV_FIELDS = (
     "switched",
     "wait_share",
     "updates_per_s",
+    "updates_per_episode",
     "wall_time_s",
     "weights_version",
 )
@@ -103,9 +105,10 @@ def check_replay(cfg: LearnerConfig, stats: ReplayStats) -> None:
 class EpochStats:
     """Running sums of one epoch's updates."""
 
-    def __init__(self, wait_s: float) -> None:
+    def __init__(self, wait_s: float, episodes: int) -> None:
         self.start = time.monotonic()
         self.start_wait_s = wait_s
+        self.start_episodes = episodes
         self.updates = 0
         self.critic_loss = 0.0
         self.actor_loss = 0.0
@@ -120,9 +123,11 @@ class EpochStats:
             self.actor_loss += metrics["actor_loss"]
             self.actor_updates += 1
 
-    def summary(self, wait_s: float) -> dict[str, float]:
+    def summary(self, wait_s: float, episodes: int) -> dict[str, float]:
         elapsed = max(time.monotonic() - self.start, 1e-9)
+        new_episodes = episodes - self.start_episodes
         return {
+            "updates_per_episode": self.updates / new_episodes if new_episodes > 0 else math.nan,
             "critic_loss": self.critic_loss / self.updates if self.updates else math.nan,
             "actor_loss": self.actor_loss / self.actor_updates if self.actor_updates else math.nan,
             "mean_q": self.mean_q / self.updates if self.updates else math.nan,
@@ -186,15 +191,9 @@ class Learner:
         np.random.seed(cfg.seed)
         random.seed(cfg.seed)
         self.progress = Progress.from_state(state["progress"]) if state else Progress(phase=self.method.initial_phase)
-        rng = reward(reward_name(self.progress.phase, cfg.dense_reward)).return_range(cfg.gamma)
+        self.target_clip = TargetClip.of(cfg.target_clip, cfg.dense_reward, cfg.gamma)
         self.td3 = TD3(
-            self.spec.obs_dim,
-            self.spec.goal_dim,
-            self.spec.act_dim,
-            cfg.hidden_sizes,
-            td3_params(cfg),
-            rng,
-            self.device,
+            self.spec.obs_dim, self.spec.goal_dim, self.spec.act_dim, cfg.hidden_sizes, td3_params(cfg), self.device
         )
         self.obs_norm = Normalizer(self.spec.obs_dim, cfg.norm_eps, cfg.norm_clip)
         self.goal_norm = Normalizer(self.spec.goal_dim, cfg.norm_eps, cfg.norm_clip)
@@ -222,14 +221,51 @@ class Learner:
             )
         return int(stats.phase_epoch)
 
+    def _initial_state(self) -> tuple[dict[str, Any] | None, bool]:
+        """(checkpoint to start from, whether it is a prefix's): this run's own with --resume, else
+        the prefix's with --branch-from, else none. A branch shares everything with its prefix
+        but the method, so only the method may differ."""
+        cfg = self.cfg
+        if cfg.resume and (cfg.branch_from is None or self.ckpt_path.is_file()):
+            state = checkpoint.load(self.ckpt_path)
+            _check_checkpoint(cfg, state, self.ckpt_path)
+            return state, False
+        if cfg.branch_from is None:
+            return None, False
+        path = checkpoint.path_in(cfg.branch_from)
+        state = checkpoint.load(path)
+        _check_checkpoint(cfg, state, path, branch=True)
+        return state, True
+
+    def _record_branch(self, stats: ReplayStats) -> None:
+        """branch.json: what this branch started from, so branches of one prefix can be compared."""
+        record = {
+            "branch_from": str(self.cfg.branch_from),
+            "epoch": self.progress.epoch,
+            "env_steps": self.progress.env_steps,
+            "updates": self.progress.updates,
+            "replay_episodes": int(stats.episodes),
+            "replay_transitions": int(stats.transitions),
+            "weights_sha256": checkpoint.fingerprint(self.td3.state_dict()),
+            "normalizer_sha256": checkpoint.fingerprint(
+                {"obs": self.obs_norm.state_dict(), "goal": self.goal_norm.state_dict()}
+            ),
+        }
+        (self.run_dir / "branch.json").write_text(json.dumps(record, indent=2) + "\n")
+        log.info(
+            "branched from %s at epoch %d: replay %d episodes, networks %s",
+            self.cfg.branch_from,
+            record["epoch"],
+            record["replay_episodes"],
+            record["weights_sha256"][:12],
+        )
+
     # --- the run -------------------------------------------------------------------------
 
     def run(self) -> int:
         cfg = self.cfg
         try:
-            state = checkpoint.load(self.ckpt_path) if cfg.resume else None
-            if state:
-                _check_checkpoint(cfg, state, self.ckpt_path)
+            state, branch = self._initial_state()
             stats = self._wait_for_replay()
             if stats is None:
                 return EXIT_OK
@@ -244,8 +280,10 @@ class Learner:
             return EXIT_REFUSED
 
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        if branch:
+            self._record_branch(stats)
         old_csv = self.run_dir / "metrics.csv"
-        if state is None and old_csv.exists():
+        if (state is None or branch) and old_csv.exists():
             # A fresh run must not append to an earlier run's rows (a resumed one does).
             kept = old_csv.with_name(f"metrics.{time.strftime('%Y%m%d-%H%M%S')}.csv")
             old_csv.rename(kept)
@@ -278,7 +316,7 @@ class Learner:
                 cfg.epochs,
                 cfg.batch_size,
                 cfg.device,
-                " (resumed)" if state else "",
+                f" (branched from {cfg.branch_from})" if branch else " (resumed)" if state else "",
             )
             self._train()
             self.save_checkpoint()
@@ -305,7 +343,7 @@ class Learner:
 
     def _train(self) -> None:
         cfg = self.cfg
-        self.epoch_stats = EpochStats(self.feeder.wait_s)
+        self.epoch_stats = EpochStats(self.feeder.wait_s, self.progress.episodes)
         while not self.stop.is_set() and self.progress.epoch < cfg.epochs:
             self._serve_control(allow_switch=True)
             self._maybe_auto_switch()
@@ -326,8 +364,18 @@ class Learner:
         # The normalisers learn from what the learner trains on (obs and goals after HER).
         self.obs_norm.update(raw.obs)
         self.goal_norm.update(raw.goal)
+        low, high = self.target_clip.bounds(raw.reward_phase)
         batch = make_batch(
-            raw.obs, raw.goal, raw.action, raw.reward, raw.next_obs, self.obs_norm, self.goal_norm, self.device
+            raw.obs,
+            raw.goal,
+            raw.action,
+            raw.reward,
+            raw.next_obs,
+            low,
+            high,
+            self.obs_norm,
+            self.goal_norm,
+            self.device,
         )
         metrics = self.td3.update(batch)
         self.progress.updates += 1
@@ -358,7 +406,7 @@ class Learner:
     def _end_epoch(self) -> None:
         p, cfg = self.progress, self.cfg
         p.epoch += 1
-        summary = self.epoch_stats.summary(self.feeder.wait_s)
+        summary = self.epoch_stats.summary(self.feeder.wait_s, p.episodes)
         self.publish_weights()  # test the policy as it is at the epoch end
         outcome = self.evaluator.evaluate(
             p.epoch,
@@ -400,7 +448,7 @@ class Learner:
             summary["updates_per_s"],
         )
         self.save_checkpoint()
-        self.epoch_stats = EpochStats(self.feeder.wait_s)  # the eval's wait is not the feeder's
+        self.epoch_stats = EpochStats(self.feeder.wait_s, p.episodes)  # the eval's wait is not the feeder's
 
     def _log_epoch(self, row: dict[str, Any]) -> None:
         path = self.run_dir / "metrics.csv"
@@ -461,7 +509,7 @@ class Learner:
 
     def do_switch(self) -> SwitchResult:
         result = switch_to_sparse(
-            self.method, self.progress, self.td3, self.cfg.gamma, self.feeder, self._set_phase, self.publish_weights
+            self.method, self.progress, self.td3, self.feeder, self._set_phase, self.publish_weights
         )
         if result.ok:
             self.save_checkpoint()  # a crash right after must not reset a second time
@@ -583,13 +631,28 @@ class Learner:
         )
 
 
-def _check_checkpoint(cfg: LearnerConfig, state: dict[str, Any], path: Path) -> None:
-    """Refuse a checkpoint of another method, env or network shape (it could not load, or would mislead)."""
+def _check_checkpoint(cfg: LearnerConfig, state: dict[str, Any], path: Path, *, branch: bool = False) -> None:
+    """Refuse a checkpoint of another method, env or network shape (it could not load, or would
+    mislead). A branch takes another method, but only from a prefix that has not switched yet."""
     saved = state.get("config", {})
-    for name, now in (("method", cfg.method), ("env", cfg.env), ("hidden_sizes", list(cfg.hidden_sizes))):
+    same = [("env", cfg.env), ("hidden_sizes", list(cfg.hidden_sizes)), ("dense_reward", cfg.dense_reward)]
+    if not branch:
+        same.append(("method", cfg.method))
+    for name, now in same:
         was = saved.get(name)
         if was is not None and was != now:
             raise RefusalError(f"checkpoint {path} was trained with {name}={was!r}, this learner has {name}={now!r}")
+    if branch:
+        progress = state.get("progress", {})
+        if progress.get("switched"):
+            raise RefusalError(
+                f"--branch-from: {path} has switched already; branch from a run still in its dense phase"
+            )
+        if method(cfg.method).initial_phase != progress.get("phase"):
+            raise RefusalError(
+                f"--branch-from: method {cfg.method!r} does not start in the prefix's phase "
+                f"{phase_name(progress.get('phase', 0))}: it cannot continue that run"
+            )
 
 
 def _summary_writer(path: Path) -> Any:

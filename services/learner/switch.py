@@ -6,9 +6,10 @@ At the switch (automatic at `switch_epoch`, or an operator's `switch` command), 
      learner waits for the replay's acknowledgement;
   2. what the method resets is reset: actor, both critics, both targets, both optimizers,
      freshly initialised (the replay buffer and the observation/goal normalisers are kept);
-  3. the TD target clip becomes the sparse reward's return range [-1/(1-gamma), 0];
-  4. prefetched batches of the dense phase are dropped;
-  5. new weights (phase sparse) are published at once.
+  3. prefetched batches of the dense phase are dropped;
+  4. new weights (phase sparse) are published at once.
+The TD target clip needs no step here: each batch row says which reward produced it
+(SampleBatch.reward_phase) and is clipped to that reward's range (d2sr.core.target_clip).
 It runs on the training thread, between two updates, so it never races an update.
 """
 
@@ -19,7 +20,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from d2sr.core.methods import SPARSE, Method, phase_name
-from d2sr.core.rewards import reward
 from d2sr.core.transport import TransportError
 from d2sr.learner.feeder import Feeder
 from d2sr.learner.progress import Progress
@@ -55,7 +55,6 @@ def switch_to_sparse(
     method: Method,
     progress: Progress,
     td3: TD3,
-    gamma: float,
     feeder: Feeder,
     set_phase: SetPhaseFn,
     publish_weights: Callable[[], None],
@@ -78,17 +77,14 @@ def switch_to_sparse(
         td3.reset()
         progress.resets += 1
 
-    # 3. The TD target now lives in the sparse reward's return range.
-    td3.return_range = reward("sparse").return_range(gamma)
-
-    # 4. Batches drawn before the replay changed phase are dense: never train on them now.
+    # 3. Batches drawn before the replay changed phase are dense: never train on them now.
     dropped = feeder.expect(SPARSE, ack.phase_epoch)
 
     progress.phase = SPARSE
     progress.switched = True
     progress.switch_updates = progress.updates
 
-    # 5. Actors collect with the new (reset) policy and tag episodes sparse from now on.
+    # 4. Actors collect with the new (reset) policy and tag episodes sparse from now on.
     publish_weights()
     message = (
         f"switched to sparse at update {progress.updates}, epoch {progress.epoch}: replay phase_epoch "

@@ -1,21 +1,21 @@
 """TD3 (Fujimoto et al. 2018) as the D2SR paper uses it, readable top to bottom.
 
     a~  = clip(pi'(s') + clip(N(0, target_noise), -c, c), -1, 1)        target policy smoothing
-    y   = clip(r + gamma * min(Q1'(s', a~), Q2'(s', a~)), lo, hi)       [lo, hi] = active reward's return range
+    y   = clip(r + gamma * min(Q1'(s', a~), Q2'(s', a~)), lo, hi)       [lo, hi] per row: d2sr.core.target_clip
     L_Q = mean((Q1(s, a) - y)^2) + mean((Q2(s, a) - y)^2)               twin critics
     L_pi = -mean(Q1(s, pi(s))) + action_l2 * mean(pi(s)^2)              every `policy_delay` critic updates
     theta' <- polyak * theta' + (1 - polyak) * theta                    with the actor update
 
 Observations and goals reach these functions already normalised (the learner's numpy
 normalisers); goals are part of the state (HER), and Fetch episodes end only by time limit,
-so there is no terminal mask. The [lo, hi] clip changes at the D2SR switch (sparse reward:
-[-1/(1-gamma), 0]); an infinite bound means no clip on that side.
+so there is no terminal mask. Each row carries its own [lo, hi] (by default the return range
+of the reward that produced its r, which differs between rows after a D2S switch); an
+infinite bound means no clip on that side.
 """
 
 from __future__ import annotations
 
 import copy
-import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -54,6 +54,8 @@ class Batch:
     action: torch.Tensor  # [B, act_dim]
     reward: torch.Tensor  # [B]
     next_obs: torch.Tensor  # [B, obs_dim]
+    target_low: torch.Tensor  # [B] lower bound of each row's TD target (-inf: none)
+    target_high: torch.Tensor  # [B] upper bound (+inf: none)
 
 
 def make_batch(
@@ -62,6 +64,8 @@ def make_batch(
     action: np.ndarray,
     reward: np.ndarray,
     next_obs: np.ndarray,
+    target_low: np.ndarray,
+    target_high: np.ndarray,
     obs_norm: Normalizer,
     goal_norm: Normalizer,
     device: torch.device | str = "cpu",
@@ -77,6 +81,8 @@ def make_batch(
         action=t(action),
         reward=t(reward),
         next_obs=t(obs_norm(next_obs)),
+        target_low=t(target_low),
+        target_high=t(target_high),
     )
 
 
@@ -97,12 +103,12 @@ def td_target(
     q1_next: torch.Tensor,
     q2_next: torch.Tensor,
     gamma: float,
-    return_range: tuple[float, float],
+    low: torch.Tensor,
+    high: torch.Tensor,
 ) -> torch.Tensor:
-    """r + gamma * min(Q1', Q2'), clipped to the return range of the reward that produced r."""
+    """r + gamma * min(Q1', Q2'), each row clipped to its own [low, high] (infinite: no clip)."""
     y = reward + gamma * torch.minimum(q1_next, q2_next)
-    low, high = (None if np.isinf(b) else float(b) for b in return_range)
-    return y if low is None and high is None else y.clamp(min=low, max=high)
+    return torch.clamp(y, min=low, max=high)
 
 
 def critic_loss(
@@ -113,7 +119,6 @@ def critic_loss(
     target_critic1: nn.Module,
     target_critic2: nn.Module,
     params: TD3Params,
-    return_range: tuple[float, float],
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Twin-critic TD loss against the smoothed, clipped target."""
     with torch.no_grad():
@@ -125,7 +130,8 @@ def critic_loss(
             target_critic1(batch.next_obs, batch.goal, next_action),
             target_critic2(batch.next_obs, batch.goal, next_action),
             params.gamma,
-            return_range,
+            batch.target_low,
+            batch.target_high,
         )
     q1 = critic1(batch.obs, batch.goal, batch.action)
     q2 = critic2(batch.obs, batch.goal, batch.action)
@@ -159,13 +165,11 @@ class TD3:
         act_dim: int,
         hidden_sizes: Sequence[int],
         params: TD3Params,
-        return_range: tuple[float, float],
         device: torch.device | str = "cpu",
     ) -> None:
         self.dims = (obs_dim, goal_dim, act_dim)
         self.hidden_sizes = tuple(hidden_sizes)
         self.params = params
-        self.return_range = return_range
         self.device = torch.device(device)
         self.updates = 0
         """Critic updates since the last reset (drives the policy delay)."""
@@ -196,7 +200,6 @@ class TD3:
             self.target_critic1,
             self.target_critic2,
             self.params,
-            self.return_range,
         )
         self.critic_opt.zero_grad(set_to_none=True)
         loss_q.backward()
@@ -226,7 +229,6 @@ class TD3:
             "actor_opt": self.actor_opt.state_dict(),
             "critic_opt": self.critic_opt.state_dict(),
             "updates": self.updates,
-            "return_range": self.return_range,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -234,49 +236,4 @@ class TD3:
             getattr(self, name).load_state_dict(state[name])
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
-        self.updates = int(state["updates"])
-        self.return_range = tuple(state["return_range"])  # type: ignore[assignment]
-
-
-def random_batch(
-    batch_size: int, obs_dim: int, goal_dim: int, act_dim: int, rng: np.random.Generator
-) -> dict[str, np.ndarray]:
-    """A synthetic raw batch of the right shapes (benchmarks and tests)."""
-    f = np.float32
-    return {
-        "obs": rng.normal(size=(batch_size, obs_dim)).astype(f),
-        "goal": rng.normal(size=(batch_size, goal_dim)).astype(f),
-        "action": rng.uniform(-1, 1, size=(batch_size, act_dim)).astype(f),
-        "reward": -rng.integers(0, 2, size=batch_size).astype(f),
-        "next_obs": rng.normal(size=(batch_size, obs_dim)).astype(f),
-    }
-
-
-def time_update(
-    batch_size: int,
-    *,
-    env_id: str = "FetchPush-v4",
-    hidden_sizes: Sequence[int] = (256, 256, 256),
-    device: str = "cpu",
-    repeats: int = 20,
-    warmup: int = 3,
-) -> float:
-    """Seconds one TD3 update of `batch_size` takes here (normalisation included), median of
-    `repeats`. The replay benchmark divides its sample latency by it."""
-    from d2sr.core.envs import env_spec
-
-    spec = env_spec(env_id)
-    td3 = TD3(spec.obs_dim, spec.goal_dim, spec.act_dim, hidden_sizes, TD3Params(), (-50.0, 0.0), device)
-    obs_norm, goal_norm = Normalizer(spec.obs_dim), Normalizer(spec.goal_dim)
-    raw = random_batch(batch_size, spec.obs_dim, spec.goal_dim, spec.act_dim, np.random.default_rng(0))
-    times = []
-    for i in range(warmup + repeats):
-        start = time.perf_counter()
-        obs_norm.update(raw["obs"])
-        goal_norm.update(raw["goal"])
-        td3.update(make_batch(**raw, obs_norm=obs_norm, goal_norm=goal_norm, device=device))
-        if device == "cuda":
-            torch.cuda.synchronize()
-        if i >= warmup:
-            times.append(time.perf_counter() - start)
-    return float(np.median(times))
+        self.updates = int(state["updates"])  # (older checkpoints also hold a "return_range": unused)

@@ -76,7 +76,7 @@ class ReplayCore:
         # the limiter with the longest (the deadlock bound grows with T).
         steps = env_spec(cfg.env).episode_steps if cfg.env else max(s.episode_steps for s in ENVS.values())
         self.limiter = SampleToInsertRatio(
-            cfg.samples_per_insert,
+            cfg.samples_per_insert(steps),
             cfg.min_size_to_sample,
             cfg.error_buffer,
             steps=steps,
@@ -182,7 +182,9 @@ class ReplayCore:
                     recorded = Episode.FromString(data).stored_phase
                 except Exception:  # ingest counts the bad payload itself
                     recorded = 0
-                self.ingest(topic, data, stored_phase=int(recorded) or self.phase, source=f"logged ({path})")
+                # A branch's replay loads its prefix's log, recorded under the prefix's run name.
+                key = self.keys.as_own_episode_key(topic)
+                self.ingest(key, data, stored_phase=int(recorded) or self.phase, source=f"logged ({path})")
             loaded = (self.storage.inserted_episodes if self.storage else 0) - before
             if result.truncated:
                 log.warning("load %s: stopped early (%s), as after a crash", path, result.truncated)
@@ -233,6 +235,7 @@ class ReplayCore:
         encode(batch.goal, out.goal)
         encode(batch.next_achieved_goal, out.next_achieved_goal)
         encode(batch.relabeled, out.relabeled)
+        encode(batch.reward_phase, out.reward_phase)
         return out
 
     def update_pause(self) -> bool:

@@ -31,6 +31,8 @@ class Batch:
     goal: np.ndarray
     next_achieved_goal: np.ndarray
     relabeled: np.ndarray
+    reward_phase: np.ndarray
+    """[B] uint8 RewardPhase whose reward produced each row (the episode's stored phase)."""
     episode: np.ndarray
     """Slot of each transition (for tests and diagnostics; not sent)."""
     step: np.ndarray
@@ -78,7 +80,8 @@ class HerSampler:
         goal[relabeled] = np.take(storage.flat, ep[relabeled] * (steps + 1) + future[relabeled], axis=0)[:, ag_c]
         next_obs = nxt[:, obs_c]
         next_ag = nxt[:, ag_c]
-        rewards = self.rewards(next_obs[:, 0:3], next_ag, goal, storage.phase[ep], storage.shapes.has_object)
+        phases = storage.phase[ep]
+        rewards = self.rewards(next_obs[:, 0:3], next_ag, goal, phases, storage.shapes.has_object)
         if self.reward_noise > 0:
             rewards += rng.uniform(-self.reward_noise, self.reward_noise, size=batch_size).astype(np.float32)
         return Batch(
@@ -89,6 +92,7 @@ class HerSampler:
             goal=goal,
             next_achieved_goal=next_ag,
             relabeled=relabeled,
+            reward_phase=phases.astype(np.uint8, copy=False),
             episode=ep,
             step=t,
             future_step=np.where(relabeled, future, -1),

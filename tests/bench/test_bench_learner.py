@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-from support import REPO, ServiceProcess, random_episode, wait_until
+from support import REPO, ServiceProcess, random_batch, random_episode, time_update, wait_until
 
 from d2sr.core import codec
 from d2sr.core.envs import env_spec
@@ -33,10 +33,10 @@ from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE
 from d2sr.core.networks import Actor, actor_to_proto
 from d2sr.core.normalizer import Normalizer
-from d2sr.core.rewards import reward
+from d2sr.core.target_clip import TargetClip
 from d2sr.core.transport import LatestValue, TransportError, query_one, reliable_publisher
 from d2sr.learner.feeder import Feeder
-from d2sr.learner.td3 import TD3, TD3Params, make_batch, random_batch, time_update
+from d2sr.learner.td3 import TD3, TD3Params, make_batch
 from d2sr.v1.learner_pb2 import ActorStatus, PolicyWeights
 from d2sr.v1.replay_pb2 import ReplayStats
 
@@ -46,15 +46,14 @@ UPDATES = {256: 150, 2048: 25}
 
 
 DEVICE = "cuda" if torch.cuda.is_available() else "cpu"
+CLIP = TargetClip.of("reward", "r3", 0.98)
 ROUNDS = 3
 
 
 def new_learner() -> tuple[TD3, Normalizer, Normalizer]:
     spec = env_spec(ENV)
     torch.manual_seed(0)
-    td3 = TD3(
-        spec.obs_dim, spec.goal_dim, spec.act_dim, (256, 256, 256), TD3Params(), reward("r3").return_range(0.98), DEVICE
-    )
+    td3 = TD3(spec.obs_dim, spec.goal_dim, spec.act_dim, (256, 256, 256), TD3Params(), DEVICE)
     return td3, Normalizer(spec.obs_dim), Normalizer(spec.goal_dim)
 
 
@@ -92,7 +91,17 @@ def fed_loop(feeder: Feeder, updates: int) -> tuple[float, float]:
         obs_norm.update(batch.obs)
         goal_norm.update(batch.goal)
         td3.update(
-            make_batch(batch.obs, batch.goal, batch.action, batch.reward, batch.next_obs, obs_norm, goal_norm, DEVICE)
+            make_batch(
+                batch.obs,
+                batch.goal,
+                batch.action,
+                batch.reward,
+                batch.next_obs,
+                *CLIP.bounds(batch.reward_phase),
+                obs_norm,
+                goal_norm,
+                DEVICE,
+            )  # fmt: skip
         )
         done += 1
     sync()

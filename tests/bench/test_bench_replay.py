@@ -16,13 +16,12 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-from support import REPO, ServiceProcess, wait_until
+from support import REPO, ServiceProcess, time_update, wait_until
 
 from d2sr.core.config import ReplayConfig
 from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.transport import query_one
-from d2sr.learner.td3 import time_update
 from d2sr.replay.core import ReplayCore
 from d2sr.replay.sampler import HerSampler
 from d2sr.replay.storage import EpisodeStorage

@@ -29,6 +29,7 @@ from d2sr.core.config import (
     EnvId,
     LearnerConfig,
     MethodName,
+    ProfileChoice,
     ReplayConfig,
     ServiceConfig,
     parse_args,
@@ -37,7 +38,8 @@ from d2sr.core.config import (
 )
 from d2sr.core.keys import Keys
 from d2sr.core.logs import setup_logging
-from d2sr.core.methods import phase_name
+from d2sr.core.methods import DENSE, method, phase_name
+from d2sr.core.target_clip import TargetClipMode
 from d2sr.core.transport import LOCAL_HUB, TransportError, open_session, subscribe
 from d2sr.v1.learner_pb2 import LearnerMetrics
 
@@ -57,16 +59,23 @@ class TrainConfig(ServiceConfig):
       d2sr train --method d2s --dense-reward r1 --seed 3 --run d2s-r1-s3
       d2sr train --config my.toml                    # [train] [learner] [replay] [actor] tables
       d2sr train --resume runs/reach                 # continue a stopped run
+      d2sr train --branch-from runs/prefix --method d2s --run d2s-s0   # branch a dense prefix at the switch
     """
 
     section = "train"
 
+    profile: ProfileChoice = "auto"
+    """Preset: `paper` (batch 2048), `cpu` (batch 256); `auto`: paper with --device cuda, else cpu."""
     env: EnvId = "FetchPush-v4"
     """Gymnasium-Robotics Fetch env id."""
     method: MethodName = "d2sr"
     """Method of the paper's table."""
     dense_reward: DenseReward = "r3"
     """Dense reward before the switch."""
+    target_clip: TargetClipMode = "reward"
+    """TD target clip: `reward` each transition's own reward's range, `sparse` the authors' [-1/(1-gamma), 0] for all, `none`."""
+    updates_per_episode: float = 40.0
+    """Learner updates per inserted episode (paper: 40); the replay's rate limiter holds it whatever the batch size."""
     epochs: int = 300
     """Epochs of `episodes_per_epoch` episodes (learner setting, 50 in the paper)."""
     switch_epoch: int = 150
@@ -79,6 +88,10 @@ class TrainConfig(ServiceConfig):
     """Env worker processes."""
     device: str = "cpu"
     """Torch device of the learner: cpu or cuda."""
+    torch_threads: int | None = None
+    """Learner torch threads (default: the cores less one for the actors and the replay, shared among parallel runs)."""
+    branch_from: Path | None = None
+    """A dense-phase prefix run to continue from (its checkpoint and episode log): a branch at the switch."""
     runs_dir: Path = Path("runs")
     """Where run directories are made."""
     resume: Path | None = None
@@ -94,10 +107,38 @@ class TrainConfig(ServiceConfig):
             raise ConfigError(f"device must be cpu or cuda, got {self.device!r}")
         if self.resume is not None and not (Path(self.resume) / CONFIG_FILE).is_file():
             raise ConfigError(f"--resume {self.resume}: no {CONFIG_FILE} there (not a d2sr run directory)")
+        if self.updates_per_episode <= 0:
+            raise ConfigError(f"updates_per_episode must be > 0, got {self.updates_per_episode}")
+        if self.torch_threads is not None and self.torch_threads <= 0:
+            raise ConfigError(f"torch_threads must be > 0, got {self.torch_threads}")
+        if self.branch_from is not None:
+            check_prefix(Path(self.branch_from), self)
 
     @property
     def run_dir(self) -> Path:
         return Path(self.resume) if self.resume is not None else self.runs_dir / self.run
+
+
+def check_prefix(prefix: Path, cfg: TrainConfig) -> None:
+    """Refuse a --branch-from that this run cannot continue (ConfigError naming why)."""
+    for name in (CONFIG_FILE, "checkpoint.pt"):
+        if not (prefix / name).is_file():
+            raise ConfigError(f"--branch-from {prefix}: no {name} there (not a finished d2sr run directory)")
+    if not sorted(prefix.glob("episodes*.mcap")):
+        raise ConfigError(f"--branch-from {prefix}: no episodes*.mcap there (its replay's contents)")
+    if method(cfg.method).initial_phase != DENSE:
+        raise ConfigError(f"--branch-from: method {cfg.method!r} does not start dense, so it shares no prefix")
+    train = (yaml.safe_load((prefix / CONFIG_FILE).read_text()) or {}).get("train", {})
+    for name in ("env", "dense_reward", "noise", "seed", "target_clip", "updates_per_episode"):
+        was, now = train.get(name), getattr(cfg, name)
+        if was is not None and was != now:
+            raise ConfigError(f"--branch-from {prefix}: the prefix has {name}={was!r}, this run {name}={now!r}")
+
+
+def learner_threads(cores: int, runs: int) -> int:
+    """Torch threads for each of `runs` learners on `cores` cores: one core stays with the actors
+    and replays (at 40 updates per episode they use a small share of it), the rest is split."""
+    return max(1, (cores - 1) // max(runs, 1))
 
 
 @dataclass
@@ -126,27 +167,36 @@ def service_configs(cfg: TrainConfig, *, resuming: bool) -> Services:
         base = resolve(cls, profile=cfg.profile, config_file=cfg.config)
         return dataclasses.replace(base, **common, **own, config=None)
 
-    logs = sorted(run_dir.glob("episodes*.mcap")) if resuming else []
+    # A branch's replay starts with its prefix's episodes (each keeps its recorded phase).
+    prefix_logs = sorted(Path(cfg.branch_from).glob("episodes*.mcap")) if cfg.branch_from else []
+    own_logs = sorted(run_dir.glob("episodes*.mcap")) if resuming else []
+    prefix_epoch = _done_so_far(Path(cfg.branch_from) / "metrics.csv")[0] if cfg.branch_from else 0
+    learner = build(
+        LearnerConfig,
+        method=cfg.method,
+        dense_reward=cfg.dense_reward,
+        target_clip=cfg.target_clip,
+        epochs=cfg.epochs,
+        switch_epoch=cfg.switch_epoch,
+        device=cfg.device,
+        torch_threads=cfg.torch_threads or learner_threads(os.cpu_count() or 1, 1),
+        out_dir=run_dir,
+        resume=resuming,
+        branch_from=cfg.branch_from,
+    )
     return Services(
         replay=build(
             ReplayConfig,
             method=cfg.method,
             dense_reward=cfg.dense_reward,
             reward_noise=cfg.noise,
+            updates_per_episode=cfg.updates_per_episode,
+            batch_size=learner.batch_size,
             record=run_dir / EPISODE_LOG,
-            load=tuple(logs),
+            load=(*prefix_logs, *own_logs),
         ),
-        learner=build(
-            LearnerConfig,
-            method=cfg.method,
-            dense_reward=cfg.dense_reward,
-            epochs=cfg.epochs,
-            switch_epoch=cfg.switch_epoch,
-            device=cfg.device,
-            out_dir=run_dir,
-            resume=resuming,
-        ),
-        actor=build(ActorConfig, n=cfg.actors, obs_noise=cfg.noise),
+        learner=learner,
+        actor=build(ActorConfig, n=cfg.actors, obs_noise=cfg.noise, seed_stream=prefix_epoch),
     )
 
 
@@ -198,14 +248,16 @@ class Progress:
         self.bar.close()
 
 
-def _start(module: str, config_path: Path, section: str, log_path: Path) -> subprocess.Popen:
+def _start(module: str, config_path: Path, threads: int, log_path: Path) -> subprocess.Popen:
     log_file = open(log_path, "ab")  # noqa: SIM115 - handed to the child
+    # Thread pools sized per process, so the services never oversubscribe the cores.
+    pools = {name: str(threads) for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
     try:
         return subprocess.Popen(
             [sys.executable, "-m", module, "--config", str(config_path)],
             stdout=log_file,
             stderr=subprocess.STDOUT,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            env={**os.environ, **pools, "PYTHONUNBUFFERED": "1"},
             start_new_session=True,  # Ctrl-C reaches this process only; it stops the services in order
         )
     finally:
@@ -245,8 +297,13 @@ def train(cfg: TrainConfig) -> int:
     start_epoch, start_steps = _done_so_far(run_dir / "metrics.csv") if resuming else (0, 0)
     progress = Progress(cfg, start_epoch, start_steps)
     metrics_sub = subscribe(hub, Keys(cfg.run).metrics, progress.on_metrics)
+    threads = {"replay": 1, "learner": services.learner.torch_threads or 1, "actor": 1}
+    print(
+        f"{cfg.run}: profile {cfg.profile} (batch {services.learner.batch_size}), {cfg.updates_per_episode:g} updates "
+        f"per episode, learner on {cfg.device} with {threads['learner']} torch thread(s) of {os.cpu_count()} cores"
+    )
     procs = {
-        name: _start(f"d2sr.{name}.main", config_path, name, run_dir / "logs" / f"{name}.log")
+        name: _start(f"d2sr.{name}.main", config_path, threads[name], run_dir / "logs" / f"{name}.log")
         for name in ("replay", "learner", "actor")
     }
     stopping = threading.Event()

@@ -25,8 +25,11 @@ from d2sr.core.envs import UnknownEnvError, env_spec
 from d2sr.core.keys import KeyNameError, check_chunk
 from d2sr.core.methods import METHODS
 from d2sr.core.rewards import DENSE_REWARDS
+from d2sr.core.target_clip import TargetClipMode
 
 Profile = Literal["paper", "cpu"]
+ProfileChoice = Literal["auto", "paper", "cpu"]
+"""`d2sr train`'s choice: `auto` is `paper` on CUDA and `cpu` otherwise."""
 MethodName = Literal["d2sr", "d2s", "d2s-recompute", "d2s-reset", "dense", "sparse"]
 DenseReward = Literal["r1", "r2", "r3", "r4"]
 EnvId = Literal["FetchPush-v4", "FetchPickAndPlace-v4", "FetchReach-v4"]
@@ -35,17 +38,23 @@ LogLevel = Literal["debug", "info", "warning", "error"]
 assert set(MethodName.__args__) == set(METHODS)  # type: ignore[attr-defined]
 assert set(DenseReward.__args__) == set(DENSE_REWARDS)  # type: ignore[attr-defined]
 
-# Paper profile = the dataclass defaults. `cpu` sizes the update for a 2-core machine.
-# The replay's samples_per_insert is the paper's 40 updates of one batch per 50-step
-# episode, in sampled transitions per inserted transition: 40 * batch / 50.
+# Paper profile = the dataclass defaults. `cpu` sizes the update for a 2-core machine; the
+# replay's rate limiter counts sampled transitions, so it is told the batch size too, and
+# the paper's 40 updates per episode stay 40 whatever the batch.
 PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {},
     "cpu": {
         "learner": {"batch_size": 256},
-        "replay": {"samples_per_insert": 40 * 256 / 50},
+        "replay": {"batch_size": 256},
         "train": {"actors": 2},
     },
 }
+
+
+def auto_profile(device: str) -> str:
+    """The profile `auto` stands for: the paper's batch 2048 on a GPU, the cpu profile otherwise."""
+    return "paper" if device == "cuda" else "cpu"
+
 
 SECTIONS = ("common", "replay", "actor", "learner", "train")
 
@@ -133,8 +142,10 @@ class ReplayConfig(ServiceConfig):
     """HER 'future' ratio k: a goal is relabelled with probability 1 - 1/(1+k)."""
     reward_noise: float = 0.0
     """Noise experiment: uniform noise in [-x, x] added to every reward read."""
-    samples_per_insert: float = 40 * 2048 / 50
-    """Rate limiter target: sampled transitions per inserted transition (paper: 40 batches/episode)."""
+    updates_per_episode: float = 40.0
+    """Rate limiter target: learner updates (batches of `batch_size`) per inserted episode (paper: 40)."""
+    batch_size: int = 2048
+    """The learner's batch size (the limiter counts sampled transitions: updates_per_episode * batch_size per episode)."""
     min_size_to_sample: int = 1000
     """Stored transitions before the first sample is served."""
     error_buffer: float | None = None
@@ -157,8 +168,10 @@ class ReplayConfig(ServiceConfig):
     def validate(self) -> None:
         super().validate()
         _check_env(self.env)
-        _positive(self, "capacity", "max_batch_size", "max_payload_bytes")
-        _non_negative(self, "her_k", "reward_noise", "samples_per_insert", "min_size_to_sample")
+        _positive(self, "capacity", "max_batch_size", "max_payload_bytes", "batch_size")
+        _non_negative(self, "her_k", "reward_noise", "updates_per_episode", "min_size_to_sample")
+        if self.batch_size > self.max_batch_size:
+            raise ConfigError(f"batch_size {self.batch_size} exceeds max_batch_size {self.max_batch_size}")
         for path in self.load:
             if not Path(path).is_file():
                 raise ConfigError(f"--load: no such MCAP file: {path}")
@@ -166,6 +179,10 @@ class ReplayConfig(ServiceConfig):
             check_chunk(self.id, "replay id")
         except KeyNameError as err:
             raise ConfigError(str(err)) from None
+
+    def samples_per_insert(self, episode_steps: int) -> float:
+        """The limiter's target in sampled transitions per inserted transition."""
+        return self.updates_per_episode * self.batch_size / episode_steps
 
 
 @dataclass
@@ -180,6 +197,8 @@ class ActorConfig(ServiceConfig):
     """Number of env worker processes."""
     seed: int = 0
     """Base seed; worker `slot` uses seed + slot."""
+    seed_stream: int = 0
+    """Extra seed entropy: a branched run uses its start epoch, so its actors do not replay the prefix's episodes."""
     id_prefix: str | None = None
     """Actor ids are <id_prefix>-<slot> (default: this host's name)."""
     action_noise: float = 0.2
@@ -195,7 +214,7 @@ class ActorConfig(ServiceConfig):
         super().validate()
         _check_env(self.env)
         _positive(self, "n", "max_restart_backoff_s")
-        _non_negative(self, "action_noise", "obs_noise", "seed")
+        _non_negative(self, "action_noise", "obs_noise", "seed", "seed_stream")
         if not 0.0 <= self.random_eps <= 1.0:
             raise ConfigError(f"random_eps must be in [0, 1], got {self.random_eps}")
         if self.id_prefix is not None:
@@ -227,6 +246,8 @@ class LearnerConfig(ServiceConfig):
     """Method of the paper's table: dense, sparse, d2s, d2s-recompute, d2s-reset, d2sr."""
     dense_reward: DenseReward = "r3"
     """Dense reward before the switch (must match the replay's)."""
+    target_clip: TargetClipMode = "reward"
+    """TD target clip: `reward` each row's own reward's return range, `sparse` all to [-1/(1-gamma), 0] (the authors' code), `none`."""
     device: Literal["cpu", "cuda"] = "cpu"
     """Torch device of the networks."""
     torch_threads: int | None = None
@@ -275,10 +296,14 @@ class LearnerConfig(ServiceConfig):
     """Run directory for checkpoints, metrics.csv, TensorBoard (default: runs/<run>)."""
     resume: bool = False
     """Continue from the checkpoint in the run directory."""
+    branch_from: Path | None = None
+    """Start from this prefix run's checkpoint (its networks, normalisers, counters, RNG) instead of from scratch: a branch at the switch. --resume wins once this run has its own checkpoint."""
 
     def validate(self) -> None:
         super().validate()
         _check_env(self.env)
+        if self.branch_from is not None and not (Path(self.branch_from) / "checkpoint.pt").is_file():
+            raise ConfigError(f"--branch-from {self.branch_from}: no checkpoint.pt there (not a finished prefix run)")
         _positive(self, "epochs", "episodes_per_epoch", "batch_size", "policy_delay", "weights_every", "prefetch")
         _positive(self, "actor_lr", "critic_lr", "norm_eps", "norm_clip", "eval_timeout_s")
         _non_negative(self, "switch_epoch", "eval_episodes", "target_noise", "target_noise_clip", "action_l2")
@@ -415,8 +440,11 @@ def parse_args(cls: type[C], argv: Sequence[str] | None = None, *, prog: str, de
     argv = list(sys.argv[1:] if argv is None else argv)
     description = description or cls.__doc__
     first = tyro.cli(cls, args=argv, prog=prog, description=description)
+    profile = first.profile
+    if profile == "auto":
+        profile = auto_profile(str(getattr(first, "device", "cpu")))
     try:
-        defaults = resolve(cls, profile=first.profile, config_file=first.config)
+        defaults = resolve(cls, profile=profile, config_file=first.config)
         cfg = tyro.cli(cls, default=defaults, args=argv, prog=prog, description=description)
         cfg.validate()
     except ConfigError as err:

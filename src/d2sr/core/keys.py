@@ -113,3 +113,11 @@ class Keys:
         if len(parts) == 4 and parts[:3] == [PREFIX, self.run, "episodes"]:
             return parts[3]
         return None
+
+    def as_own_episode_key(self, logged_key: str) -> str:
+        """An episodes key logged by any run (a branch loads its prefix's log) as this run's key;
+        anything else is returned unchanged, for the replay to reject."""
+        parts = logged_key.split("/")
+        if len(parts) == 4 and parts[0] == PREFIX and parts[2] == "episodes":
+            return self.episodes(parts[3])
+        return logged_key

@@ -14,7 +14,7 @@ class SampleRequest(_message.Message):
     def __init__(self, batch_size: _Optional[int] = ...) -> None: ...
 
 class SampleBatch(_message.Message):
-    __slots__ = ("observation", "action", "reward", "next_observation", "goal", "next_achieved_goal", "relabeled", "phase", "phase_epoch", "inserted_episodes", "inserted_transitions")
+    __slots__ = ("observation", "action", "reward", "next_observation", "goal", "next_achieved_goal", "relabeled", "phase", "phase_epoch", "inserted_episodes", "inserted_transitions", "reward_phase")
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
     ACTION_FIELD_NUMBER: _ClassVar[int]
     REWARD_FIELD_NUMBER: _ClassVar[int]
@@ -26,6 +26,7 @@ class SampleBatch(_message.Message):
     PHASE_EPOCH_FIELD_NUMBER: _ClassVar[int]
     INSERTED_EPISODES_FIELD_NUMBER: _ClassVar[int]
     INSERTED_TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
+    REWARD_PHASE_FIELD_NUMBER: _ClassVar[int]
     observation: _tensor_pb2.Tensor
     action: _tensor_pb2.Tensor
     reward: _tensor_pb2.Tensor
@@ -37,7 +38,8 @@ class SampleBatch(_message.Message):
     phase_epoch: int
     inserted_episodes: int
     inserted_transitions: int
-    def __init__(self, observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., action: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., reward: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., next_observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., goal: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., next_achieved_goal: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., relabeled: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., phase_epoch: _Optional[int] = ..., inserted_episodes: _Optional[int] = ..., inserted_transitions: _Optional[int] = ...) -> None: ...
+    reward_phase: _tensor_pb2.Tensor
+    def __init__(self, observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., action: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., reward: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., next_observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., goal: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., next_achieved_goal: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., relabeled: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., phase_epoch: _Optional[int] = ..., inserted_episodes: _Optional[int] = ..., inserted_transitions: _Optional[int] = ..., reward_phase: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ...) -> None: ...
 
 class SetPhase(_message.Message):
     __slots__ = ("phase", "recompute")

@@ -1,15 +1,20 @@
-"""`d2sr experiment` runs every (variant, seed), keeps finished runs when run again, and
-`d2sr plot` draws the comparison."""
+"""`d2sr experiment`: the paper's tables as plans (--dry-run), branching at the switch, parallel
+runs here and through submitit's local executor, kept finished runs, the figure and report."""
 
 from __future__ import annotations
 
+import csv
+import json
+import re
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import yaml
-from support import free_port
+
+from d2sr.cli.experiment import EXPERIMENTS, ExperimentConfig, plan
+from d2sr.core.config import parse_args
 
 BIN = Path(sys.executable).parent
 TINY = """
@@ -23,35 +28,148 @@ updates_per_episode = 6.25  # 4 sampled transitions per inserted one at batch 32
 [replay]
 min_size_to_sample = 100
 """
+LINE = re.compile(
+    r"^run=(?P<run>\S+) method=(?P<method>\S+) dense_reward=(?P<dense_reward>r[1-4]) noise=(?P<noise>\S+) "
+    r"seed=(?P<seed>\d+) epochs=(?P<epochs>\d+)( branch_from=(?P<branch_from>\S+))?$"
+)
 
 
-def d2sr(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+def d2sr(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     return subprocess.run([str(BIN / "d2sr"), *args], capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.mark.slow
-def test_noise_experiment_runs_resumes_and_plots(tmp_path: Path) -> None:
+def dry_run(*args: str) -> list[dict[str, str]]:
+    out = d2sr("experiment", *args, "--dry-run")
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.strip().splitlines()
+    parsed = [LINE.match(line) for line in lines]
+    assert all(parsed), lines
+    return [m.groupdict() for m in parsed if m]
+
+
+def test_noise_dry_run_is_fig5_with_five_seeds_and_branches() -> None:
+    runs = dry_run("noise")
+    assert len(runs) == 5 * 5  # per seed: one prefix, Dense, D2S, D2SR with noise, Dense without
+    assert {r["seed"] for r in runs} == {"0", "1", "2", "3", "4"}
+    for seed in range(5):
+        mine = {Path(r["run"]).name: r for r in runs if r["seed"] == str(seed)}
+        prefix = f"runs/noise/prefix-s{seed}"
+        assert mine[f"prefix-s{seed}"] == {
+            "run": prefix, "method": "dense", "dense_reward": "r2", "noise": "0.01", "seed": str(seed),
+            "epochs": "150", "branch_from": None,
+        }  # fmt: skip
+        for label, m in (("dense", "dense"), ("d2s", "d2s"), ("d2sr", "d2sr")):
+            run = mine[f"{label}-s{seed}"]
+            assert (run["method"], run["noise"], run["epochs"], run["branch_from"]) == (m, "0.01", "300", prefix)
+        alone = mine[f"no-noise-s{seed}"]  # nothing to share: trained from scratch
+        assert (alone["method"], alone["noise"], alone["dense_reward"], alone["branch_from"]) == (
+            "dense",
+            "0",
+            "r2",
+            None,
+        )
+
+
+@pytest.mark.parametrize(
+    ("name", "methods"),
+    [
+        ("baselines", {"dense", "sparse", "d2s", "d2sr"}),
+        ("ablation", {"d2s", "d2s-recompute", "d2s-reset", "d2sr"}),
+        ("dense-rewards", {"d2sr", "sparse"}),
+    ],
+)
+def test_each_table_is_the_papers(name: str, methods: set[str]) -> None:
+    runs = dry_run(name, "--seeds", "1")
+    own = [r for r in runs if not Path(r["run"]).name.startswith("prefix")]
+    assert {r["method"] for r in own} == methods
+    assert all(r["branch_from"] is None for r in own if r["method"] == "sparse")
+    if name == "dense-rewards":  # each dense reward has one D2SR: no prefix to share, all from scratch
+        assert len(own) == len(runs) == 5 and not any(r["branch_from"] for r in runs)
+        assert {r["dense_reward"] for r in own if r["method"] == "d2sr"} == {"r1", "r2", "r3", "r4"}
+    else:
+        assert all(Path(r["branch_from"]).name == "prefix-s0" for r in own if r["method"] != "sparse")
+
+
+def test_no_branch_trains_every_run_from_scratch() -> None:
+    runs = dry_run("baselines", "--seeds", "2", "--no-branch")
+    assert len(runs) == 8 and not any(r["branch_from"] for r in runs)
+    assert not any(Path(r["run"]).name.startswith("prefix") for r in runs)
+
+
+def test_plan_covers_every_variant_of_every_table() -> None:
+    for name, experiment in EXPERIMENTS.items():
+        cfg = parse_args(ExperimentConfig, ["--experiment", name, "--seeds", "2", "--seed", "3"], prog="t")
+        names = {r.name for r in plan(cfg)}
+        assert {f"{v.label}-s{s}" for v in experiment.variants for s in (3, 4)} <= names
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--parallel", "0"], "parallel must be > 0"),
+        (["--resume", "runs/x"], "resumes and branches its runs itself"),
+        (["--switch-epoch", "300"], "branching needs 0 < switch_epoch < epochs"),
+        (["--seeds", "0"], "seeds must be > 0"),
+    ],
+)
+def test_bad_arguments_fail_before_anything_starts(tmp_path: Path, args: list[str], message: str) -> None:
+    out = d2sr("experiment", "baselines", "--runs-dir", str(tmp_path), *args)
+    assert out.returncode == 2 and message in out.stderr, out.stderr
+    assert not any(tmp_path.iterdir())
+
+
+def first_row(run_dir: Path) -> dict[str, str]:
+    with open(run_dir / "metrics.csv", newline="") as f:
+        return next(csv.DictReader(f))
+
+
+def tiny_args(tmp_path: Path, *extra: str) -> list[str]:
     settings = tmp_path / "tiny.toml"
     settings.write_text(TINY)
-    args = ["noise", "--seeds", "1", "--env", "FetchReach-v4", "--epochs", "2", "--switch-epoch", "1",
-            "--actors", "1", "--runs-dir", str(tmp_path), "--config", str(settings), "--no-multicast",
-            "--hub", f"tcp/127.0.0.1:{free_port()}"]  # fmt: skip
+    return ["--env", "FetchReach-v4", "--epochs", "2", "--switch-epoch", "1", "--actors", "1",
+            "--runs-dir", str(tmp_path), "--config", str(settings), "--no-multicast", *extra]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_baselines_two_seeds_in_parallel_branch_from_one_prefix_and_report(tmp_path: Path) -> None:
+    args = ["baselines", "--seeds", "2", "--parallel", "2", *tiny_args(tmp_path)]
     first = d2sr("experiment", *args)
     assert first.returncode == 0, first.stdout + first.stderr
-    root = tmp_path / "noise"
-    for name, noise in (("d2sr-s0", 0.0), ("d2sr-noise-s0", 0.01)):
-        config = yaml.safe_load((root / name / "config.yaml").read_text())
-        assert config["train"]["noise"] == noise and config["actor"]["obs_noise"] == noise
-        assert config["replay"]["reward_noise"] == noise and config["train"]["method"] == "d2sr"
-        assert len((root / name / "metrics.csv").read_text().splitlines()) == 3  # header + 2 epochs
-    assert (root / "noise.png").read_bytes()[:4] == b"\x89PNG"
+    root = tmp_path / "baselines"
+    for seed in (0, 1):
+        prefix = root / f"prefix-s{seed}"
+        branches = {m: root / f"{m}-s{seed}" for m in ("dense", "d2s", "d2sr")}
+        starts = {m: json.loads((d / "branch.json").read_text()) for m, d in branches.items()}
+        # Every branch starts from the identical buffer, networks and normaliser of its prefix.
+        assert len({(s["replay_episodes"], s["weights_sha256"], s["normalizer_sha256"]) for s in starts.values()}) == 1
+        assert starts["d2sr"]["replay_episodes"] > 0 and starts["d2sr"]["epoch"] == 1
+        assert Path(starts["d2s"]["branch_from"]) == prefix
+        # Their first own epoch is the one after the switch, and their settings differ only by method.
+        configs = {m: yaml.safe_load((d / "config.yaml").read_text()) for m, d in branches.items()}
+        for m, d in branches.items():
+            assert first_row(d)["epoch"] == "2"
+            train = {k: v for k, v in configs[m]["train"].items() if k not in ("run", "method")}
+            assert train == {k: v for k, v in configs["d2sr"]["train"].items() if k not in ("run", "method")}
+        assert first_row(branches["d2sr"])["phase"] == "sparse" and first_row(branches["dense"])["phase"] == "dense"
+        assert "branch_from" not in (yaml.safe_load((root / f"sparse-s{seed}" / "config.yaml").read_text())["train"])
+        assert first_row(root / f"sparse-s{seed}")["epoch"] == "1"
+    assert (root / "baselines.png").read_bytes()[:4] == b"\x89PNG"
+    report = (root / "report.md").read_text()
+    assert "D2SR" in report and "Sparse" in report
 
     again = d2sr("experiment", *args)
     assert again.returncode == 0, again.stderr
-    assert again.stdout.count("finished, kept") == 2
+    assert again.stdout.count("finished, kept") == 10  # 2 prefixes + 8 runs
 
-    out = tmp_path / "cmp.png"
-    plotted = d2sr("plot", str(root / "d2sr-s0"), str(root / "d2sr-noise-s0"), "--label-by", "noise", "--out", str(out))
-    assert plotted.returncode == 0, plotted.stderr
-    assert "D2SR (1 seeds)" in plotted.stdout and "D2SR + noise (1 seeds)" in plotted.stdout
-    assert out.read_bytes()[:4] == b"\x89PNG"
+
+@pytest.mark.slow
+def test_submitit_local_executor_runs_the_slurm_path(tmp_path: Path) -> None:
+    args = ["ablation", "--seeds", "1", "--launcher", "submitit-local", *tiny_args(tmp_path)]
+    out = d2sr("experiment", *args)
+    assert out.returncode == 0, out.stdout + out.stderr
+    root = tmp_path / "ablation"
+    assert out.stdout.count("submitted as job") == 5  # the prefix, then its four branches
+    for label in ("d2s", "d2s-recompute", "d2s-reset", "d2sr"):
+        assert (root / f"{label}-s0" / "branch.json").is_file()
+        assert first_row(root / f"{label}-s0")["epoch"] == "2"
+    assert (root / "report.md").is_file() and (root / "submitit").is_dir()

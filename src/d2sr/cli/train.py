@@ -5,6 +5,7 @@ router); everything lands in runs/<name>/."""
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import logging
 import math
 import os
@@ -285,6 +286,10 @@ def train(cfg: TrainConfig) -> int:
         )
         return 2
     (run_dir / "logs").mkdir(parents=True, exist_ok=True)
+    lock = _lock(run_dir)
+    if lock is None:
+        print(f"d2sr train: {run_dir} is in use by another d2sr train; wait for it or stop it first", file=sys.stderr)
+        return 2
     services = service_configs(cfg, resuming=resuming)
     config_path = write_run_config(cfg, services)
 
@@ -349,6 +354,18 @@ def train(cfg: TrainConfig) -> int:
             f"results in {run_dir}"
         )
     return 0 if stopping.is_set() else code
+
+
+def _lock(run_dir: Path) -> Any:
+    """An exclusive lock on the run directory for this process's life (None if another holds
+    it), so two commands never train into one run."""
+    handle = open(run_dir / ".lock", "a")  # noqa: SIM115 - held until the process exits
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        return None
+    return handle
 
 
 def _done_so_far(metrics_csv: Path) -> tuple[int, int]:

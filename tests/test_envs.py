@@ -16,9 +16,9 @@ def test_specs_match_the_real_envs(env_id: str) -> None:
     assert env.action_space.shape == (spec.act_dim,)
     assert env.spec.max_episode_steps == spec.episode_steps
     assert env.unwrapped.distance_threshold == spec.distance_threshold
-    # observation[0:3] is the gripper; FetchReach's achieved goal is the gripper itself.
+    # spec.gripper are the gripper's columns; FetchReach's achieved goal is the gripper itself.
     grip = env.unwrapped._utils.get_site_xpos(env.unwrapped.model, env.unwrapped.data, "robot0:grip")
-    np.testing.assert_allclose(obs["observation"][:3], grip, atol=1e-6)
+    np.testing.assert_allclose(obs["observation"][slice(*spec.gripper)], grip, atol=1e-6)
     assert spec.has_object == (not np.allclose(obs["achieved_goal"], grip))
     env.close()
 

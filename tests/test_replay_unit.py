@@ -145,16 +145,28 @@ def test_storage_fifo_evicts_whole_episodes_oldest_first() -> None:
     assert storage.inserted_episodes == 5 and storage.evicted_episodes == 2
     kept = sorted(int(storage.observation[s, 0, 0]) for s in range(3))
     assert kept == [2, 3, 4]
-    assert [int(storage.observation[s, 0, 0]) for s in storage.oldest_first()] == [2, 3, 4]
+    assert [int(storage.observation[s, 0, 0]) for s in range(3)] == [3, 4, 2]  # a ring: 3 and 4 overwrote 0 and 1
 
 
-def test_storage_state_dict_round_trip() -> None:
-    shapes = Shapes(steps=3, obs_dim=2, goal_dim=1, act_dim=1)
-    a = EpisodeStorage(9, shapes)
-    a.add(np.ones((4, 2)), np.ones((4, 1)), np.ones((3, 1)), np.ones((3, 1)), np.ones(3), SPARSE)
-    b = EpisodeStorage(9, shapes)
-    b.load_state_dict(a.state_dict())
-    assert b.episodes == 1 and b.phase[0] == SPARSE and np.array_equal(a.observation, b.observation)
+def test_storage_gather_reads_steps_t_and_t_plus_1_of_each_slot() -> None:
+    storage = _coded_storage(4)
+    ep, t = np.array([0, 3, 3, 1, 2]), np.array([0, 49, 7, 7, 30])
+    tr = storage.gather(ep, t)
+    np.testing.assert_array_equal(tr.observation, storage.observation[ep, t])
+    np.testing.assert_array_equal(tr.action, storage.action[ep, t])
+    np.testing.assert_array_equal(tr.desired_goal, storage.desired_goal[ep, t])
+    np.testing.assert_array_equal(tr.next_observation, storage.observation[ep, t + 1])
+    np.testing.assert_array_equal(tr.next_achieved_goal, storage.achieved_goal[ep, t + 1])
+    assert tr.phase.dtype == np.uint8 and np.array_equal(tr.phase, storage.phase[ep])
+    np.testing.assert_array_equal(storage.gather_achieved_goals(ep, t + 1), storage.achieved_goal[ep, t + 1])
+    tr.desired_goal[:] = -9.0  # a fresh gather: writing to it leaves the storage alone
+    assert (storage.desired_goal != -9.0).all()
+
+
+def stored_phases(storage: EpisodeStorage) -> dict[int, int]:
+    """How many stored episodes are rewarded with each phase."""
+    values, counts = np.unique(storage.phase[: storage.episodes], return_counts=True)
+    return {int(v): int(c) for v, c in zip(values, counts, strict=True)}
 
 
 def test_fetchpush_bytes_per_transition_within_15_percent_of_raw() -> None:
@@ -264,6 +276,27 @@ def test_rewards_on_read_match_independent_formula(env_id: str, name: str) -> No
             assert set(np.unique(b["reward"])) == {-1.0, 0.0}
 
 
+def test_sampler_takes_gripper_columns_and_threshold_from_the_env_facts() -> None:
+    """Rewards on read use the storage's gripper columns and success distance (from the EnvSpec),
+    not a fixed observation[:, 0:3] and 5 cm."""
+    shapes = Shapes(steps=4, obs_dim=6, goal_dim=3, act_dim=1, gripper=(2, 5), distance_threshold=0.3)
+    storage = EpisodeStorage(4 * 8, shapes)
+    rng = np.random.default_rng(8)
+    for _ in range(8):
+        obs = rng.normal(0, 0.3, (5, 6))
+        storage.add(obs, rng.normal(0, 0.3, (5, 3)), rng.normal(0, 0.3, (4, 3)), np.zeros((4, 1)), np.zeros(4), DENSE)
+    b = HerSampler("r2", her_k=4, seed=2).sample(storage, 2000)
+    np.testing.assert_allclose(
+        b.reward, independent_reward("r2", b.next_observation[:, 2:5], b.next_achieved_goal, b.goal, True), rtol=1e-5
+    )
+    storage.set_all_phases(SPARSE)
+    b = HerSampler("r2", her_k=4, seed=2).sample(storage, 2000)
+    d2 = np.linalg.norm(b.next_achieved_goal.astype(np.float64) - b.goal, axis=-1)
+    np.testing.assert_array_equal(b.reward, np.where(d2 > 0.3, -1.0, 0.0))
+    assert 0.05 < (b.reward == 0).mean() < 0.95  # both outcomes occur
+    assert not np.array_equal(b.reward, np.where(d2 > 0.05, -1.0, 0.0))  # 5 cm would reward otherwise
+
+
 def test_reward_noise_is_fresh_uniform_and_bounded() -> None:
     core = ReplayCore(replay_cfg(reward_noise=0.01, her_k=0))
     assert ingest(core, make_episode(random_arrays(np.random.default_rng(0))))
@@ -300,7 +333,7 @@ def test_d2s_keeps_old_rewards_d2sr_recomputes(recompute: bool) -> None:
     assert 0.3 < old.mean() < 0.7
     # Each row says which reward produced it: the learner clips its target to that reward's range.
     np.testing.assert_array_equal(b["reward_phase"], np.where(old & (not recompute), DENSE, SPARSE))
-    assert core.storage is not None and core.storage.phase_counts() == (
+    assert core.storage is not None and stored_phases(core.storage) == (
         {SPARSE: 8} if recompute else {DENSE: 4, SPARSE: 4}
     )
 
@@ -434,7 +467,7 @@ def test_every_bad_input_is_rejected_by_reason_and_touches_nothing() -> None:
     core = ReplayCore(replay_cfg(max_payload_bytes=200_000))
     rng = np.random.default_rng(1)
     assert ingest(core, make_episode(random_arrays(rng)))
-    before = core.storage.state_dict()
+    before = [a.copy() for a in (core.storage.records, core.storage.success, core.storage.phase)]
     expected: dict[str, int] = {}
     for reason, actor, payload in _bad_inputs():
         assert not core.ingest(core.keys.episodes(actor), payload), reason
@@ -442,8 +475,8 @@ def test_every_bad_input_is_rejected_by_reason_and_touches_nothing() -> None:
     assert not core.ingest("d2sr/other/episodes/a-0", make_episode(random_arrays(rng)).SerializeToString())
     expected["bad_key"] = 1
     assert dict(core.rejected) == expected
-    after = core.storage.state_dict()
-    assert all(np.array_equal(before[k], after[k]) for k in ("records", "success", "phase"))
+    after = (core.storage.records, core.storage.success, core.storage.phase)
+    assert all(np.array_equal(b, a) for b, a in zip(before, after, strict=True))
     assert core.storage.episodes == 1
     for payload in (b"\xff\xff", SampleRequest(batch_size=0).SerializeToString()):
         with pytest.raises(RequestError):
@@ -507,7 +540,7 @@ def test_mcap_log_round_trip_truncation_and_no_overwrite(tmp_path: Path) -> None
         replay_cfg(method="d2s", rate_limit=True, batch_size=50, updates_per_episode=2.0, min_size_to_sample=500)
     )
     core.load((cut,))
-    assert core.storage.episodes == 30 and core.storage.phase_counts() == {DENSE: 20, SPARSE: 10}
+    assert core.storage.episodes == 30 and stored_phases(core.storage) == {DENSE: 20, SPARSE: 10}
     # The limiter restarts at its neutral point: both sides may go, neither floods.
     assert core.limiter.diff == 2.0 * 500 and core.can_sample(256) and core.limiter.can_insert(core.stored_transitions)
     assert core.stats().inserted_episodes == 30 and core.stats().sampled_transitions == 0

@@ -10,7 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from d2sr.core.envs import make_env
+from d2sr.core.envs import env_spec, make_env
 from d2sr.core.rewards import REWARDS, distances, reward
 
 finite = st.floats(-3.0, 3.0, allow_nan=False, width=32)
@@ -67,6 +67,16 @@ def test_reach_has_no_object_distance(grip: np.ndarray, goal: np.ndarray) -> Non
     d1, d2 = distances(grip + 1.0, grip, goal, has_object=False)
     assert np.all(d1 == 0.0)
     np.testing.assert_allclose(reward("r2")(grip, grip, goal, has_object=False), -d2.astype(np.float32), rtol=1e-5)
+
+
+def test_sparse_threshold_is_the_env_specs() -> None:
+    grip = np.zeros((1, 3))
+    obj = np.array([[0.3, 0.4, 0.0]])
+    goal = obj + np.array([[0.0, 0.0, 0.08]])  # d2 = 0.08: outside Fetch's 5 cm, inside 10 cm
+    assert env_spec("FetchPush-v4").distance_threshold == 0.05
+    assert reward("sparse")(grip, obj, goal)[0] == -1.0
+    assert reward("sparse")(grip, obj, goal, threshold=0.1)[0] == 0.0
+    assert reward("r3")(grip, obj, goal, threshold=0.1)[0] == reward("r3")(grip, obj, goal)[0]  # dense: no threshold
 
 
 def test_empty_batch() -> None:

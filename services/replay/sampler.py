@@ -4,7 +4,8 @@ A transition (e, t) is drawn uniformly over the stored ones (every episode has T
 episode and step are drawn independently). With probability 1 - 1/(1+k) its goal is replaced
 by the achieved goal at t' uniform in [t+1, T] of the same episode (rows of achieved_goal are
 s_0 .. s_T). The reward is the one of the episode's stored phase (methods.reward_name),
-evaluated at s_{t+1}: gripper observation[t+1, 0:3], achieved goal achieved_goal[t+1].
+evaluated at s_{t+1}: the gripper columns of its observation (`EnvSpec.gripper`) and its
+achieved goal. The sampler only draws indices; the storage gathers the arrays (storage.py).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import numpy as np
 
 from d2sr.core.methods import reward_name
 from d2sr.core.rewards import reward
-from d2sr.replay.storage import EpisodeStorage
+from d2sr.replay.storage import EpisodeStorage, Shapes
 
 
 def relabel_probability(her_k: int) -> float:
@@ -70,51 +71,40 @@ class HerSampler:
         # t' uniform in [t+1, T]: t+1 + floor(u * (T - t)), T - t >= 1.
         future = t + 1 + (rng.random(batch_size) * (steps - t)).astype(np.int64)
         future = np.minimum(future, steps)  # u < 1 already ensures it; guards float rounding
-        # One gather per row kind from the packed records (see storage.py).
-        row = ep * (steps + 1) + t
-        now = np.take(storage.flat, row, axis=0)
-        nxt = np.take(storage.flat, row + 1, axis=0)
-        cols = storage.columns
-        obs_c, ag_c, g_c, a_c = (slice(*cols[k]) for k in ("observation", "achieved_goal", "desired_goal", "action"))
-        goal = now[:, g_c]
-        goal[relabeled] = np.take(storage.flat, ep[relabeled] * (steps + 1) + future[relabeled], axis=0)[:, ag_c]
-        next_obs = nxt[:, obs_c]
-        next_ag = nxt[:, ag_c]
-        phases = storage.phase[ep]
-        rewards = self.rewards(next_obs[:, 0:3], next_ag, goal, phases, storage.shapes.has_object)
+        tr = storage.gather(ep, t)
+        goal = tr.desired_goal  # a fresh gather: relabelled in place
+        goal[relabeled] = storage.gather_achieved_goals(ep[relabeled], future[relabeled])
+        shapes = storage.shapes
+        gripper = tr.next_observation[:, slice(*shapes.gripper)]
+        rewards = self.rewards(gripper, tr.next_achieved_goal, goal, tr.phase, shapes)
         if self.reward_noise > 0:
             rewards += rng.uniform(-self.reward_noise, self.reward_noise, size=batch_size).astype(np.float32)
         return Batch(
-            observation=now[:, obs_c],
-            action=now[:, a_c],
+            observation=tr.observation,
+            action=tr.action,
             reward=rewards,
-            next_observation=next_obs,
+            next_observation=tr.next_observation,
             goal=goal,
-            next_achieved_goal=next_ag,
+            next_achieved_goal=tr.next_achieved_goal,
             relabeled=relabeled,
-            reward_phase=phases.astype(np.uint8, copy=False),
+            reward_phase=tr.phase.astype(np.uint8, copy=False),
             episode=ep,
             step=t,
             future_step=np.where(relabeled, future, -1),
         )
 
     def rewards(
-        self, gripper: np.ndarray, achieved: np.ndarray, goal: np.ndarray, phases: np.ndarray, has_object: bool
+        self, gripper: np.ndarray, achieved: np.ndarray, goal: np.ndarray, phases: np.ndarray, shapes: Shapes
     ) -> np.ndarray:
-        """Reward of each row by the reward of its phase (float32)."""
+        """Reward of each row by the reward of its phase (float32), with the env's facts from `shapes`."""
+        env = {"has_object": shapes.has_object, "threshold": shapes.distance_threshold}
         present = np.unique(phases)
         if len(present) == 1:  # the common case: no masking copies
             fn = reward(reward_name(int(present[0]), self.dense_reward))
-            return fn(gripper, achieved, goal, has_object=has_object)
+            return fn(gripper, achieved, goal, **env)
         out = np.empty(len(phases), np.float32)
         for phase in present:
             rows = phases == phase
             fn = reward(reward_name(int(phase), self.dense_reward))
-            out[rows] = fn(gripper[rows], achieved[rows], goal[rows], has_object=has_object)
+            out[rows] = fn(gripper[rows], achieved[rows], goal[rows], **env)
         return out
-
-    def state_dict(self) -> dict[str, object]:
-        return {"rng": self.rng.bit_generator.state}
-
-    def load_state_dict(self, state: dict[str, object]) -> None:
-        self.rng.bit_generator.state = state["rng"]

@@ -22,6 +22,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import zenoh
 
@@ -47,6 +48,39 @@ class _Pending:
     since: float
 
 
+# The worker's events: what each Zenoh callback hands over (NamedTuples: cheap to build on the
+# callback thread, immutable once queued).
+
+
+class _EpisodeIn(NamedTuple):
+    key: str
+    payload: bytes
+
+
+class _SampleIn(NamedTuple):
+    query: zenoh.Query
+    payload: bytes
+    since: float
+    """time.monotonic() at arrival: a held query's wait and expiry count from here."""
+
+
+class _StatsIn(NamedTuple):
+    query: zenoh.Query
+
+
+class _PhaseIn(NamedTuple):
+    query: zenoh.Query
+    payload: bytes
+
+
+class _Tick(NamedTuple):
+    """Wakes the worker (a fast-path sample flipped the pause signal); carries nothing."""
+
+
+_Event = _EpisodeIn | _SampleIn | _StatsIn | _PhaseIn | _Tick
+_TICK = _Tick()
+
+
 def _payload(query: zenoh.Query) -> bytes:
     return query.payload.to_bytes() if query.payload is not None else b""
 
@@ -56,7 +90,7 @@ class ReplayServer:
         self.core = core
         self.session = session
         self.keys = core.keys
-        self._events: queue.Queue[tuple] = queue.Queue(QUEUE_SIZE)
+        self._events: queue.Queue[_Event] = queue.Queue(QUEUE_SIZE)
         self._pending: deque[_Pending] = deque()
         self._closing = threading.Event()
         self._last_flow = 0.0
@@ -65,13 +99,13 @@ class ReplayServer:
         self._declared: list = []
         self._core_lock = threading.Lock()
         """Held by whoever touches the core: the worker, or a sample callback on the fast path."""
-        self._queries: deque[tuple[zenoh.Query, bytes, float]] = deque()
+        self._queries: deque[_SampleIn] = deque()
         """Sample queries that found the core busy: served before the next queued event, so a
         flood of episodes cannot delay the learner (a batch needs no ordering against puts)."""
 
     # -- Zenoh side: copy and enqueue, never block long ----------------------------------
 
-    def _enqueue(self, event: tuple) -> None:
+    def _enqueue(self, event: _Event) -> None:
         # A full queue means the worker is behind: wait (backpressure through BLOCK
         # congestion control), but give up when shutting down.
         while not self._closing.is_set():
@@ -82,7 +116,7 @@ class ReplayServer:
                 continue
 
     def _on_episode(self, sample: zenoh.Sample) -> None:
-        self._enqueue(("episode", str(sample.key_expr), sample.payload.to_bytes()))
+        self._enqueue(_EpisodeIn(str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_sample(self, query: zenoh.Query) -> None:
         payload, since = _payload(query), time.monotonic()
@@ -107,18 +141,18 @@ class ReplayServer:
             if flips:  # the worker publishes the new pause signal (a put may block: not on this thread)
                 self._wake()
             return
-        self._queries.append((query, payload, since))
+        self._queries.append(_SampleIn(query, payload, since))
         self._wake()
 
     def _wake(self) -> None:
         with contextlib.suppress(queue.Full):  # a full queue: the worker is busy and ticks soon anyway
-            self._events.put_nowait(("tick",))
+            self._events.put_nowait(_TICK)
 
     def _on_stats(self, query: zenoh.Query) -> None:
-        self._enqueue(("stats", query))
+        self._enqueue(_StatsIn(query))
 
     def _on_phase(self, query: zenoh.Query) -> None:
-        self._enqueue(("phase", query, _payload(query)))
+        self._enqueue(_PhaseIn(query, _payload(query)))
 
     def declare(self) -> None:
         s = self.session
@@ -162,34 +196,32 @@ class ReplayServer:
 
     def _serve_queries(self) -> None:
         while self._queries:
-            query, payload, since = self._queries.popleft()
-            self._handle(("sample", query, payload, since))
+            self._handle(self._queries.popleft())
 
-    def _handle(self, event: tuple) -> None:
-        kind = event[0]
+    def _handle(self, event: _Event) -> None:
         try:
-            if kind == "episode":
-                self.core.ingest(event[1], event[2])
-            elif kind == "sample":
-                data = self._admit(event[1], event[2], event[3])
+            if isinstance(event, _EpisodeIn):
+                self.core.ingest(event.key, event.payload)
+            elif isinstance(event, _SampleIn):
+                data = self._admit(event.query, event.payload, event.since)
                 if data is not None:
-                    self._reply(event[1], self.keys.replay_sample, data)
+                    self._reply(event.query, self.keys.replay_sample, data)
                     self._update_flow()
-            elif kind == "tick":
+            elif isinstance(event, _Tick):
                 pass  # a fast-path sample will flip the pause signal: the loop's _tick publishes it
-            elif kind == "stats":
-                self._reply(event[1], self.keys.replay_stats, self.core.stats().SerializeToString())
-            elif kind == "phase":
+            elif isinstance(event, _StatsIn):
+                self._reply(event.query, self.keys.replay_stats, self.core.stats().SerializeToString())
+            elif isinstance(event, _PhaseIn):
                 try:
-                    stats = self.core.set_phase(event[2])
+                    stats = self.core.set_phase(event.payload)
                 except RequestError as err:
-                    self._reply_err(event[1], str(err))
+                    self._reply_err(event.query, str(err))
                 else:
-                    self._reply(event[1], self.keys.replay_phase, stats.SerializeToString())
+                    self._reply(event.query, self.keys.replay_phase, stats.SerializeToString())
                     self._update_flow()
         except Exception:
             # A bug must not take the replay down with its data; it is logged with its trace.
-            log.exception("replay: handling a %s event failed", kind)
+            log.exception("replay: handling a %s event failed", type(event).__name__)
 
     def _admit(self, query: zenoh.Query, payload: bytes, since: float) -> bytes | None:
         """A serialised SampleBatch to reply now, or None: refused (error replied) or held for
@@ -306,13 +338,13 @@ class ReplayServer:
             while self._pending:
                 self._reply_err(self._pending.popleft().query, "unavailable: the replay is shutting down")
             while self._queries:
-                self._reply_err(self._queries.popleft()[0], "unavailable: the replay is shutting down")
+                self._reply_err(self._queries.popleft().query, "unavailable: the replay is shutting down")
             while True:
                 try:
                     event = self._events.get_nowait()
                 except queue.Empty:
                     break
-                if event[0] == "episode":
-                    self.core.ingest(event[1], event[2])  # already received: keep it
-                elif event[0] != "tick":
-                    self._reply_err(event[1], "unavailable: the replay is shutting down")
+                if isinstance(event, _EpisodeIn):
+                    self.core.ingest(event.key, event.payload)  # already received: keep it
+                elif not isinstance(event, _Tick):
+                    self._reply_err(event.query, "unavailable: the replay is shutting down")

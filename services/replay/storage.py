@@ -9,22 +9,23 @@ The float arrays are column blocks of one packed array `records` [slots, T+1, ob
 (row T of g and a is padding): a sampled transition then reads two adjacent rows of one slot
 instead of touching four arrays in four places, which is what a large random gather pays for
 (TLB and cache misses; about 3x faster for B = 2048 from 1e6 transitions). The padding costs
-(goal_dim + act_dim) * 4 / T bytes per transition.
+(goal_dim + act_dim) * 4 / T bytes per transition. The layout is this module's alone: readers
+ask for (episode, step) pairs with `gather` and `gather_achieved_goals`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
-from d2sr.core.envs import EnvSpec
+from d2sr.core.envs import FETCH_DISTANCE_THRESHOLD, FETCH_GRIPPER, EnvSpec
 
 
 @dataclass(frozen=True)
 class Shapes:
-    """The per-episode shapes of one run."""
+    """The per-episode shapes of one run, and the env facts its rewards on read need (copied
+    from the EnvSpec by `of_env`; the defaults are every Fetch task's)."""
 
     steps: int
     obs_dim: int
@@ -32,15 +33,46 @@ class Shapes:
     act_dim: int
     has_object: bool = True
     env_id: str = ""
+    gripper: tuple[int, int] = FETCH_GRIPPER
+    distance_threshold: float = FETCH_DISTANCE_THRESHOLD
 
     @classmethod
     def of_env(cls, spec: EnvSpec) -> Shapes:
-        return cls(spec.episode_steps, spec.obs_dim, spec.goal_dim, spec.act_dim, spec.has_object, spec.env_id)
+        return cls(
+            spec.episode_steps,
+            spec.obs_dim,
+            spec.goal_dim,
+            spec.act_dim,
+            spec.has_object,
+            spec.env_id,
+            spec.gripper,
+            spec.distance_threshold,
+        )
 
     @property
     def raw_bytes_per_transition(self) -> int:
         """float32 (s_t, g_t, a_t, ag_t): what one transition carries without any overhead."""
         return 4 * (self.obs_dim + 2 * self.goal_dim + self.act_dim)
+
+
+@dataclass(frozen=True)
+class Transitions:
+    """Steps t and t+1 of B (episode, step) pairs, from two row gathers of the packed records.
+    Every array is a view of a fresh gather, so a reader may overwrite it (HER relabels the goal
+    in place)."""
+
+    observation: np.ndarray
+    """[B, obs_dim] s_t"""
+    action: np.ndarray
+    """[B, act_dim] a_t"""
+    desired_goal: np.ndarray
+    """[B, goal_dim] g_t"""
+    next_observation: np.ndarray
+    """[B, obs_dim] s_{t+1}"""
+    next_achieved_goal: np.ndarray
+    """[B, goal_dim] achieved goal of s_{t+1}"""
+    phase: np.ndarray
+    """[B] uint8: the RewardPhase each transition's episode is stored with."""
 
 
 class EpisodeStorage:
@@ -56,11 +88,13 @@ class EpisodeStorage:
         self.slots = slots
         t = shapes.steps
         o, g, a = shapes.obs_dim, shapes.goal_dim, shapes.act_dim
-        self.columns = {"observation": (0, o), "achieved_goal": (o, o + g), "desired_goal": (o + g, o + 2 * g)}
-        self.columns["action"] = (o + 2 * g, o + 2 * g + a)
+        self._obs = slice(0, o)
+        self._ag = slice(o, o + g)
+        self._goal = slice(o + g, o + 2 * g)
+        self._act = slice(o + 2 * g, o + 2 * g + a)
         self.records = np.zeros((slots, t + 1, o + 2 * g + a), np.float32)
-        self.flat = self.records.reshape(slots * (t + 1), -1)
-        """Row e * (T+1) + t is step t of slot e."""
+        self._flat = self.records.reshape(slots * (t + 1), -1)
+        """Row e * (T+1) + t is step t of slot e (`_rows`)."""
         self.observation = self.records[:, :, 0:o]
         self.achieved_goal = self.records[:, :, o : o + g]
         self.desired_goal = self.records[:, :t, o + g : o + 2 * g]
@@ -128,38 +162,26 @@ class EpisodeStorage:
         stored[:] = phase
         return changed
 
-    def phase_counts(self) -> dict[int, int]:
-        values, counts = np.unique(self.phase[: self._size], return_counts=True)
-        return {int(v): int(c) for v, c in zip(values, counts, strict=True)}
+    # -- reading: the layout stays here; callers pass slots and steps ------------------------
 
-    def oldest_first(self) -> np.ndarray:
-        """Slot indices of the stored episodes, oldest first."""
-        if self._size < self.slots:
-            return np.arange(self._size)
-        return (np.arange(self.slots) + self._next) % self.slots
+    def _rows(self, episode: np.ndarray, step: np.ndarray) -> np.ndarray:
+        return episode * (self.shapes.steps + 1) + step
 
-    def state_dict(self) -> dict[str, Any]:
-        """Everything needed to restore the storage (arrays are copies)."""
-        return {
-            "shapes": self.shapes,
-            "next": self._next,
-            "size": self._size,
-            "inserted_episodes": self.inserted_episodes,
-            "evicted_episodes": self.evicted_episodes,
-            **{name: a.copy() for name, a in zip(_ARRAY_NAMES, self._arrays(), strict=True)},
-        }
+    def gather(self, episode: np.ndarray, step: np.ndarray) -> Transitions:
+        """Transitions (s_t, a_t, g_t, s_{t+1}) of stored slots `episode` [B] at steps `step` [B]
+        in [0, T). Indices are not checked (the sampler draws them in range; this is its hot path)."""
+        rows = self._rows(episode, step)
+        now = np.take(self._flat, rows, axis=0)
+        nxt = np.take(self._flat, rows + 1, axis=0)
+        return Transitions(
+            observation=now[:, self._obs],
+            action=now[:, self._act],
+            desired_goal=now[:, self._goal],
+            next_observation=nxt[:, self._obs],
+            next_achieved_goal=nxt[:, self._ag],
+            phase=self.phase[episode],
+        )
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        if state["shapes"] != self.shapes:
-            raise ValueError(f"state of shapes {state['shapes']} does not fit storage of {self.shapes}")
-        for name, array in zip(_ARRAY_NAMES, self._arrays(), strict=True):
-            if state[name].shape != array.shape:
-                raise ValueError(f"{name}: shape {state[name].shape}, storage has {array.shape}")
-            array[...] = state[name]
-        self._next = int(state["next"])
-        self._size = int(state["size"])
-        self.inserted_episodes = int(state["inserted_episodes"])
-        self.evicted_episodes = int(state["evicted_episodes"])
-
-
-_ARRAY_NAMES = ("records", "success", "phase")
+    def gather_achieved_goals(self, episode: np.ndarray, step: np.ndarray) -> np.ndarray:
+        """[B, goal_dim] achieved goal of slots `episode` at steps `step` in [0, T] (a fresh array)."""
+        return np.take(self._flat, self._rows(episode, step), axis=0)[:, self._ag]

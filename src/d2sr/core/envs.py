@@ -7,10 +7,15 @@ from typing import Any
 
 import gymnasium as gym
 
+FETCH_GRIPPER: tuple[int, int] = (0, 3)
+"""Columns [start, stop) of the gripper position in every Fetch observation."""
+FETCH_DISTANCE_THRESHOLD = 0.05
+"""Fetch's `distance_threshold`: success (and the sparse reward's 0) within 5 cm of the goal."""
+
 
 @dataclass(frozen=True)
 class EnvSpec:
-    """Shapes and facts of one Fetch task."""
+    """Shapes and facts of one Fetch task: what the services and the rewards need to know."""
 
     env_id: str
     obs_dim: int
@@ -19,7 +24,11 @@ class EnvSpec:
     episode_steps: int
     has_object: bool
     """False for FetchReach: the reward's gripper-object distance d1 is then 0."""
-    distance_threshold: float = 0.05
+    distance_threshold: float = FETCH_DISTANCE_THRESHOLD
+    """Success distance of the achieved goal to the goal: the env's is_success and the sparse reward."""
+    gripper: tuple[int, int] = FETCH_GRIPPER
+    """Columns [start, stop) of the gripper position in the observation (the dense rewards' d1).
+    A tuple, not a slice: slices are not hashable before Python 3.12, and a frozen dataclass hashes."""
 
 
 # Checked against gymnasium-robotics 1.4.2; tests/test_envs.py compares with real envs.

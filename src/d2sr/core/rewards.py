@@ -1,8 +1,10 @@
 """The reward table of the D2SR paper (DESIGN §1), vectorised over a leading batch axis.
 
 Every reward is a function of the next state only: the gripper position, the achieved goal
-(object position) and the goal. With grip = observation[..., 0:3], obj = achieved goal and
-g = desired goal: d1 = ||grip - obj|| (0 for FetchReach, which has no object), d2 = ||obj - g||.
+(object position) and the goal. With grip = the gripper columns of the observation
+(`EnvSpec.gripper`), obj = achieved goal and g = desired goal: d1 = ||grip - obj|| (0 for
+FetchReach, which has no object), d2 = ||obj - g||. The sparse reward's threshold is the env's
+success distance, `EnvSpec.distance_threshold` (defined once, in d2sr.core.envs).
 """
 
 from __future__ import annotations
@@ -12,8 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-SPARSE_THRESHOLD = 0.05
-"""The env's own success distance (Fetch `distance_threshold`)."""
+from d2sr.core.envs import FETCH_DISTANCE_THRESHOLD
 
 Array = np.ndarray
 
@@ -24,14 +25,24 @@ class Reward:
 
     name: str
     formula: str
-    of_distances: Callable[[Array, Array], Array]
-    """(d1, d2) -> reward."""
+    of_distances: Callable[[Array, Array, float], Array]
+    """(d1, d2, threshold) -> reward; only the sparse reward uses the success threshold."""
     low: float
     high: float
 
-    def __call__(self, gripper: Array, achieved: Array, goal: Array, *, has_object: bool = True) -> Array:
+    def __call__(
+        self,
+        gripper: Array,
+        achieved: Array,
+        goal: Array,
+        *,
+        has_object: bool = True,
+        threshold: float = FETCH_DISTANCE_THRESHOLD,
+    ) -> Array:
+        """Reward of each row; `has_object` and `threshold` are the env spec's (every Fetch
+        task's threshold is the default)."""
         d1, d2 = distances(gripper, achieved, goal, has_object=has_object)
-        return self.of_distances(d1, d2).astype(np.float32, copy=False)
+        return self.of_distances(d1, d2, threshold).astype(np.float32, copy=False)
 
     def return_range(self, gamma: float) -> tuple[float, float]:
         """Bounds of the discounted return: the learner clips its TD target to them."""
@@ -49,21 +60,20 @@ def distances(gripper: Array, achieved: Array, goal: Array, *, has_object: bool 
 REWARDS: dict[str, Reward] = {
     r.name: r
     for r in (
-        Reward("r1", "-d2", lambda d1, d2: -d2, low=-np.inf, high=0.0),
-        Reward("r2", "-d1 - d2", lambda d1, d2: -d1 - d2, low=-np.inf, high=0.0),
-        Reward("r3", "(1 - tanh d1) + (1 - tanh d2)", lambda d1, d2: 2.0 - np.tanh(d1) - np.tanh(d2), 0.0, 2.0),
-        Reward("r4", "1 - d1 - d2", lambda d1, d2: 1.0 - d1 - d2, low=-np.inf, high=1.0),
+        Reward("r1", "-d2", lambda d1, d2, _: -d2, low=-np.inf, high=0.0),
+        Reward("r2", "-d1 - d2", lambda d1, d2, _: -d1 - d2, low=-np.inf, high=0.0),
+        Reward("r3", "(1 - tanh d1) + (1 - tanh d2)", lambda d1, d2, _: 2.0 - np.tanh(d1) - np.tanh(d2), 0.0, 2.0),
+        Reward("r4", "1 - d1 - d2", lambda d1, d2, _: 1.0 - d1 - d2, low=-np.inf, high=1.0),
         Reward(
             "sparse",
-            f"-1 if d2 > {SPARSE_THRESHOLD} else 0",
-            lambda d1, d2: -(d2 > SPARSE_THRESHOLD).astype(np.float64),
+            "-1 if d2 > threshold else 0",
+            lambda d1, d2, threshold: -(d2 > threshold).astype(np.float64),
             low=-1.0,
             high=0.0,
         ),
     )
 }
 DENSE_REWARDS: tuple[str, ...] = ("r1", "r2", "r3", "r4")
-DEFAULT_DENSE_REWARD = "r3"
 
 
 def reward(name: str) -> Reward:

@@ -23,7 +23,6 @@ The default error buffer is 4 episodes' worth of samples plus one largest batch,
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 
 def default_error_buffer(steps: int, samples_per_insert: float, max_batch_size: int) -> float:
@@ -120,11 +119,3 @@ class SampleToInsertRatio:
     @property
     def paused(self) -> bool:
         return self._paused
-
-    def state_dict(self) -> dict[str, Any]:
-        return {"inserted": self.inserted, "sampled": self.sampled, "paused": self._paused}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.inserted = int(state["inserted"])
-        self.sampled = int(state["sampled"])
-        self._paused = bool(state["paused"])

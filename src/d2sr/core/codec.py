@@ -38,13 +38,6 @@ class CodecError(ValueError):
         self.reason = reason
 
 
-def numpy_dtype(dtype: int) -> np.dtype:
-    try:
-        return _TO_NUMPY[dtype]
-    except KeyError:
-        raise ValueError(f"no numpy dtype for DType {dtype}") from None
-
-
 def encode(array: np.ndarray | Sequence[float], out: Tensor | None = None) -> Tensor:
     """A Tensor holding `array` (converted to little-endian C order). Fills `out` if given."""
     arr = np.asarray(array)

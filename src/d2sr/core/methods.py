@@ -36,7 +36,6 @@ METHODS: dict[str, Method] = {
         Method("d2sr", "D2SR", DENSE, switches=True, recompute=True, reset=True),
     )
 }
-DEFAULT_METHOD = "d2sr"
 
 
 def method(name: str) -> Method:

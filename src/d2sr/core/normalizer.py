@@ -81,9 +81,5 @@ class FrozenNormalizer:
             raise codec.CodecError(f"{field}.clip", f"must be > 0, got {state.clip}", "bad_value")
         return cls(mean, std, state.clip)
 
-    @classmethod
-    def identity(cls, dim: int) -> FrozenNormalizer:
-        return cls(np.zeros(dim, np.float32), np.ones(dim, np.float32), np.inf)
-
     def __call__(self, x: np.ndarray) -> np.ndarray:
         return np.clip((x - self.mean) / self.std, -self.clip, self.clip).astype(np.float32, copy=False)

@@ -14,6 +14,7 @@ from d2sr.core.envs import env_spec, make_env
 from d2sr.core.rewards import REWARDS, distances, reward
 
 finite = st.floats(-3.0, 3.0, allow_nan=False, width=32)
+FETCH = env_spec("FetchPush-v4").distance_threshold  # the threshold comes from the env spec
 
 
 def points(n: int):
@@ -34,13 +35,15 @@ def test_single_values_by_hand() -> None:
     grip = np.array([[0.0, 0.0, 0.0]])
     obj = np.array([[0.3, 0.4, 0.0]])  # d1 = 0.5
     goal = np.array([[0.3, 0.4, 0.12]])  # d2 = 0.12
-    assert reward("r1")(grip, obj, goal)[0] == pytest.approx(-0.12)
-    assert reward("r2")(grip, obj, goal)[0] == pytest.approx(-0.62)
-    assert reward("r3")(grip, obj, goal)[0] == pytest.approx(2 - math.tanh(0.5) - math.tanh(0.12), rel=1e-6)
-    assert reward("r4")(grip, obj, goal)[0] == pytest.approx(1 - 0.62)
-    assert reward("sparse")(grip, obj, goal)[0] == -1.0
+    assert reward("r1")(grip, obj, goal, threshold=FETCH)[0] == pytest.approx(-0.12)
+    assert reward("r2")(grip, obj, goal, threshold=FETCH)[0] == pytest.approx(-0.62)
+    assert reward("r3")(grip, obj, goal, threshold=FETCH)[0] == pytest.approx(
+        2 - math.tanh(0.5) - math.tanh(0.12), rel=1e-6
+    )
+    assert reward("r4")(grip, obj, goal, threshold=FETCH)[0] == pytest.approx(1 - 0.62)
+    assert reward("sparse")(grip, obj, goal, threshold=FETCH)[0] == -1.0
     near = obj + np.array([[0.0, 0.0, 0.049]])
-    assert reward("sparse")(grip, obj, near)[0] == 0.0
+    assert reward("sparse")(grip, obj, near, threshold=FETCH)[0] == 0.0
 
 
 @given(points(7), points(7), points(7))
@@ -55,7 +58,7 @@ def test_vectorised_matches_formulas(grip: np.ndarray, obj: np.ndarray, goal: np
         "sparse": np.where(d2 > 0.05, -1.0, 0.0),
     }
     for name, want in expected.items():
-        got = reward(name)(grip, obj, goal)
+        got = reward(name)(grip, obj, goal, threshold=FETCH)
         assert got.shape == (7,) and got.dtype == np.float32
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5, err_msg=name)
         r = REWARDS[name]
@@ -66,7 +69,9 @@ def test_vectorised_matches_formulas(grip: np.ndarray, obj: np.ndarray, goal: np
 def test_reach_has_no_object_distance(grip: np.ndarray, goal: np.ndarray) -> None:
     d1, d2 = distances(grip + 1.0, grip, goal, has_object=False)
     assert np.all(d1 == 0.0)
-    np.testing.assert_allclose(reward("r2")(grip, grip, goal, has_object=False), -d2.astype(np.float32), rtol=1e-5)
+    np.testing.assert_allclose(
+        reward("r2")(grip, grip, goal, has_object=False, threshold=FETCH), -d2.astype(np.float32), rtol=1e-5
+    )
 
 
 def test_sparse_threshold_is_the_env_specs() -> None:
@@ -74,15 +79,17 @@ def test_sparse_threshold_is_the_env_specs() -> None:
     obj = np.array([[0.3, 0.4, 0.0]])
     goal = obj + np.array([[0.0, 0.0, 0.08]])  # d2 = 0.08: outside Fetch's 5 cm, inside 10 cm
     assert env_spec("FetchPush-v4").distance_threshold == 0.05
-    assert reward("sparse")(grip, obj, goal)[0] == -1.0
+    assert reward("sparse")(grip, obj, goal, threshold=FETCH)[0] == -1.0
     assert reward("sparse")(grip, obj, goal, threshold=0.1)[0] == 0.0
-    assert reward("r3")(grip, obj, goal, threshold=0.1)[0] == reward("r3")(grip, obj, goal)[0]  # dense: no threshold
+    assert (
+        reward("r3")(grip, obj, goal, threshold=0.1)[0] == reward("r3")(grip, obj, goal, threshold=FETCH)[0]
+    )  # dense: no threshold
 
 
 def test_empty_batch() -> None:
     empty = np.zeros((0, 3), np.float32)
     for r in REWARDS.values():
-        assert r(empty, empty, empty).shape == (0,)
+        assert r(empty, empty, empty, threshold=FETCH).shape == (0,)
 
 
 def _rollout(env_id: str, steps: int = 120) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -106,9 +113,9 @@ def test_sparse_and_r1_equal_the_env_compute_reward() -> None:
     grip, achieved, goal = _rollout("FetchPush-v4")
     sparse_env = make_env("FetchPush-v4").unwrapped
     dense_env = make_env("FetchPush-v4", reward_type="dense").unwrapped
-    sparse = reward("sparse")(grip, achieved, goal)
+    sparse = reward("sparse")(grip, achieved, goal, threshold=FETCH)
     assert {0.0, -1.0} <= set(np.unique(sparse).tolist())
     np.testing.assert_array_equal(sparse, sparse_env.compute_reward(achieved, goal, {}))
     np.testing.assert_allclose(
-        reward("r1")(grip, achieved, goal), dense_env.compute_reward(achieved, goal, {}), rtol=1e-5
+        reward("r1")(grip, achieved, goal, threshold=FETCH), dense_env.compute_reward(achieved, goal, {}), rtol=1e-5
     )

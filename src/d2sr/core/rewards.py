@@ -14,8 +14,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from d2sr.core.envs import FETCH_DISTANCE_THRESHOLD
-
 Array = np.ndarray
 
 
@@ -36,11 +34,11 @@ class Reward:
         achieved: Array,
         goal: Array,
         *,
+        threshold: float,
         has_object: bool = True,
-        threshold: float = FETCH_DISTANCE_THRESHOLD,
     ) -> Array:
-        """Reward of each row; `has_object` and `threshold` are the env spec's (every Fetch
-        task's threshold is the default)."""
+        """Reward of each row. `threshold` and `has_object` are the env spec's
+        (`EnvSpec.distance_threshold`, `EnvSpec.has_object`): the table itself has no threshold."""
         d1, d2 = distances(gripper, achieved, goal, has_object=has_object)
         return self.of_distances(d1, d2, threshold).astype(np.float32, copy=False)
 

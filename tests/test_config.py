@@ -65,6 +65,7 @@ def test_train_profile_follows_the_device() -> None:
 
     assert parse_args(TrainConfig, [], prog="t").profile == "cpu"
     assert parse_args(TrainConfig, ["--profile", "paper"], prog="t").profile == "paper"
+    assert parse_args(TrainConfig, ["--profile", "auto"], prog="t").profile == "cpu"
     assert config.auto_profile("cuda") == "paper" and config.auto_profile("cpu") == "cpu"
 
 

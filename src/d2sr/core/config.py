@@ -446,6 +446,7 @@ def parse_args(cls: type[C], argv: Sequence[str] | None = None, *, prog: str, de
     try:
         defaults = resolve(cls, profile=profile, config_file=first.config)
         cfg = tyro.cli(cls, default=defaults, args=argv, prog=prog, description=description)
+        cfg = dataclasses.replace(cfg, profile=profile)  # an explicit `--profile auto` too: the one it stands for
         cfg.validate()
     except ConfigError as err:
         print(f"{prog}: error: {err}", file=sys.stderr)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from collections.abc import Callable
@@ -42,6 +43,11 @@ def test_status_then_switch_then_a_second_switch(
     assert any(line.startswith("replay ") and "phase dense" in line and "method d2sr/r3" in line for line in lines)
     assert any(line.startswith("learner ") and f"d2sr on {ENV}" in line for line in lines)
     assert any(line.startswith("actor    ops-0:") and "steps/s" in line for line in lines)
+    # What the replay received from the actor, and that none of its episodes went missing.
+    received = [line for line in lines if line.startswith("received ")]
+    assert len(received) == 1 and re.match(
+        r"received ops-0: [1-9][\d,]* episodes, 0 gaps, newest: restarts 0, index ", received[0]
+    ), status.stdout
 
     switched = d2sr("switch", "--run", run_name, *connect_args)
     assert switched.returncode == 0, switched.stderr
@@ -52,3 +58,20 @@ def test_status_then_switch_then_a_second_switch(
 
     after = d2sr("status", "--run", run_name, *connect_args)
     assert "(switched)" in after.stdout and "phase sparse" in after.stdout
+
+
+def test_status_lines_for_what_the_replay_received() -> None:
+    """Per actor, sorted: gaps are flagged as loss; out-of-order and restarted sequences appear
+    only when they happened; the "*" bucket of untracked ids has no sequence to show."""
+    from d2sr.cli.ops import received_lines
+    from d2sr.v1.replay_pb2 import ActorCounts, ReplayStats
+
+    stats = ReplayStats()
+    stats.actors["b-1"].CopyFrom(ActorCounts(episodes=1200, gaps=3, restarts=1, next_index=40, out_of_order=2))
+    stats.actors["a-0"].CopyFrom(ActorCounts(episodes=50, restarts=0, next_index=50))
+    stats.actors["*"].CopyFrom(ActorCounts(episodes=7))
+    assert received_lines(stats) == [
+        "received *: 7 episodes, 0 gaps",
+        "received a-0: 50 episodes, 0 gaps, newest: restarts 0, index 49",
+        "received b-1: 1,200 episodes, 3 gaps (episodes lost in transport), 2 out of order, newest: restarts 1, index 39",
+    ]

@@ -69,7 +69,7 @@ CONTRACT = {
         "env_id": (1, STR, False), "actor_id": (2, STR, False), "episode_index": (3, U64, False),
         "weights_version": (4, U64, False), "phase": (5, ENUM, False), "observation": (6, T, False),
         "achieved_goal": (7, T, False), "desired_goal": (8, T, False), "action": (9, T, False),
-        "is_success": (10, T, False),
+        "is_success": (10, T, False), "restarts": (14, U64, False),
     },
     replay_pb2.SampleRequest: {"batch_size": (1, U32, False)},
     replay_pb2.SampleBatch: {
@@ -82,6 +82,11 @@ CONTRACT = {
         "episodes": (1, U64, False), "transitions": (2, U64, False), "inserted_episodes": (3, U64, False),
         "sampled_transitions": (4, U64, False), "rejected": (5, MSG, True), "phase": (6, ENUM, False),
         "phase_epoch": (7, U64, False), "dense_reward": (8, STR, False), "method": (9, STR, False),
+        "actors": (23, MSG, True),
+    },
+    replay_pb2.ActorCounts: {
+        "episodes": (1, U64, False), "gaps": (2, U64, False), "restarts": (3, U64, False),
+        "next_index": (4, U64, False), "out_of_order": (5, U64, False), "sequence_restarts": (6, U64, False),
     },
     learner_pb2.ControlRequest: {"command": (1, STR, False)},
     learner_pb2.ControlReply: {
@@ -110,6 +115,9 @@ def test_enums_and_rejected_map() -> None:
     entry = replay_pb2.ReplayStats.DESCRIPTOR.fields_by_name["rejected"].message_type
     assert entry.GetOptions().map_entry
     assert (entry.fields_by_name["key"].type, entry.fields_by_name["value"].type) == (STR, U64)
+    actors = replay_pb2.ReplayStats.DESCRIPTOR.fields_by_name["actors"].message_type
+    assert actors.GetOptions().map_entry and actors.fields_by_name["key"].type == STR
+    assert actors.fields_by_name["value"].message_type is replay_pb2.ActorCounts.DESCRIPTOR
 
 
 def test_every_message_states_its_next_id() -> None:

@@ -436,3 +436,9 @@ def test_real_actor_episodes_rewarded_and_paused(
         np.testing.assert_allclose(arr["reward"], want, rtol=1e-5, atol=1e-5)
         assert np.allclose(arr["next_observation"][:, :3], arr["next_achieved_goal"])  # FetchReach: ag = grip
     wait_until(lambda: stats_of(hub, run_name).inserted_episodes > held, 30, "the actor to resume")
+    # Per-actor counts: every episode the worker sent arrived, in order (episode_index from 0).
+    stats = stats_of(hub, run_name)
+    assert len(stats.actors) == 1, stats.actors
+    (counts,) = stats.actors.values()
+    assert counts.episodes == stats.inserted_episodes and counts.next_index == counts.episodes
+    assert (counts.gaps, counts.out_of_order, counts.sequence_restarts, counts.restarts) == (0, 0, 0, 0)

@@ -24,6 +24,7 @@ from d2sr.core.episode_log import EpisodeLog, LoadResult, free_path, read_episod
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE, SPARSE
 from d2sr.replay.core import ReplayCore, RequestError
+from d2sr.replay.ledger import OVERFLOW_ID, ActorLedger, ActorSequence
 from d2sr.replay.rate_limiter import SampleToInsertRatio, default_error_buffer
 from d2sr.replay.sampler import HerSampler
 from d2sr.replay.storage import EpisodeStorage, Shapes
@@ -94,9 +95,13 @@ def coded_arrays(episode_id: int, env_id: str = "FetchPush-v4") -> dict[str, np.
 
 
 def make_episode(
-    arrays: dict[str, np.ndarray], env_id: str = "FetchPush-v4", actor_id: str = "a-0", index: int = 0
+    arrays: dict[str, np.ndarray],
+    env_id: str = "FetchPush-v4",
+    actor_id: str = "a-0",
+    index: int = 0,
+    restarts: int = 0,
 ) -> Episode:
-    ep = Episode(env_id=env_id, actor_id=actor_id, episode_index=index, phase=DENSE)
+    ep = Episode(env_id=env_id, actor_id=actor_id, episode_index=index, phase=DENSE, restarts=restarts)
     for name, array in arrays.items():
         encode(array, getattr(ep, name))
     return ep
@@ -494,6 +499,105 @@ def test_env_and_shapes_from_the_first_valid_episode() -> None:
     assert core.stats().env_id == "FetchReach-v4" and core.storage.shapes.obs_dim == 10
     assert not ingest(core, make_episode(random_arrays(rng)))
     assert core.rejected == {"wrong_env": 1}
+
+
+# -- per-actor counts: loss made visible -----------------------------------------------------
+
+
+def _ledger_of(*episodes: tuple[int, int]) -> ActorSequence:
+    """The counts of one actor after (restarts, episode_index) pairs arrived in this order."""
+    ledger = ActorLedger()
+    for restarts, index in episodes:
+        ledger.count("a-0", restarts, index)
+    return ledger.actors["a-0"]
+
+
+def test_ledger_in_order_across_worker_restarts_has_no_gaps() -> None:
+    seq = _ledger_of((0, 0), (0, 1), (0, 2), (1, 0), (1, 1), (3, 0))  # incarnation 2 sent nothing
+    assert seq == ActorSequence(episodes=6, gaps=0, restarts=3, next_index=1)
+
+
+def test_ledger_counts_skipped_indices_as_gaps() -> None:
+    assert _ledger_of((0, 0), (0, 3), (0, 4)).gaps == 2  # 1 and 2 never arrived
+    # A new incarnation whose first episodes are missing: its indices before the first received.
+    assert _ledger_of((0, 0), (1, 2)).gaps == 2
+    # The first episode the replay hears of is the baseline (say the replay itself restarted).
+    assert _ledger_of((2, 7), (2, 8)) == ActorSequence(episodes=2, gaps=0, restarts=2, next_index=9)
+
+
+def test_ledger_repeated_reordered_and_restarted_sequences() -> None:
+    # A repeat or a late episode: out of order, never a gap, the newest stays where it was.
+    seq = _ledger_of((0, 0), (0, 1), (0, 2), (0, 1), (0, 3))
+    assert (seq.gaps, seq.out_of_order, seq.next_index, seq.episodes) == (0, 1, 4, 5)
+    # A late episode that fills a gap leaves the gap counted (no per-index memory).
+    seq = _ledger_of((0, 0), (0, 2), (0, 1))
+    assert (seq.gaps, seq.out_of_order) == (1, 1)
+    # An older incarnation arriving late: out of order too.
+    assert _ledger_of((1, 0), (1, 1), (0, 5)).out_of_order == 1
+    # Index 0 behind the newest: the actor process restarted and counts from (0, 0) again.
+    seq = _ledger_of((0, 0), (0, 1), (2, 0), (2, 1), (0, 0), (0, 1))
+    assert (seq.gaps, seq.sequence_restarts, seq.out_of_order, seq.restarts, seq.next_index) == (0, 1, 0, 0, 2)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    lengths=st.lists(st.integers(0, 12), min_size=1, max_size=5),
+    drops=st.lists(st.booleans(), min_size=60, max_size=60),
+)
+def test_ledger_gaps_are_the_dropped_episodes_it_can_see(lengths: list[int], drops: list[bool]) -> None:
+    """Incarnations of `lengths` episodes, some dropped in transport: the gaps are the drops after
+    the first received episode that some later episode of the same incarnation reveals."""
+    sent = [(r, i) for r, n in enumerate(lengths) for i in range(n)]
+    delivered = [e for e, drop in zip(sent, drops, strict=False) if not drop] + sent[len(drops) :]
+    if not delivered:
+        return
+    first = delivered[0]
+    expected = 0
+    for r in range(len(lengths)):
+        mine = [i for rr, i in delivered if rr == r]
+        if mine:
+            start = first[1] if r == first[0] else 0
+            expected += sum(1 for i in range(start, max(mine)) if (r, i) not in delivered)
+    seq = _ledger_of(*delivered)
+    assert seq.gaps == expected and seq.episodes == len(delivered) and seq.out_of_order == 0
+
+
+def test_ledger_tracks_a_bounded_number_of_actor_ids() -> None:
+    ledger = ActorLedger(max_actors=2)
+    for actor in ("a", "b", "c", "d", "a"):
+        ledger.count(actor, 0, 5)
+    assert set(ledger.actors) == {"a", "b", OVERFLOW_ID}
+    assert ledger.actors[OVERFLOW_ID].episodes == 2 and ledger.actors["a"].out_of_order == 1
+
+
+def test_core_counts_wire_episodes_per_actor_not_logged_ones(tmp_path: Path) -> None:
+    core = ReplayCore(replay_cfg())
+    rng = np.random.default_rng(12)
+    for actor, restarts, index in (("a-0", 0, 0), ("a-0", 0, 1), ("a-1", 0, 0), ("a-0", 1, 0), ("a-1", 0, 3)):
+        assert ingest(core, make_episode(random_arrays(rng), actor_id=actor, index=index, restarts=restarts))
+    # Delivered but rejected afterwards: received (the transport did its part), counted by reason too.
+    bad = make_episode(random_arrays(rng, "FetchReach-v4"), env_id="FetchReach-v4", actor_id="a-1", index=4)
+    assert not ingest(core, bad) and core.rejected["wrong_env"] == 1
+    # Not attributable to an actor: counted as rejected only.
+    assert not core.ingest(
+        core.keys.episodes("a-2"), make_episode(random_arrays(rng), actor_id="a-0").SerializeToString()
+    )
+    assert not core.ingest(core.keys.episodes("a-2"), b"junk")
+    stats = core.stats()
+    assert set(stats.actors) == {"a-0", "a-1"}
+    a0, a1 = stats.actors["a-0"], stats.actors["a-1"]
+    assert (a0.episodes, a0.gaps, a0.restarts, a0.next_index) == (3, 0, 1, 1)
+    assert (a1.episodes, a1.gaps, a1.restarts, a1.next_index) == (3, 2, 0, 5)
+    # Logged episodes (--load) are not received on the wire: no counts.
+    log = EpisodeLog(tmp_path / "l.mcap", flush_interval_s=0.0)
+    for i in (0, 5):
+        ep = make_episode(random_arrays(rng), actor_id="a-9", index=i)
+        ep.stored_phase = DENSE
+        log.write(core.keys.episodes("a-9"), ep)
+    log.close()
+    loaded = ReplayCore(replay_cfg())
+    loaded.load((tmp_path / "l.mcap",))
+    assert loaded.storage is not None and loaded.storage.episodes == 2 and len(loaded.stats().actors) == 0
 
 
 # -- MCAP log ------------------------------------------------------------------------------

@@ -441,6 +441,7 @@ class Worker:
             weights_version=self.policy.version,
             phase=self.policy.phase,
         )
+        msg.restarts = self.restarts  # the incarnation: (restarts, episode_index) orders this worker's episodes
         self._publisher.put(msg.SerializeToString())
         with self._status_lock:
             self.episodes += 1

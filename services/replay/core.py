@@ -19,6 +19,7 @@ from d2sr.core.episode_log import EpisodeLog, LoadResult, read_episodes
 from d2sr.core.keys import Keys
 from d2sr.core.logs import RateLimitedLog
 from d2sr.core.methods import DENSE, SPARSE, method, phase_name
+from d2sr.replay.ledger import ActorLedger
 from d2sr.replay.rate_limiter import SampleToInsertRatio
 from d2sr.replay.sampler import HerSampler
 from d2sr.replay.storage import EpisodeStorage, Shapes
@@ -96,6 +97,8 @@ class ReplayCore:
         if cfg.env:
             self._set_env(env_spec(cfg.env))
         self.rejected: Counter[str] = Counter()
+        self.ledger = ActorLedger()
+        """Wire episodes and gaps per actor: a lost episode shows in the stats, not only as a shortfall."""
         self.sample_requests = 0
         self.sampled_transitions = 0
         self.started = time.monotonic()
@@ -141,6 +144,8 @@ class ReplayCore:
         if episode.actor_id != key_actor:
             self.reject("actor_mismatch", "episode of actor %r on the key of %r", episode.actor_id, key_actor)
             return False
+        if source == "wire":  # delivered, whatever validation says next; logged episodes were counted live
+            self._count_received(key_actor, int(episode.restarts), int(episode.episode_index))
         try:
             spec = env_spec(episode.env_id)
         except UnknownEnvError as err:
@@ -170,6 +175,21 @@ class ReplayCore:
             episode.stored_phase = phase  # type: ignore[assignment]
             self.record.write(key, episode)
         return True
+
+    def _count_received(self, actor: str, restarts: int, index: int) -> None:
+        last = self.ledger.actors.get(actor)
+        last_seen = (last.restarts, last.next_index - 1) if last is not None else (0, 0)
+        missing = self.ledger.count(actor, restarts, index)
+        if missing:
+            self.bad_input.warning(
+                "gap",
+                "%d episodes from %s never arrived: after (restarts %d, index %d) came (restarts %d, index %d)",
+                missing,
+                actor,
+                *last_seen,
+                restarts,
+                index,
+            )
 
     def load(self, paths: tuple[Path, ...]) -> None:
         """Preload MCAP logs; episodes keep their recorded stored_phase. A cut-off log loads up
@@ -305,4 +325,5 @@ class ReplayCore:
         )
         for reason, count in self.rejected.items():
             out.rejected[reason] = count
+        self.ledger.to_proto(out)
         return out

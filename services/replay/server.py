@@ -308,7 +308,8 @@ class ReplayServer:
         dt = max(now - t0, 1e-9)
         log.info(
             "replay: %d episodes / %d transitions stored (%d inserted, %d evicted), insert %.0f tr/s, "
-            "sample %.0f tr/s, %d waiting, paused=%s, phase %s (epoch %d), %.1f bytes/transition, rejected %s",
+            "sample %.0f tr/s, %d waiting, paused=%s, phase %s (epoch %d), %.1f bytes/transition, rejected %s, "
+            "%d actors sent, %d episodes missing (gaps)",
             stats.episodes,
             stats.transitions,
             stats.inserted_episodes,
@@ -321,6 +322,8 @@ class ReplayServer:
             stats.phase_epoch,
             stats.bytes_per_transition,
             dict(stats.rejected) or "none",
+            len(stats.actors),
+            sum(a.gaps for a in stats.actors.values()),
         )
         self._last_counts = (stats.inserted_transitions, stats.sampled_transitions, now)
         self._last_stats_log = now

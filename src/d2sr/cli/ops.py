@@ -113,6 +113,24 @@ def _ask(session: zenoh.Session, key: str, payload: bytes | None, timeout_s: flo
         return None
 
 
+def received_lines(stats: ReplayStats) -> list[str]:
+    """One line per actor the replay heard from: episodes received and the gaps in its sequence,
+    so a lost episode is on the screen, not only a shortfall somewhere."""
+    lines = []
+    for actor_id in sorted(stats.actors):
+        c = stats.actors[actor_id]
+        extra = "".join(
+            f", {n:,} {what}"
+            for n, what in ((c.out_of_order, "out of order"), (c.sequence_restarts, "sequence restarts"))
+            if n
+        )
+        lost = " (episodes lost in transport)" if c.gaps else ""
+        # next_index is 0 only for the "*" bucket of ids beyond the replay's limit: no sequence.
+        newest = f", newest: restarts {c.restarts}, index {c.next_index - 1:,}" if c.next_index else ""
+        lines.append(f"received {actor_id}: {c.episodes:,} episodes, {c.gaps:,} gaps{lost}{extra}{newest}")
+    return lines
+
+
 def status(cfg: OperatorConfig) -> int:
     keys = Keys(cfg.run)
     session = open_operator_session(cfg)
@@ -142,6 +160,7 @@ def status(cfg: OperatorConfig) -> int:
                 f"phase {phase_name(b.phase)} (epoch {b.phase_epoch}), method {b.method}/{b.dense_reward}, "
                 f"{rejected:,} rejected{', inserts paused' if b.inserts_paused else ''}"
             )
+            lines.extend(received_lines(b))
         elif "replay" in roles:
             lines.append("replay   alive, but its stats did not answer")
 
@@ -199,8 +218,9 @@ def status_cli(argv: list[str] | None = None) -> None:
         OperatorConfig,
         argv,
         prog="d2sr status",
-        description="One screen: which services are alive, replay size and rates, learner epoch, updates, "
-        "success and phase, actors and their steps/s.\n\nExamples:\n  d2sr status\n  d2sr status --run exp1",
+        description="One screen: which services are alive, replay size and rates, the episodes the replay "
+        "received from each actor and the gaps in each one's sequence, learner epoch, updates, success and phase, "
+        "actors and their steps/s.\n\nExamples:\n  d2sr status\n  d2sr status --run exp1",
     )
     setup_logging("warning")
     sys.exit(status(cfg))

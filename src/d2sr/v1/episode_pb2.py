@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from d2sr.v1 import tensor_pb2 as d2sr_dot_v1_dot_tensor__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15\x64\x32sr/v1/episode.proto\x12\x07\x64\x32sr.v1\x1a\x14\x64\x32sr/v1/tensor.proto\"\x8f\x03\n\x07\x45pisode\x12\x0e\n\x06\x65nv_id\x18\x01 \x01(\t\x12\x10\n\x08\x61\x63tor_id\x18\x02 \x01(\t\x12\x15\n\repisode_index\x18\x03 \x01(\x04\x12\x17\n\x0fweights_version\x18\x04 \x01(\x04\x12#\n\x05phase\x18\x05 \x01(\x0e\x32\x14.d2sr.v1.RewardPhase\x12$\n\x0bobservation\x18\x06 \x01(\x0b\x32\x0f.d2sr.v1.Tensor\x12&\n\rachieved_goal\x18\x07 \x01(\x0b\x32\x0f.d2sr.v1.Tensor\x12%\n\x0c\x64\x65sired_goal\x18\x08 \x01(\x0b\x32\x0f.d2sr.v1.Tensor\x12\x1f\n\x06\x61\x63tion\x18\t \x01(\x0b\x32\x0f.d2sr.v1.Tensor\x12#\n\nis_success\x18\n \x01(\x0b\x32\x0f.d2sr.v1.Tensor\x12\x18\n\x10\x63ollected_unix_s\x18\x0b \x01(\x01\x12\x0c\n\x04seed\x18\x0c \x01(\x04\x12*\n\x0cstored_phase\x18\r \x01(\x0e\x32\x14.d2sr.v1.RewardPhaseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15\x64\x32sr/v1/episode.proto\x12\x07\x64\x32sr.v1\x1a\x14\x64\x32sr/v1/tensor.proto\"\xa1\x03\n\x07\x45pisode\x12\x0e\n\x06\x65nv_id\x18\x01 \x01(\t\x12\x10\n\x08\x61\x63tor_id\x18\x02 \x01(\t\x12\x15\n\repisode_index\x18\x03 \x01(\x04\x12\x17\n\x0fweights_version\x18\x04 \x01(\x04\x12#\n\x05phase\x18\x05 \x01(\x0e\x32\x14.d2sr.v1.RewardPhase\x12$\n\x0bobservation\x18\x06 \x01(\x0b\x32\x0f.d2sr.v1.Tensor\x12&\n\rachieved_goal\x18\x07 \x01(\x0b\x32\x0f.d2sr.v1.Tensor\x12%\n\x0c\x64\x65sired_goal\x18\x08 \x01(\x0b\x32\x0f.d2sr.v1.Tensor\x12\x1f\n\x06\x61\x63tion\x18\t \x01(\x0b\x32\x0f.d2sr.v1.Tensor\x12#\n\nis_success\x18\n \x01(\x0b\x32\x0f.d2sr.v1.Tensor\x12\x18\n\x10\x63ollected_unix_s\x18\x0b \x01(\x01\x12\x0c\n\x04seed\x18\x0c \x01(\x04\x12*\n\x0cstored_phase\x18\r \x01(\x0e\x32\x14.d2sr.v1.RewardPhase\x12\x10\n\x08restarts\x18\x0e \x01(\x04\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,5 +33,5 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'd2sr.v1.episode_pb2', _glob
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_EPISODE']._serialized_start=57
-  _globals['_EPISODE']._serialized_end=456
+  _globals['_EPISODE']._serialized_end=474
 # @@protoc_insertion_point(module_scope)

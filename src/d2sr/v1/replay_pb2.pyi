@@ -50,7 +50,7 @@ class SetPhase(_message.Message):
     def __init__(self, phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., recompute: _Optional[bool] = ...) -> None: ...
 
 class ReplayStats(_message.Message):
-    __slots__ = ("episodes", "transitions", "inserted_episodes", "sampled_transitions", "rejected", "phase", "phase_epoch", "dense_reward", "method", "capacity_transitions", "evicted_episodes", "bytes_per_transition", "sample_waits", "sample_wait_s", "insert_pauses", "samples_per_insert", "min_size_to_sample", "env_id", "inserted_transitions", "sample_requests", "inserts_paused", "uptime_s")
+    __slots__ = ("episodes", "transitions", "inserted_episodes", "sampled_transitions", "rejected", "phase", "phase_epoch", "dense_reward", "method", "capacity_transitions", "evicted_episodes", "bytes_per_transition", "sample_waits", "sample_wait_s", "insert_pauses", "samples_per_insert", "min_size_to_sample", "env_id", "inserted_transitions", "sample_requests", "inserts_paused", "uptime_s", "actors")
     class RejectedEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -58,6 +58,13 @@ class ReplayStats(_message.Message):
         key: str
         value: int
         def __init__(self, key: _Optional[str] = ..., value: _Optional[int] = ...) -> None: ...
+    class ActorsEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: ActorCounts
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[ActorCounts, _Mapping]] = ...) -> None: ...
     EPISODES_FIELD_NUMBER: _ClassVar[int]
     TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
     INSERTED_EPISODES_FIELD_NUMBER: _ClassVar[int]
@@ -80,6 +87,7 @@ class ReplayStats(_message.Message):
     SAMPLE_REQUESTS_FIELD_NUMBER: _ClassVar[int]
     INSERTS_PAUSED_FIELD_NUMBER: _ClassVar[int]
     UPTIME_S_FIELD_NUMBER: _ClassVar[int]
+    ACTORS_FIELD_NUMBER: _ClassVar[int]
     episodes: int
     transitions: int
     inserted_episodes: int
@@ -102,7 +110,24 @@ class ReplayStats(_message.Message):
     sample_requests: int
     inserts_paused: bool
     uptime_s: float
-    def __init__(self, episodes: _Optional[int] = ..., transitions: _Optional[int] = ..., inserted_episodes: _Optional[int] = ..., sampled_transitions: _Optional[int] = ..., rejected: _Optional[_Mapping[str, int]] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., phase_epoch: _Optional[int] = ..., dense_reward: _Optional[str] = ..., method: _Optional[str] = ..., capacity_transitions: _Optional[int] = ..., evicted_episodes: _Optional[int] = ..., bytes_per_transition: _Optional[float] = ..., sample_waits: _Optional[int] = ..., sample_wait_s: _Optional[float] = ..., insert_pauses: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., env_id: _Optional[str] = ..., inserted_transitions: _Optional[int] = ..., sample_requests: _Optional[int] = ..., inserts_paused: _Optional[bool] = ..., uptime_s: _Optional[float] = ...) -> None: ...
+    actors: _containers.MessageMap[str, ActorCounts]
+    def __init__(self, episodes: _Optional[int] = ..., transitions: _Optional[int] = ..., inserted_episodes: _Optional[int] = ..., sampled_transitions: _Optional[int] = ..., rejected: _Optional[_Mapping[str, int]] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., phase_epoch: _Optional[int] = ..., dense_reward: _Optional[str] = ..., method: _Optional[str] = ..., capacity_transitions: _Optional[int] = ..., evicted_episodes: _Optional[int] = ..., bytes_per_transition: _Optional[float] = ..., sample_waits: _Optional[int] = ..., sample_wait_s: _Optional[float] = ..., insert_pauses: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., env_id: _Optional[str] = ..., inserted_transitions: _Optional[int] = ..., sample_requests: _Optional[int] = ..., inserts_paused: _Optional[bool] = ..., uptime_s: _Optional[float] = ..., actors: _Optional[_Mapping[str, ActorCounts]] = ...) -> None: ...
+
+class ActorCounts(_message.Message):
+    __slots__ = ("episodes", "gaps", "restarts", "next_index", "out_of_order", "sequence_restarts")
+    EPISODES_FIELD_NUMBER: _ClassVar[int]
+    GAPS_FIELD_NUMBER: _ClassVar[int]
+    RESTARTS_FIELD_NUMBER: _ClassVar[int]
+    NEXT_INDEX_FIELD_NUMBER: _ClassVar[int]
+    OUT_OF_ORDER_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_RESTARTS_FIELD_NUMBER: _ClassVar[int]
+    episodes: int
+    gaps: int
+    restarts: int
+    next_index: int
+    out_of_order: int
+    sequence_restarts: int
+    def __init__(self, episodes: _Optional[int] = ..., gaps: _Optional[int] = ..., restarts: _Optional[int] = ..., next_index: _Optional[int] = ..., out_of_order: _Optional[int] = ..., sequence_restarts: _Optional[int] = ...) -> None: ...
 
 class FlowControl(_message.Message):
     __slots__ = ("pause", "inserted_transitions", "sampled_transitions", "samples_per_insert")

@@ -115,20 +115,20 @@ def read_run_config(run_dir: Path) -> dict[str, Any]:
 def branch_source(run_dir: Path) -> Path | None:
     """The prefix run directory a branch continues (config.yaml's `train.branch_from`), or None.
 
-    The path is tried as written, then as a sibling of `run_dir` with the same name, so a copy
-    of a whole experiment folder (docs/results/<exp>/) still finds its prefix. ValueError,
-    naming the prefix, when neither exists.
+    The sibling of `run_dir` with the prefix's name comes first (experiments keep prefix and
+    branches side by side, and a copy of the folder, e.g. docs/results/<exp>/, must read its
+    own files), then the path as written. ValueError, naming the prefix, when neither exists.
     """
     train = read_run_config(run_dir).get("train") or {}
     branch_from = train.get("branch_from")
     if not branch_from:
         return None
     given = Path(branch_from)
-    if given.is_dir():
-        return given
     sibling = Path(run_dir).parent / given.name
     if sibling.is_dir():
         return sibling
+    if given.is_dir():
+        return given
     raise ValueError(f"{run_dir}: its prefix run {branch_from} (train.branch_from) is missing, nor is there {sibling}")
 
 

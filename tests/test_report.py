@@ -160,7 +160,7 @@ def test_joined_curve_is_prefix_first_without_duplicate_epochs(exp: Path) -> Non
     assert sparse.prefix_rows == 0 and sparse.prefix is None and len(sparse.epoch) == len(rows(exp / "sparse-s0"))
 
 
-def test_prefix_is_found_as_given_else_as_a_sibling(tmp_path: Path) -> None:
+def test_prefix_is_found_beside_the_branch_else_as_given(tmp_path: Path) -> None:
     # A copy committed under docs/results/<exp>/: branch_from names a path that no longer exists.
     moved = Path(shutil.copytree(FIXTURE, tmp_path / "docs" / "results" / "exp"))
     given = yaml.safe_load((moved / "d2sr-s0" / "config.yaml").read_text())["train"]["branch_from"]
@@ -168,7 +168,7 @@ def test_prefix_is_found_as_given_else_as_a_sibling(tmp_path: Path) -> None:
     curve = read_run_curve(moved / "d2sr-s0")
     assert curve.prefix == moved / "prefix-s0" and curve.prefix_rows == 4
 
-    # A path that exists is used as written, even with a sibling of the same name beside it.
+    # A prefix elsewhere with the same name: the copy beside the branch still wins (its own files).
     elsewhere = Path(shutil.copytree(FIXTURE / "prefix-s0", tmp_path / "elsewhere" / "prefix-s0"))
     first = rows(elsewhere)
     first[0]["test_success"] = "0.77"
@@ -179,11 +179,13 @@ def test_prefix_is_found_as_given_else_as_a_sibling(tmp_path: Path) -> None:
     config = yaml.safe_load((moved / "d2sr-s0" / "config.yaml").read_text())
     config["train"]["branch_from"] = str(elsewhere)
     (moved / "d2sr-s0" / "config.yaml").write_text(yaml.safe_dump(config))
+    assert read_run_curve(moved / "d2sr-s0").prefix == moved / "prefix-s0"
+    # Without a sibling, the path as written.
+    shutil.rmtree(moved / "prefix-s0")
     curve = read_run_curve(moved / "d2sr-s0")
     assert curve.prefix == elsewhere and curve.test_success[0] == 0.77
 
     shutil.rmtree(elsewhere)
-    shutil.rmtree(moved / "prefix-s0")
     with pytest.raises(ValueError, match="prefix-s0"):
         read_run_curve(moved / "d2sr-s0")
 

@@ -95,10 +95,10 @@ class EpisodeStorage:
         self.records = np.zeros((slots, t + 1, o + 2 * g + a), np.float32)
         self._flat = self.records.reshape(slots * (t + 1), -1)
         """Row e * (T+1) + t is step t of slot e (`_rows`)."""
-        self.observation = self.records[:, :, 0:o]
-        self.achieved_goal = self.records[:, :, o : o + g]
-        self.desired_goal = self.records[:, :t, o + g : o + 2 * g]
-        self.action = self.records[:, :t, o + 2 * g : o + 2 * g + a]
+        self.observation = self.records[:, :, self._obs]
+        self.achieved_goal = self.records[:, :, self._ag]
+        self.desired_goal = self.records[:, :t, self._goal]
+        self.action = self.records[:, :t, self._act]
         self.success = np.zeros((slots, t), np.uint8)
         self.phase = np.zeros((slots,), np.uint8)
         """RewardPhase each stored episode is rewarded with."""

@@ -2,7 +2,7 @@
 with kill -9 of an actor worker, of the recording replay (restarted with --load) and of the
 learner (restarted with --resume). A subscriber on the weights key watches every version.
 
-What must hold (DESIGN §2, the wire contract, issue 7): the dead part is back quickly and the
+What must hold (docs/design.md §5 and §7, docs/reliability.md): the dead part is back quickly and the
 rest carries on; nothing stored is partial or corrupt; the reloaded buffer holds everything but
 the last moments; no episode is stored twice; a switched run stays switched without a second
 reset; weights versions only ever increase.

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import threading
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,8 +26,8 @@ from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE, SPARSE
 from d2sr.core.networks import Actor, actor_to_proto
+from d2sr.learner.control import MAX_CONTROL_BYTES, Control
 from d2sr.learner.feeder import decode_batch
-from d2sr.learner.learner import MAX_CONTROL_BYTES, Learner
 from d2sr.replay.core import MAX_REQUEST_BYTES, ReplayCore, RequestError
 from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.learner_pb2 import ControlReply, ControlRequest, NormalizerState, PolicyWeights
@@ -160,7 +158,7 @@ def episode_payload(seed: int, mutations: list[tuple], how: tuple | None) -> byt
 
 def oracle_episode(payload: bytes, key_actor: str, max_bytes: int) -> str | None:
     """The rejection reason the replay must give, or None if the episode is valid. Written from
-    the contract (DESIGN §3, the replay README), independently of the replay's code."""
+    the contract (docs/design.md §7, the replay README), independently of the replay's code."""
     if len(payload) > max_bytes:
         return "oversized"
     try:
@@ -326,10 +324,8 @@ class _Payload:
 
 
 @pytest.fixture(scope="module")
-def learner(tmp_path_factory: pytest.TempPathFactory) -> Learner:
-    out = tmp_path_factory.mktemp("fuzz-learner")
-    cfg = LearnerConfig(run="fuzz", env=ENV, out_dir=Path(out), hidden_sizes=(8,), batch_size=8)
-    return Learner(cfg, None, threading.Event())  # type: ignore[arg-type]  # _on_control needs no session
+def control() -> Control:
+    return Control(Keys("fuzz").control, LearnerConfig(run="fuzz", env=ENV))
 
 
 @FUZZ
@@ -344,7 +340,7 @@ def learner(tmp_path_factory: pytest.TempPathFactory) -> Learner:
         st.just(b"\x0a\x80\x40" + b"x" * 8192),
     )
 )
-def test_control_requests_are_queued_or_refused_as_the_oracle_says(learner: Learner, payload: bytes) -> None:
+def test_control_requests_are_queued_or_refused_as_the_oracle_says(control: Control, payload: bytes) -> None:
     if len(payload) > MAX_CONTROL_BYTES:
         want = "oversized"
     else:
@@ -354,14 +350,14 @@ def test_control_requests_are_queued_or_refused_as_the_oracle_says(learner: Lear
         except Exception:
             want = "unparsable"
     query = FakeQuery(payload)
-    before = learner.control_rejected
-    learner._on_control(query)  # type: ignore[arg-type]
+    before = control.rejected
+    control.on_query(query)  # type: ignore[arg-type]
     if want == "queued":
-        assert not query.replies and learner.control_rejected == before
-        learner._control.get_nowait()
+        assert not query.replies and control.rejected == before
+        control._queue.get_nowait()
     else:
         reply = ControlReply.FromString(query.replies[0])
-        assert not reply.ok and reply.message.startswith(want) and learner.control_rejected == before + 1
+        assert not reply.ok and reply.message.startswith(want) and control.rejected == before + 1
 
 
 # -- weights at the actors -------------------------------------------------------------------

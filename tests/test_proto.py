@@ -1,5 +1,5 @@
 """The wire contract: .proto files compile with stock protoc, the checked-in Python is
-current, and DESIGN §3's names, numbers and types hold."""
+current, and docs/design.md §7's names, numbers and types hold."""
 
 from __future__ import annotations
 

@@ -38,7 +38,7 @@ from d2sr.v1.tensor_pb2 import DType
 def independent_reward(
     name: str, gripper: np.ndarray, achieved: np.ndarray, goal: np.ndarray, has_object: bool
 ) -> np.ndarray:
-    """DESIGN §1's table, written out again on purpose (not via d2sr.core.rewards)."""
+    """docs/design.md §1's table, written out again on purpose (not via d2sr.core.rewards)."""
     g = np.asarray(gripper, np.float64)
     a = np.asarray(achieved, np.float64)
     d = np.asarray(goal, np.float64)

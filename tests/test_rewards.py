@@ -1,4 +1,4 @@
-"""The reward table of DESIGN §1, checked against hand formulas and the real Fetch env."""
+"""The reward table of docs/design.md §1, checked against hand formulas and the real Fetch env."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""d2sr-actor: N env worker processes under one supervisor (DESIGN §2).
+"""d2sr-actor: N env worker processes under one supervisor (docs/design.md §5).
 
 d2sr-actor --n 2 --run NAME --env FetchPush-v4
 """

@@ -1,5 +1,5 @@
 """The acting policy of a worker: the learner's actor network on normalised inputs, with the
-paper's exploration (DESIGN §1), built from the newest accepted `PolicyWeights`.
+paper's exploration (docs/design.md §4), built from the newest accepted `PolicyWeights`.
 
 Weights are checked in full before they replace the ones in use; a rejection carries a short
 reason (a counter key) and a message, and never changes the policy.

@@ -1,5 +1,5 @@
 """The replay service on Zenoh: one worker thread owns the ReplayCore; Zenoh callbacks only
-copy payloads into a queue (DESIGN §2; wire contract in the team's shared rules). One
+copy payloads into a queue (docs/design.md §5; the wire contract is §7). One
 exception, for latency: a sample query that finds the core idle is answered on the Zenoh
 thread at once (a few hundred microseconds; see `_on_sample`), under the lock the worker holds
 whenever it touches the core; one that finds it busy waits in its own queue, which the worker

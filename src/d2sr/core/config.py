@@ -1,4 +1,4 @@
-"""One typed config per service, with the paper's defaults (DESIGN §1) and a `cpu` profile.
+"""One typed config per service, with the paper's defaults (docs/design.md §4) and a `cpu` profile.
 
 Precedence, lowest first: the dataclass defaults (the paper), the profile, the config file
 (TOML or YAML), the command line. A config file may be flat (keys of one service) or hold

@@ -6,7 +6,7 @@ Every accepted episode is one MCAP message on the topic of its episode key, sche
 `d2sr.v1.Episode` from the .proto descriptors (Foxglove and the `mcap` CLI read it), with
 `stored_phase` set to the phase it is stored with at insertion. Chunks are small and flushed at
 least every `flush_interval_s`, so after kill -9 every chunk written so far is readable: a file
-without footer yields all complete chunks, then ends (DESIGN §5).
+without footer yields all complete chunks, then ends (docs/design.md §9).
 
 An existing file is never overwritten: `PATH` taken -> `stem-1.suffix`, `stem-2.suffix`, ...
 (the first free name; see `free_path`).

@@ -1,4 +1,4 @@
-"""Every Zenoh key expression of d2sr (DESIGN §3), built here and nowhere else."""
+"""Every Zenoh key expression of d2sr (docs/design.md §6), built here and nowhere else."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The method table of the D2SR paper (section VI; DESIGN §1): what each method does before,
+"""The method table of the D2SR paper (section VI; docs/design.md §2): what each method does before,
 at and after the switch. The replay and the learner both read it; nothing else decides."""
 
 from __future__ import annotations

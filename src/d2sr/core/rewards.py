@@ -1,4 +1,4 @@
-"""The reward table of the D2SR paper (DESIGN §1), vectorised over a leading batch axis.
+"""The reward table of the D2SR paper (docs/design.md §1), vectorised over a leading batch axis.
 
 Every reward is a function of the next state only: the gripper position, the achieved goal
 (object position) and the goal. With grip = the gripper columns of the observation
@@ -48,7 +48,7 @@ class Reward:
 
 
 def distances(gripper: Array, achieved: Array, goal: Array, *, has_object: bool = True) -> tuple[Array, Array]:
-    """(d1, d2) of DESIGN §1, each of shape gripper.shape[:-1]."""
+    """(d1, d2) of docs/design.md §1, each of shape gripper.shape[:-1]."""
     gripper, achieved, goal = (np.asarray(x, dtype=np.float64) for x in (gripper, achieved, goal))
     d2 = np.linalg.norm(achieved - goal, axis=-1)
     d1 = np.linalg.norm(gripper - achieved, axis=-1) if has_object else np.zeros_like(d2)

@@ -159,11 +159,12 @@ def time_update(
     `repeats`. The replay benchmark divides its sample latency by it."""
     import torch
 
+    from d2sr.core.config import LearnerConfig
     from d2sr.core.normalizer import Normalizer
     from d2sr.learner.td3 import TD3, TD3Params, make_batch
 
     spec = env_spec(env_id)
-    td3 = TD3(spec.obs_dim, spec.goal_dim, spec.act_dim, hidden_sizes, TD3Params(), device)
+    td3 = TD3(spec.obs_dim, spec.goal_dim, spec.act_dim, hidden_sizes, TD3Params.of(LearnerConfig()), device)
     obs_norm, goal_norm = Normalizer(spec.obs_dim), Normalizer(spec.goal_dim)
     raw = random_batch(batch_size, spec.obs_dim, spec.goal_dim, spec.act_dim, np.random.default_rng(0))
     times = []

@@ -13,6 +13,7 @@ from support import random_batch, time_update
 from torch import nn
 
 from d2sr.core import codec
+from d2sr.core.config import LearnerConfig, to_dict
 from d2sr.core.envs import env_spec
 from d2sr.core.methods import DENSE, SPARSE, method
 from d2sr.core.normalizer import Normalizer
@@ -23,6 +24,7 @@ from d2sr.learner import checkpoint
 from d2sr.learner.evaluation import aggregate, split_episodes
 from d2sr.learner.feeder import decode_batch
 from d2sr.learner.progress import Progress
+from d2sr.learner.startup import RefusalError, check_checkpoint
 from d2sr.learner.switch import switch_to_sparse
 from d2sr.learner.td3 import (
     TD3,
@@ -73,9 +75,9 @@ def tiny_batch(n: int = 4, reward_value: float = -1.0, bounds: tuple[float, floa
     )
 
 
-def make_td3(**params: float) -> TD3:
+def make_td3(**settings: float) -> TD3:
     torch.manual_seed(0)
-    return TD3(OBS, GOAL, ACT, (16, 16), TD3Params(**params))  # type: ignore[arg-type]
+    return TD3(OBS, GOAL, ACT, (16, 16), TD3Params.of(LearnerConfig(**settings)))  # type: ignore[arg-type]
 
 
 # --- target policy smoothing ---------------------------------------------------------------
@@ -184,7 +186,7 @@ def test_target_clip_sparse_cuts_every_row_at_zero_and_none_clips_nothing() -> N
 
 def test_critic_loss_by_hand() -> None:
     # Q1 = 1, Q2 = 3 online; targets 2 and 4 -> y = r + gamma * 2 = -1 + 1.96 = 0.96, clipped to 0 (sparse).
-    params = TD3Params(gamma=GAMMA)
+    params = TD3Params.of(LearnerConfig(gamma=GAMMA))
     nets = (ConstCritic(1.0), ConstCritic(3.0), ConstActor(0.0), ConstCritic(2.0), ConstCritic(4.0))
     loss, info = critic_loss(tiny_batch(reward_value=-1.0), *nets, params)
     assert loss.item() == pytest.approx((1.0 - 0.0) ** 2 + (3.0 - 0.0) ** 2)
@@ -498,21 +500,18 @@ def test_time_update_measures_one_update() -> None:  # the benchmarks' yardstick
 
 
 def test_a_checkpoint_of_another_method_env_or_shape_is_refused(tmp_path: Path) -> None:
-    from d2sr.core.config import LearnerConfig, to_dict
-    from d2sr.learner.learner import RefusalError, _check_checkpoint
-
     saved = {"config": to_dict(LearnerConfig(env="FetchReach-v4", method="d2sr", hidden_sizes=(64, 64)))}
-    _check_checkpoint(LearnerConfig(env="FetchReach-v4", method="d2sr", hidden_sizes=(64, 64)), saved, tmp_path)
+    check_checkpoint(LearnerConfig(env="FetchReach-v4", method="d2sr", hidden_sizes=(64, 64)), saved, tmp_path)
     for other in (
         LearnerConfig(env="FetchPush-v4", method="d2sr", hidden_sizes=(64, 64)),
         LearnerConfig(env="FetchReach-v4", method="d2s", hidden_sizes=(64, 64)),
         LearnerConfig(env="FetchReach-v4", method="d2sr", hidden_sizes=(64, 64, 64)),
     ):
         with pytest.raises(RefusalError, match="checkpoint"):
-            _check_checkpoint(other, saved, tmp_path)
+            check_checkpoint(other, saved, tmp_path)
     # A branch may change the method, but only from a prefix still in its dense phase.
     prefix = {**saved, "progress": {"phase": DENSE, "switched": False}}
-    _check_checkpoint(
+    check_checkpoint(
         LearnerConfig(env="FetchReach-v4", method="d2s", hidden_sizes=(64, 64)), prefix, tmp_path, branch=True
     )
     for cfg, state, why in (
@@ -529,4 +528,4 @@ def test_a_checkpoint_of_another_method_env_or_shape_is_refused(tmp_path: Path) 
         ),
     ):
         with pytest.raises(RefusalError, match=why):
-            _check_checkpoint(cfg, state, tmp_path, branch=True)
+            check_checkpoint(cfg, state, tmp_path, branch=True)

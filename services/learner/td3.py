@@ -16,33 +16,40 @@ infinite bound means no clip on that side.
 from __future__ import annotations
 
 import copy
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from torch import nn
 
-from d2sr.core.config import LearnerConfig
 from d2sr.core.networks import Actor, Critic
 from d2sr.core.normalizer import Normalizer
 
-_PAPER = LearnerConfig()  # the paper's settings live in one place: the learner's config
+if TYPE_CHECKING:
+    from d2sr.core.config import LearnerConfig
 
 
 @dataclass(frozen=True)
 class TD3Params:
-    """The TD3 hyper-parameters (the paper's, from LearnerConfig, as defaults)."""
+    """The TD3 hyper-parameters. Their defaults and docs are the learner's settings of the
+    same names (LearnerConfig, the paper's values): build them with `TD3Params.of(cfg)`."""
 
-    gamma: float = _PAPER.gamma
-    polyak: float = _PAPER.polyak
-    actor_lr: float = _PAPER.actor_lr
-    critic_lr: float = _PAPER.critic_lr
-    policy_delay: int = _PAPER.policy_delay
-    target_noise: float = _PAPER.target_noise
-    target_noise_clip: float = _PAPER.target_noise_clip
-    action_l2: float = _PAPER.action_l2
+    gamma: float
+    polyak: float
+    actor_lr: float
+    critic_lr: float
+    policy_delay: int
+    target_noise: float
+    target_noise_clip: float
+    action_l2: float
+
+    @classmethod
+    def of(cls, cfg: LearnerConfig) -> TD3Params:
+        """The TD3 settings of `cfg`, each read by its name."""
+        return cls(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(cls)})
 
 
 @dataclass

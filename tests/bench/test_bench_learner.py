@@ -28,6 +28,7 @@ import zenoh
 from support import REPO, ServiceProcess, random_batch, random_episode, time_update, wait_until
 
 from d2sr.core import codec
+from d2sr.core.config import LearnerConfig
 from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE
@@ -53,7 +54,7 @@ ROUNDS = 3
 def new_learner() -> tuple[TD3, Normalizer, Normalizer]:
     spec = env_spec(ENV)
     torch.manual_seed(0)
-    td3 = TD3(spec.obs_dim, spec.goal_dim, spec.act_dim, (256, 256, 256), TD3Params(), DEVICE)
+    td3 = TD3(spec.obs_dim, spec.goal_dim, spec.act_dim, (256, 256, 256), TD3Params.of(LearnerConfig()), DEVICE)
     return td3, Normalizer(spec.obs_dim), Normalizer(spec.goal_dim)
 
 

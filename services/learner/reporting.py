@@ -1,0 +1,171 @@
+"""Epoch reporting: the running sums of an epoch's updates, and one row per epoch to
+`metrics.csv`, TensorBoard and `LearnerMetrics` on the bus.
+
+`CSV_FIELDS` is the one schema of `metrics.csv`; `d2sr plot` and `d2sr report` read its
+columns by name.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from d2sr.core.config import LearnerConfig
+from d2sr.core.methods import SPARSE
+from d2sr.core.transport import reliable_publisher
+from d2sr.v1.learner_pb2 import LearnerMetrics
+
+log = logging.getLogger("d2sr.learner")
+
+METRICS_FILE = "metrics.csv"
+CSV_FIELDS = (
+    "epoch",
+    "env_steps",
+    "episodes",
+    "updates",
+    "test_success",
+    "test_final_distance",
+    "critic_loss",
+    "actor_loss",
+    "mean_q",
+    "phase",
+    "switched",
+    "wait_share",
+    "updates_per_s",
+    "updates_per_episode",
+    "wall_time_s",
+    "weights_version",
+)
+TB_SCALARS = (
+    "test_success",
+    "test_final_distance",
+    "critic_loss",
+    "actor_loss",
+    "mean_q",
+    "wait_share",
+    "updates_per_s",
+)
+
+
+class EpochStats:
+    """Running sums of one epoch's updates."""
+
+    def __init__(self, wait_s: float, episodes: int) -> None:
+        self.start = time.monotonic()
+        self.start_wait_s = wait_s
+        self.start_episodes = episodes
+        self.updates = 0
+        self.critic_loss = 0.0
+        self.actor_loss = 0.0
+        self.actor_updates = 0
+        self.mean_q = 0.0
+
+    def add(self, metrics: dict[str, float]) -> None:
+        self.updates += 1
+        self.critic_loss += metrics["critic_loss"]
+        self.mean_q += metrics["mean_q"]
+        if not math.isnan(metrics["actor_loss"]):
+            self.actor_loss += metrics["actor_loss"]
+            self.actor_updates += 1
+
+    def summary(self, wait_s: float, episodes: int) -> dict[str, float]:
+        """The epoch's columns of a metrics row (losses, mean Q, wait share, rates)."""
+        elapsed = max(time.monotonic() - self.start, 1e-9)
+        new_episodes = episodes - self.start_episodes
+        return {
+            "updates_per_episode": self.updates / new_episodes if new_episodes > 0 else math.nan,
+            "critic_loss": self.critic_loss / self.updates if self.updates else math.nan,
+            "actor_loss": self.actor_loss / self.actor_updates if self.actor_updates else math.nan,
+            "mean_q": self.mean_q / self.updates if self.updates else math.nan,
+            "wait_share": min(1.0, (wait_s - self.start_wait_s) / elapsed),
+            "updates_per_s": self.updates / elapsed,
+        }
+
+
+class Reporter:
+    """Writes each epoch's row (the `CSV_FIELDS`) to metrics.csv, TensorBoard and the bus."""
+
+    def __init__(self, cfg: LearnerConfig, session: zenoh.Session, key: str, *, fresh: bool) -> None:
+        self.cfg = cfg
+        self.run_dir = Path(cfg.run_dir)
+        self.csv_path = self.run_dir / METRICS_FILE
+        if fresh and self.csv_path.exists():
+            # A fresh run must not append to an earlier run's rows (a resumed one does).
+            kept = self.csv_path.with_name(f"metrics.{time.strftime('%Y%m%d-%H%M%S')}.csv")
+            self.csv_path.rename(kept)
+            log.warning("fresh start in %s (no --resume): earlier metrics kept as %s", self.run_dir, kept.name)
+        self._publisher = reliable_publisher(session, key)
+        self._tb = _summary_writer(self.run_dir / "tb")
+
+    def epoch(self, row: dict[str, Any], phase: int) -> None:
+        """Write, publish and log one epoch's row; `phase` is the RewardPhase that `row` names."""
+        new = not self.csv_path.exists() or self.csv_path.stat().st_size == 0
+        with open(self.csv_path, "a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+        if self._tb is not None:
+            for name in TB_SCALARS:
+                self._tb.add_scalar(f"learner/{name}", row[name], row["env_steps"])
+            self._tb.add_scalar("learner/phase_sparse", float(phase == SPARSE), row["env_steps"])
+            self._tb.flush()
+        metrics = LearnerMetrics(
+            epoch=row["epoch"],
+            env_steps=row["env_steps"],
+            episodes=row["episodes"],
+            updates=row["updates"],
+            test_success=row["test_success"],
+            critic_loss=row["critic_loss"],
+            actor_loss=row["actor_loss"],
+            mean_q=row["mean_q"],
+            phase=phase,  # type: ignore[arg-type]
+            wait_share=row["wait_share"],
+            wall_time_s=row["wall_time_s"],
+            weights_version=row["weights_version"],
+            updates_per_s=row["updates_per_s"],
+            switched=bool(row["switched"]),
+            method=self.cfg.method,
+            run=self.cfg.run,
+            test_final_distance=row["test_final_distance"],
+        )
+        self._publisher.put(metrics.SerializeToString())
+        self._log_line(row)  # last: who waits for this line finds the row written
+
+    def _log_line(self, row: dict[str, Any]) -> None:
+        log.info(
+            "epoch %d/%d: env_steps=%d updates=%d test_success=%.2f dist=%.3f critic=%.4f actor=%.4f q=%.3f "
+            "phase=%s wait=%.2f ups=%.1f",
+            row["epoch"],
+            self.cfg.epochs,
+            row["env_steps"],
+            row["updates"],
+            row["test_success"],
+            row["test_final_distance"],
+            row["critic_loss"],
+            row["actor_loss"],
+            row["mean_q"],
+            row["phase"],
+            row["wait_share"],
+            row["updates_per_s"],
+        )
+
+    def close(self) -> None:
+        self._publisher.undeclare()
+        if self._tb is not None:
+            self._tb.close()
+
+
+def _summary_writer(path: Path) -> Any:
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard is a dependency; keep training if it is broken
+        log.warning("tensorboard is not importable: no TensorBoard events")
+        return None
+    return SummaryWriter(str(path))

@@ -112,10 +112,9 @@ class Feeder:
         self._thread = threading.Thread(target=self._issue_loop, name="feeder", daemon=True)
         self._rlog = RateLimitedLog(log)
         self.counts: Counter[str] = Counter()
-        """received, dropped_stale, phase_mismatch, flushed, timeout, error_reply, bad_batch, no_batch."""
+        """received, dropped_stale, phase_mismatch, timeout, error_reply, bad_batch, no_batch."""
         self.wait_s = 0.0
         """Total time `get` spent waiting for a batch."""
-        self.in_flight = 0
         self.wrong_phase_since_expect = 0
         """Batches of another phase since the last `expect`: up to `prefetch` are the queries in
         flight at a switch; more mean the replay is in the wrong phase (it restarted)."""
@@ -174,18 +173,6 @@ class Feeder:
         for batch in kept:
             self._batches.put(batch)
         return dropped
-
-    def flush(self) -> int:
-        """Drop every queued batch (their credits go back, so fresh queries go out)."""
-        dropped = 0
-        while True:
-            try:
-                self._batches.get_nowait()
-            except queue.Empty:
-                return dropped
-            dropped += 1
-            self.counts["flushed"] += 1
-            self._credits.put(0.0)
 
     @property
     def prefetch(self) -> int:
@@ -254,8 +241,6 @@ class Feeder:
             self._batches.put(batch)
 
         def on_done() -> None:
-            with self._lock:
-                self.in_flight -= 1
             if state["got"]:
                 return  # the credit comes back when the training loop takes the batch
             if state["stale"]:
@@ -267,8 +252,6 @@ class Feeder:
             )
             self._credits.put(time.monotonic() + RETRY_BACKOFF_S)
 
-        with self._lock:
-            self.in_flight += 1
         try:
             self._session.get(
                 self._key,
@@ -278,7 +261,5 @@ class Feeder:
                 cancellation_token=self._cancel,
             )
         except zenoh.ZError as err:
-            with self._lock:
-                self.in_flight -= 1
             self._rlog.warning("get_failed", "sample query failed: %s", err)
             self._credits.put(time.monotonic() + RETRY_BACKOFF_S)

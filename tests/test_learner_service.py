@@ -1,6 +1,7 @@
 """The learner as a real process over Zenoh on loopback, with a real replay process: the switch
 command and its acknowledgement, the replay's phase change, refusals (second switch,
-non-switching method, method/reward mismatch), waiting for the replay, checkpoint + resume."""
+non-switching method, method/reward mismatch), waiting for the replay, checkpoint + resume,
+and the weights broadcast around the reset (normaliser kept, actor fresh)."""
 
 from __future__ import annotations
 
@@ -216,3 +217,46 @@ def test_automatic_switch_then_finish_after_the_epochs_with_logs_and_no_actor(
         rows = list(csv.DictReader(f))
     assert [(r["epoch"], r["phase"], r["switched"]) for r in rows] == [("1", "dense", "0"), ("2", "sparse", "1")]
     assert any((out / "tb").iterdir()) and (out / "checkpoint.pt").is_file()
+
+
+def test_the_broadcasts_around_the_reset_keep_the_normaliser_and_change_the_actor(
+    service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
+) -> None:
+    # The switch publishes the dense phase's last weights right before the reset, then the
+    # reset's: adjacent broadcasts with no update between them, so any change to the
+    # normaliser statistics across them is the switch's doing.
+    got: queue.Queue[PolicyWeights] = queue.Queue()
+    sub = subscribe(hub, Keys(run_name).weights, lambda s: got.put(codec.parse(PolicyWeights, s.payload.to_bytes())))
+    start_replay(service, run_name, connect_args, "d2sr", "--no-rate-limit", "--min-size-to-sample", "100")
+    learner = start_learner(
+        service,
+        run_name,
+        connect_args,
+        tmp_path / "run",
+        *("--episodes-per-epoch", "4", "--eval-episodes", "1", "--eval-timeout-s", "10", "--switch-epoch", "2"),
+    )
+    actor = service("d2sr.actor.main", "--run", run_name, "--env", ENV, *connect_args, "--n", "1", "--id-prefix", "sw")
+    actor.wait_for_log("actor ready", 60)
+    seen: list[PolicyWeights] = []
+    deadline = time.monotonic() + 60
+    while not any(w.phase == SPARSE for w in seen):
+        assert time.monotonic() < deadline, f"no sparse weights within 60 s:\n{learner.log()[-3000:]}"
+        try:
+            seen.append(got.get(timeout=1.0))
+        except queue.Empty:
+            assert learner.alive() and actor.alive(), learner.log()[-3000:]
+    sub.undeclare()
+    assert "switch epoch 2 reached" in learner.log()
+
+    last_dense = max((w for w in seen if w.phase == DENSE), key=lambda w: w.version)
+    first_sparse = min((w for w in seen if w.phase == SPARSE), key=lambda w: w.version)
+    assert first_sparse.version == last_dense.version + 1 and first_sparse.updates == last_dense.updates > 0
+    assert (last_dense.resets, first_sparse.resets) == (0, 1)
+    for name in ("observation_normalizer", "goal_normalizer"):
+        before, after = getattr(last_dense, name), getattr(first_sparse, name)
+        assert before.count > 0 and after.count == before.count, name
+        for stat in ("mean", "std"):
+            was, now = (codec.decode(getattr(s, stat), f"{name}.{stat}", dtype=np.float32) for s in (before, after))
+            assert np.array_equal(was, now), (name, stat)
+        assert before == after, name  # every field, clip included
+    assert [t.tensor.data for t in first_sparse.actor] != [t.tensor.data for t in last_dense.actor]  # the reset

@@ -321,13 +321,12 @@ def switch(name: str, td3: TD3, progress: Progress, replay: FakeReplay, feeder: 
     )  # type: ignore[arg-type]
 
 
-def test_d2sr_switch_resets_networks_and_keeps_the_normaliser() -> None:
+def test_d2sr_switch_resets_networks() -> None:
+    # (That the normalisers survive is checked where it can fail: the broadcasts around the
+    # reset, in test_learner_service.py.)
     td3 = make_td3()
     for _ in range(2):
         td3.update(tiny_batch(16))
-    norm = Normalizer(OBS)
-    norm.update(np.arange(20, dtype=np.float32).reshape(4, OBS))
-    norm_before = norm.state_dict()
     actor_before = params_of(td3.actor)
     progress, replay, feeder, published = Progress(phase=DENSE, updates=100), FakeReplay(), FakeFeeder(), []
 
@@ -338,13 +337,11 @@ def test_d2sr_switch_resets_networks_and_keeps_the_normaliser() -> None:
     assert not same(actor_before, params_of(td3.actor)) and not td3.actor_opt.state
     assert feeder.expected == [(SPARSE, 1)]
     assert progress.switched and progress.phase == SPARSE and progress.resets == 1 and progress.switch_updates == 100
-    assert published == [SPARSE]  # weights went out after the phase changed
-    after = norm.state_dict()
-    assert after["count"] == norm_before["count"] and np.array_equal(after["sum"], norm_before["sum"])
+    assert published == [DENSE, SPARSE]  # the dense phase's last weights, then the reset's
 
     again = switch("d2sr", td3, progress, replay, feeder, published)
     assert not again.ok and "already switched" in again.message and not again.reset_done
-    assert replay.calls == [(SPARSE, True)] and published == [SPARSE] and progress.resets == 1
+    assert replay.calls == [(SPARSE, True)] and published == [DENSE, SPARSE] and progress.resets == 1
 
 
 @pytest.mark.parametrize(
@@ -372,11 +369,11 @@ def test_methods_without_a_switch_refuse(name: str) -> None:
 def test_switch_without_replay_acknowledgement_changes_nothing() -> None:
     td3 = make_td3()
     before = params_of(td3.actor)
-    progress, replay, feeder = Progress(phase=DENSE), FakeReplay(fail=True), FakeFeeder()
-    result = switch("d2sr", td3, progress, replay, feeder, [])
+    progress, replay, feeder, published = Progress(phase=DENSE), FakeReplay(fail=True), FakeFeeder(), []
+    result = switch("d2sr", td3, progress, replay, feeder, published)
     assert not result.ok and "did not acknowledge" in result.message
     assert same(before, params_of(td3.actor))
-    assert not progress.switched and progress.phase == DENSE and feeder.expected == []
+    assert not progress.switched and progress.phase == DENSE and feeder.expected == [] and published == []
 
 
 # --- batches, normalisation, counters, evaluation, checkpoints ----------------------------------

@@ -4,10 +4,12 @@ At the switch (automatic at `switch_epoch`, or an operator's `switch` command), 
   1. the replay's reward phase becomes sparse (SetPhase; with `recompute` every stored
      transition is rewarded sparsely, else old episodes keep their dense reward), and the
      learner waits for the replay's acknowledgement;
-  2. what the method resets is reset: actor, both critics, both targets, both optimizers,
+  2. the last weights of the dense phase are published, so the broadcasts just before and
+     just after the reset are adjacent (no update between them) and can be compared;
+  3. what the method resets is reset: actor, both critics, both targets, both optimizers,
      freshly initialised (the replay buffer and the observation/goal normalisers are kept);
-  3. prefetched batches of the dense phase are dropped;
-  4. new weights (phase sparse) are published at once.
+  4. prefetched batches of the dense phase are dropped;
+  5. new weights (phase sparse) are published at once.
 The TD target clip needs no step here: each batch row says which reward produced it
 (SampleBatch.reward_phase) and is clipped to that reward's range (d2sr.core.target_clip).
 It runs on the training thread, between two updates, so it never races an update.
@@ -72,19 +74,23 @@ def switch_to_sparse(
     if ack.phase != SPARSE:
         return SwitchResult(False, f"the replay answered SetPhase(sparse) with phase {phase_name(ack.phase)}")
 
-    # 2. The reset: fresh networks and optimizers; buffer and normalisers stay.
+    # 2. The dense phase's last weights: whoever watches the broadcasts sees what the reset
+    #    changed (the networks) and what it kept (the normalisers), with nothing in between.
+    publish_weights()
+
+    # 3. The reset: fresh networks and optimizers; buffer and normalisers stay.
     if method.reset:
         td3.reset()
         progress.resets += 1
 
-    # 3. Batches drawn before the replay changed phase are dense: never train on them now.
+    # 4. Batches drawn before the replay changed phase are dense: never train on them now.
     dropped = feeder.expect(SPARSE, ack.phase_epoch)
 
     progress.phase = SPARSE
     progress.switched = True
     progress.switch_updates = progress.updates
 
-    # 4. Actors collect with the new (reset) policy and tag episodes sparse from now on.
+    # 5. Actors collect with the new (reset) policy and tag episodes sparse from now on.
     publish_weights()
     message = (
         f"switched to sparse at update {progress.updates}, epoch {progress.epoch}: replay phase_epoch "

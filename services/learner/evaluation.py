@@ -1,4 +1,4 @@
-"""Epoch-end evaluation (wire contract item 6): ask the alive actor workers for deterministic
+"""Epoch-end evaluation (docs/design.md §5, §7): ask the alive actor workers for deterministic
 test episodes and aggregate their EvalResults, weighted by episodes."""
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from d2sr.learner.trigger import PlateauRule, plateaued, reset_reason, switch_reason
+from d2sr.core.trigger import PlateauRule, plateaued, reset_reason, switch_reason
 
 RECORDED = Path(__file__).parent / "fixtures" / "curves" / "fetchpush-dense-r3-prefix.csv"
 RULE = PlateauRule(delta=0.02, epochs=10)

@@ -34,6 +34,7 @@ from d2sr.core.networks import actor_to_proto
 from d2sr.core.normalizer import Normalizer
 from d2sr.core.target_clip import TargetClip
 from d2sr.core.transport import LatestValue, TransportError
+from d2sr.core.trigger import PlateauRule, reset_reason, switch_reason
 from d2sr.learner import checkpoint, startup
 from d2sr.learner.control import Control
 from d2sr.learner.evaluation import Evaluator
@@ -65,6 +66,7 @@ class Learner:
         self.run_dir = Path(cfg.run_dir)
         self.ckpt_path = checkpoint.path_in(self.run_dir)
         self.control = Control(self.keys.control, cfg)
+        self.plateau = PlateauRule(cfg.plateau_delta, cfg.plateau_epochs, cfg.plateau_indicator)
         self._rlog = RateLimitedLog(log)
         self._session_start = time.monotonic()
         self._last_reassert = -math.inf
@@ -246,6 +248,11 @@ class Learner:
         )
         if not math.isnan(outcome.success_rate):
             p.last_test_success = outcome.success_rate
+        p.success_history.append(outcome.success_rate)
+        p.distance_history.append(outcome.final_distance)
+        # The row describes the epoch as trained; `trigger` says what fired at its end.
+        phase, switched, resets = p.phase, p.switched, p.resets
+        trigger = self._fire_triggers()
         self.reporter.epoch(
             {
                 "epoch": p.epoch,
@@ -255,12 +262,14 @@ class Learner:
                 "test_success": outcome.success_rate,
                 "test_final_distance": outcome.final_distance,
                 **summary,
-                "phase": phase_name(p.phase),
-                "switched": int(p.switched),
+                "phase": phase_name(phase),
+                "switched": int(switched),
+                "resets": resets,
+                "trigger": trigger,
                 "wall_time_s": self.wall_time_s(),
                 "weights_version": p.weights_version,
             },
-            p.phase,
+            phase,
         )
         self.save_checkpoint()
         self.epoch_stats = EpochStats(self.feeder.wait_s, p.episodes)  # the eval's wait is not the feeder's
@@ -295,18 +304,58 @@ class Learner:
             self.save_checkpoint()  # a crash right after must not reset a second time
         return result
 
-    def _maybe_auto_switch(self) -> None:
-        cfg = self.cfg
-        due = (
-            self.method.switches
-            and cfg.switch_epoch > 0
-            and self.progress.epoch >= cfg.switch_epoch
-            and not self.progress.switched
+    def _indicator(self) -> list[float]:
+        """The plateau indicator of every epoch of the current segment."""
+        p = self.progress
+        history = p.success_history if self.plateau.indicator == "success" else p.distance_history
+        return history[p.segment_start :]
+
+    def _switch_due(self) -> str | None:
+        """Why the run should switch now (the trigger's reason), or None."""
+        p, cfg = self.progress, self.cfg
+        if not self.method.switches or p.switched:
+            return None
+        return switch_reason(
+            cfg.switch_trigger,
+            p.epoch,
+            self._indicator(),
+            self.plateau,
+            min_epoch=cfg.min_switch_epoch,
+            switch_epoch=cfg.switch_epoch,
         )
-        if not due or time.monotonic() - self._last_auto_switch_try < AUTO_SWITCH_RETRY_S:
+
+    def _fire_triggers(self) -> str:
+        """At an epoch's end: switch, or reset again, if a trigger says so; what fired, for the
+        epoch's row (empty if nothing). A switch the replay does not acknowledge is retried
+        by `_maybe_auto_switch`."""
+        p = self.progress
+        reason = self._switch_due()
+        if reason is not None:
+            self._last_auto_switch_try = time.monotonic()
+            log.info("switching to the sparse reward: %s", reason)
+            result = self.do_switch()
+            return f"switch: {reason}" if result.ok else ""
+        if not (p.switched and self.method.reset):
+            return ""
+        reason = reset_reason(self._indicator(), self.plateau, resets=p.resets, max_resets=self.cfg.resets)
+        if reason is None:
+            return ""
+        self.td3.reset()  # the same reset as the switch's: buffer, normalisers and rewards stay
+        p.resets += 1
+        p.segment_start = p.epoch
+        self.publish_weights()
+        self.save_checkpoint()  # a crash right after must not reset once more
+        log.info("reset %d: %s", p.resets, reason)
+        return f"reset {p.resets}: {reason}"
+
+    def _maybe_auto_switch(self) -> None:
+        """A switch due before any epoch ends here (a branch starting at its switch epoch), or
+        one the replay did not acknowledge at the epoch's end, retried."""
+        reason = self._switch_due()
+        if reason is None or time.monotonic() - self._last_auto_switch_try < AUTO_SWITCH_RETRY_S:
             return
         self._last_auto_switch_try = time.monotonic()
-        log.info("switch epoch %d reached: switching to the sparse reward", cfg.switch_epoch)
+        log.info("switching to the sparse reward: %s", reason)
         result = self.do_switch()
         if not result.ok:
             log.error("automatic switch failed (retrying in %.0f s): %s", AUTO_SWITCH_RETRY_S, result.message)

@@ -33,6 +33,12 @@ class Progress:
     wall_time_s: float = 0.0
     """Training wall time of earlier sessions of this run (resumes add to it)."""
     last_test_success: float = float("nan")
+    success_history: list[float] = field(default_factory=list)
+    """Test success of every epoch (the triggers' input; NaN where no test came back)."""
+    distance_history: list[float] = field(default_factory=list)
+    """Mean final distance of every epoch."""
+    segment_start: int = 0
+    """Epochs finished when the current segment began (the start, the switch or the last reset)."""
     # The replay's totals last seen: not checkpointed, re-based at every (re)start.
     _seen_episodes: int | None = field(default=None, repr=False)
     _seen_transitions: int | None = field(default=None, repr=False)

@@ -36,6 +36,8 @@ CSV_FIELDS = (
     "mean_q",
     "phase",
     "switched",
+    "resets",
+    "trigger",
     "wait_share",
     "updates_per_s",
     "updates_per_episode",
@@ -100,6 +102,8 @@ class Reporter:
             kept = self.csv_path.with_name(f"metrics.{time.strftime('%Y%m%d-%H%M%S')}.csv")
             self.csv_path.rename(kept)
             log.warning("fresh start in %s (no --resume): earlier metrics kept as %s", self.run_dir, kept.name)
+        elif self.csv_path.exists():
+            upgrade_header(self.csv_path)
         self._publisher = reliable_publisher(session, key)
         self._tb = _summary_writer(self.run_dir / "tb")
 
@@ -134,6 +138,9 @@ class Reporter:
             method=self.cfg.method,
             run=self.cfg.run,
             test_final_distance=row["test_final_distance"],
+            resets=row["resets"],
+            trigger=row["trigger"],
+            updates_per_episode=row["updates_per_episode"],
         )
         self._publisher.put(metrics.SerializeToString())
         self._log_line(row)  # last: who waits for this line finds the row written
@@ -160,6 +167,26 @@ class Reporter:
         self._publisher.undeclare()
         if self._tb is not None:
             self._tb.close()
+
+
+def upgrade_header(path: Path) -> None:
+    """Rewrite a resumed run's metrics.csv under today's CSV_FIELDS when it was written with an
+    older schema (columns it lacks stay empty), so appended rows line up with the header."""
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        if tuple(reader.fieldnames or ()) == CSV_FIELDS:
+            return
+        rows = list(reader)
+    unknown = set(reader.fieldnames or ()) - set(CSV_FIELDS)
+    if unknown:
+        log.warning("%s: columns %s are not in today's schema; they are dropped", path, sorted(unknown))
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    tmp.replace(path)
+    log.info("%s: header upgraded to today's %d columns (%d rows kept)", path, len(CSV_FIELDS), len(rows))
 
 
 def _summary_writer(path: Path) -> Any:

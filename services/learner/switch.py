@@ -89,6 +89,7 @@ def switch_to_sparse(
     progress.phase = SPARSE
     progress.switched = True
     progress.switch_updates = progress.updates
+    progress.segment_start = progress.epoch  # the triggers look at the sparse phase from here on
 
     # 5. Actors collect with the new (reset) policy and tag episodes sparse from now on.
     publish_weights()

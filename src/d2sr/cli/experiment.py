@@ -36,7 +36,7 @@ from d2sr.core.methods import DENSE, method
 
 log = logging.getLogger("d2sr.experiment")
 
-ExperimentName = Literal["baselines", "ablation", "dense-rewards", "noise"]
+ExperimentName = Literal["baselines", "ablation", "dense-rewards", "noise", "adaptive"]
 Launcher = Literal["local", "slurm", "submitit-local"]
 PAPER_NOISE = 0.01
 PLAN_DIR = ".plan"
@@ -50,6 +50,8 @@ class Variant:
     method: str
     dense_reward: str = "r3"
     noise: float = 0.0
+    switch_trigger: str = "epoch"
+    resets: int = 1
 
 
 @dataclass(frozen=True)
@@ -68,6 +70,11 @@ EXPERIMENTS: dict[str, Experiment] = {
         Variant("dense", "dense", "r2", PAPER_NOISE), Variant("d2s", "d2s", "r2", PAPER_NOISE),
         Variant("d2sr", "d2sr", "r2", PAPER_NOISE), Variant("no-noise", "dense", "r2", 0.0),
     )),
+    # Beyond the paper: switch when the dense phase plateaus, and reset again when the sparse one does.
+    "adaptive": Experiment("beyond the paper", (
+        Variant("d2sr", "d2sr"), Variant("d2sr-plateau", "d2sr", switch_trigger="plateau"),
+        Variant("d2sr-plateau-resets", "d2sr", switch_trigger="plateau", resets=3), Variant("sparse", "sparse"),
+    )),
 }  # fmt: skip
 
 
@@ -78,6 +85,8 @@ class ExperimentConfig(TrainConfig):
     baselines (Fig. 2): Dense, Sparse, D2S, D2SR. ablation (Fig. 3): D2S, D2S + Sparse Reward,
     D2S + Reset Net, D2SR. dense-rewards (Fig. 4): D2SR with r1..r4, and Sparse. noise (Fig. 5,
     r2): Dense, D2S, D2SR with noise 0.01 on states and rewards, and Dense without noise.
+    adaptive (beyond the paper): D2SR at the fixed epoch, D2SR switching when the dense phase
+    plateaus, the same with up to 3 resets, and Sparse.
     Runs land in <root>/<variant>-s<seed> (root: runs/<experiment>); switching methods branch
     from one dense prefix per seed. Finished runs are kept and stopped ones resumed: run the
     same command again after a stop. The experiment sets method, dense reward, noise and seed.
@@ -146,32 +155,44 @@ class PlannedRun:
     epochs: int
     branch_from: str | None = None
     """Name of the prefix run (in the same folder) this run continues."""
+    switch_trigger: str = "epoch"
+    resets: int = 1
 
     def line(self, root: Path) -> str:
         text = (
             f"run={root / self.name} method={self.method} dense_reward={self.dense_reward} noise={self.noise:g} "
             f"seed={self.seed} epochs={self.epochs}"
         )
+        if (self.switch_trigger, self.resets) != ("epoch", 1):
+            text += f" switch_trigger={self.switch_trigger} resets={self.resets}"
         return text + (f" branch_from={root / self.branch_from}" if self.branch_from else "")
 
 
 def plan(cfg: ExperimentConfig) -> list[PlannedRun]:
-    """Every run of the experiment, prefixes first; a prefix only where two or more variants share it."""
+    """Every run of the experiment, prefixes first; a prefix only where two or more variants
+    share it (the same dense phase up to a fixed switch epoch: a plateau trigger's switch
+    epoch is not known in advance)."""
     variants = EXPERIMENTS[cfg.experiment].variants
     prefixes: list[PlannedRun] = []
     runs: list[PlannedRun] = []
     for seed in range(cfg.seed, cfg.seed + cfg.seeds):
         shared: dict[tuple[str, float], list[Variant]] = {}
         for v in variants:
-            if method(v.method).initial_phase == DENSE:
+            if method(v.method).initial_phase == DENSE and v.switch_trigger == "epoch":
                 shared.setdefault((v.dense_reward, v.noise), []).append(v)
         branched = {key: members for key, members in shared.items() if len(members) >= 2 and not cfg.no_branch}
         names = {key: _prefix_name(key, seed, several=len(branched) > 1) for key in branched}
         for key, name in names.items():
             prefixes.append(PlannedRun(name, "dense", key[0], key[1], seed, cfg.switch_epoch))
         for v in variants:
-            prefix = names.get((v.dense_reward, v.noise)) if method(v.method).initial_phase == DENSE else None
-            runs.append(PlannedRun(f"{v.label}-s{seed}", v.method, v.dense_reward, v.noise, seed, cfg.epochs, prefix))
+            shares = method(v.method).initial_phase == DENSE and v.switch_trigger == "epoch"
+            prefix = names.get((v.dense_reward, v.noise)) if shares else None
+            runs.append(
+                PlannedRun(
+                    f"{v.label}-s{seed}", v.method, v.dense_reward, v.noise, seed, cfg.epochs, prefix,
+                    v.switch_trigger, v.resets,
+                )
+            )  # fmt: skip
     return prefixes + runs
 
 
@@ -207,6 +228,7 @@ def train_argv(cfg: ExperimentConfig, run: PlannedRun, threads: int | None) -> l
         data = {"train": data}  # a flat file holds train settings
     own = {k: v for k, v in to_dict(cfg).items() if k not in EXPERIMENT_ONLY | NOT_IN_FILE}
     own.update(method=run.method, dense_reward=run.dense_reward, noise=run.noise, seed=run.seed, epochs=run.epochs)
+    own.update(switch_trigger=run.switch_trigger, resets=run.resets)
     own["torch_threads"] = cfg.torch_threads or threads
     data["train"] = {**(data.get("train") or {}), **own}
     plan_dir = root / PLAN_DIR

@@ -54,6 +54,12 @@ class Curve:
     """Leading rows that come from the prefix run a branch continues (0: not branched)."""
     prefix: Path | None = None
     """The prefix run directory those rows came from."""
+    trigger: tuple[str, ...] = ()
+    """Per row: why the run switched or reset at that epoch's end ('' if it did not; empty if the CSV has no column)."""
+
+    def resets_after(self) -> list[int]:
+        """Row indices at whose end a repeated reset (not the switch) happened."""
+        return [i for i, text in enumerate(self.trigger) if text.startswith("reset")]
 
 
 def _float(text: str | None) -> float:
@@ -79,6 +85,7 @@ def read_curve(metrics_csv: Path) -> Curve:
         test_success=np.array([_float(r["test_success"]) for r in rows]),
         switch_epoch=first,
         wall_time_s=np.array([_float(r.get("wall_time_s")) for r in rows]),
+        trigger=tuple(r.get("trigger") or "" for r in rows),
     )
 
 
@@ -157,7 +164,12 @@ def read_run_curve(run_dir: Path, _seen: frozenset[Path] = frozenset()) -> Curve
         wall_time_s=np.concatenate([_walls(prefix)[keep], _walls(own)]),
         prefix_rows=n,
         prefix=prefix_dir,
+        trigger=(*_triggers(prefix)[:n], *_triggers(own)),
     )
+
+
+def _triggers(curve: Curve) -> tuple[str, ...]:
+    return curve.trigger if curve.trigger else ("",) * len(curve.epoch)
 
 
 def _walls(curve: Curve) -> np.ndarray:
@@ -215,6 +227,14 @@ def _draw_curve(curve: Curve, out: Path, title: str) -> None:
     if at is not None:
         ax.axvline(
             at, color="tab:red", linestyle="--", linewidth=1, label=f"switch (before epoch {curve.switch_epoch})"
+        )
+    for k, i in enumerate(curve.resets_after()):
+        ax.axvline(
+            curve.env_steps[i],
+            color="tab:green",
+            linestyle=":",
+            linewidth=1.2,
+            label="reset again (plateau)" if k == 0 else None,
         )
     if n or at is not None:
         ax.legend(loc="lower right", fontsize=8)

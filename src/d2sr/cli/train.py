@@ -21,7 +21,7 @@ from typing import Any
 import yaml
 import zenoh
 
-from d2sr.cli.plot import plot_curve, read_curve
+from d2sr.cli.plot import plot_run, read_curve
 from d2sr.core.codec import CodecError, parse
 from d2sr.core.config import (
     ActorConfig,
@@ -42,6 +42,7 @@ from d2sr.core.logs import setup_logging
 from d2sr.core.methods import DENSE, method, phase_name
 from d2sr.core.target_clip import TargetClipMode
 from d2sr.core.transport import LOCAL_HUB, TransportError, open_session, subscribe
+from d2sr.core.trigger import PlateauIndicator, SwitchTrigger
 from d2sr.v1.learner_pb2 import LearnerMetrics
 
 log = logging.getLogger("d2sr.train")
@@ -80,7 +81,19 @@ class TrainConfig(ServiceConfig):
     epochs: int = 300
     """Epochs of `episodes_per_epoch` episodes (learner setting, 50 in the paper)."""
     switch_epoch: int = 150
-    """Epoch at which the switching methods switch (0: only on `d2sr switch`)."""
+    """Epoch at which the switching methods switch (0: only on `d2sr switch`); the plateau trigger's backstop."""
+    switch_trigger: SwitchTrigger = "epoch"
+    """When to switch: `epoch` (at --switch-epoch, the paper), `plateau` (when the dense phase stops improving), `command`."""
+    min_switch_epoch: int = 0
+    """Fewest epochs before the plateau trigger may switch."""
+    plateau_epochs: int = 10
+    """Plateau: epochs without a gain of more than --plateau-delta over the best before them."""
+    plateau_delta: float = 0.02
+    """Plateau: the smallest gain that counts."""
+    plateau_indicator: PlateauIndicator = "success"
+    """Plateau indicator: test `success` or mean final `distance`."""
+    resets: int = 1
+    """Most network resets in all (paper: 1, at the switch); more reset again when the sparse phase plateaus."""
     seed: int = 0
     """Seed of the learner, the actors (seed + slot) and the sampler."""
     noise: float = 0.0
@@ -112,6 +125,8 @@ class TrainConfig(ServiceConfig):
             raise ConfigError(f"updates_per_episode must be > 0, got {self.updates_per_episode}")
         if self.torch_threads is not None and self.torch_threads <= 0:
             raise ConfigError(f"torch_threads must be > 0, got {self.torch_threads}")
+        if self.plateau_epochs <= 0 or self.plateau_delta < 0 or self.resets < 0 or self.min_switch_epoch < 0:
+            raise ConfigError("plateau_epochs must be > 0; plateau_delta, resets and min_switch_epoch >= 0")
         if self.branch_from is not None:
             check_prefix(Path(self.branch_from), self)
 
@@ -179,6 +194,12 @@ def service_configs(cfg: TrainConfig, *, resuming: bool) -> Services:
         target_clip=cfg.target_clip,
         epochs=cfg.epochs,
         switch_epoch=cfg.switch_epoch,
+        switch_trigger=cfg.switch_trigger,
+        min_switch_epoch=cfg.min_switch_epoch,
+        plateau_epochs=cfg.plateau_epochs,
+        plateau_delta=cfg.plateau_delta,
+        plateau_indicator=cfg.plateau_indicator,
+        resets=cfg.resets,
         device=cfg.device,
         torch_threads=cfg.torch_threads or learner_threads(os.cpu_count() or 1, 1),
         out_dir=run_dir,
@@ -239,9 +260,8 @@ class Progress:
                 f"steps {m.env_steps:,} ({rate:,.0f}/s) success {success} phase {phase_name(m.phase)}", refresh=True
             )
             self.last = m
-        metrics_csv = self.cfg.run_dir / "metrics.csv"
         try:
-            plot_curve(metrics_csv, self.cfg.run_dir / "curve.png", title=f"{self.cfg.run}: {self.cfg.method}")
+            plot_run(self.cfg.run_dir, self.cfg.run_dir / "curve.png", title=f"{self.cfg.run}: {self.cfg.method}")
         except (OSError, ValueError) as err:
             log.warning("could not draw curve.png: %s", err)
 
@@ -342,7 +362,7 @@ def train(cfg: TrainConfig) -> int:
         hub.close()
         progress.close()
     try:
-        plot_curve(run_dir / "metrics.csv", run_dir / "curve.png", title=f"{cfg.run}: {cfg.method}")
+        plot_run(run_dir, run_dir / "curve.png", title=f"{cfg.run}: {cfg.method}")
     except (OSError, ValueError) as err:
         log.warning("could not draw curve.png: %s", err)
     last = progress.last

@@ -26,6 +26,7 @@ from d2sr.core.keys import KeyNameError, check_chunk
 from d2sr.core.methods import METHODS
 from d2sr.core.rewards import DENSE_REWARDS
 from d2sr.core.target_clip import TargetClipMode
+from d2sr.core.trigger import PlateauIndicator, SwitchTrigger
 
 Profile = Literal["paper", "cpu"]
 ProfileChoice = Literal["auto", "paper", "cpu"]
@@ -260,6 +261,18 @@ class LearnerConfig(ServiceConfig):
     """Episodes inserted into the replay per epoch."""
     switch_epoch: int = 150
     """Epoch at whose start the switching methods switch (0: only on a `switch` command)."""
+    switch_trigger: SwitchTrigger = "epoch"
+    """When to switch: `epoch` at --switch-epoch (the paper), `plateau` when the dense phase stops improving (--switch-epoch is the backstop), `command` only on `d2sr switch`."""
+    min_switch_epoch: int = 0
+    """Fewest epochs before the plateau trigger may switch."""
+    plateau_epochs: int = 10
+    """Plateau: this many epochs without a gain of more than --plateau-delta over the best before them."""
+    plateau_delta: float = 0.02
+    """Plateau: the smallest gain of the indicator that counts."""
+    plateau_indicator: PlateauIndicator = "success"
+    """Plateau indicator: test `success` (higher is better) or mean final `distance` (lower is better)."""
+    resets: int = 1
+    """Most network resets in all (paper: 1, at the switch); more reset again whenever the sparse phase plateaus."""
     eval_episodes: int = 10
     """Deterministic test episodes at each epoch end."""
     batch_size: int = 2048
@@ -306,6 +319,8 @@ class LearnerConfig(ServiceConfig):
             raise ConfigError(f"--branch-from {self.branch_from}: no checkpoint.pt there (not a finished prefix run)")
         _positive(self, "epochs", "episodes_per_epoch", "batch_size", "policy_delay", "weights_every", "prefetch")
         _positive(self, "actor_lr", "critic_lr", "norm_eps", "norm_clip", "eval_timeout_s")
+        _positive(self, "plateau_epochs")
+        _non_negative(self, "min_switch_epoch", "plateau_delta", "resets")
         _non_negative(self, "switch_epoch", "eval_episodes", "target_noise", "target_noise_clip", "action_l2")
         if not 0.0 < self.gamma < 1.0:
             raise ConfigError(f"gamma must be in (0, 1), got {self.gamma}")

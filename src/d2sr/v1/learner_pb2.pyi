@@ -112,7 +112,7 @@ class EvalResult(_message.Message):
     def __init__(self, weights_version: _Optional[int] = ..., episodes: _Optional[int] = ..., success_rate: _Optional[float] = ..., mean_final_distance: _Optional[float] = ..., actor_id: _Optional[str] = ..., request_id: _Optional[int] = ..., epoch: _Optional[int] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ...) -> None: ...
 
 class LearnerMetrics(_message.Message):
-    __slots__ = ("epoch", "env_steps", "episodes", "updates", "test_success", "critic_loss", "actor_loss", "mean_q", "phase", "wait_share", "wall_time_s", "weights_version", "updates_per_s", "switched", "method", "run", "test_final_distance")
+    __slots__ = ("epoch", "env_steps", "episodes", "updates", "test_success", "critic_loss", "actor_loss", "mean_q", "phase", "wait_share", "wall_time_s", "weights_version", "updates_per_s", "switched", "method", "run", "test_final_distance", "resets", "trigger", "updates_per_episode")
     EPOCH_FIELD_NUMBER: _ClassVar[int]
     ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
     EPISODES_FIELD_NUMBER: _ClassVar[int]
@@ -130,6 +130,9 @@ class LearnerMetrics(_message.Message):
     METHOD_FIELD_NUMBER: _ClassVar[int]
     RUN_FIELD_NUMBER: _ClassVar[int]
     TEST_FINAL_DISTANCE_FIELD_NUMBER: _ClassVar[int]
+    RESETS_FIELD_NUMBER: _ClassVar[int]
+    TRIGGER_FIELD_NUMBER: _ClassVar[int]
+    UPDATES_PER_EPISODE_FIELD_NUMBER: _ClassVar[int]
     epoch: int
     env_steps: int
     episodes: int
@@ -147,7 +150,10 @@ class LearnerMetrics(_message.Message):
     method: str
     run: str
     test_final_distance: float
-    def __init__(self, epoch: _Optional[int] = ..., env_steps: _Optional[int] = ..., episodes: _Optional[int] = ..., updates: _Optional[int] = ..., test_success: _Optional[float] = ..., critic_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., mean_q: _Optional[float] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., wait_share: _Optional[float] = ..., wall_time_s: _Optional[float] = ..., weights_version: _Optional[int] = ..., updates_per_s: _Optional[float] = ..., switched: _Optional[bool] = ..., method: _Optional[str] = ..., run: _Optional[str] = ..., test_final_distance: _Optional[float] = ...) -> None: ...
+    resets: int
+    trigger: str
+    updates_per_episode: float
+    def __init__(self, epoch: _Optional[int] = ..., env_steps: _Optional[int] = ..., episodes: _Optional[int] = ..., updates: _Optional[int] = ..., test_success: _Optional[float] = ..., critic_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., mean_q: _Optional[float] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., wait_share: _Optional[float] = ..., wall_time_s: _Optional[float] = ..., weights_version: _Optional[int] = ..., updates_per_s: _Optional[float] = ..., switched: _Optional[bool] = ..., method: _Optional[str] = ..., run: _Optional[str] = ..., test_final_distance: _Optional[float] = ..., resets: _Optional[int] = ..., trigger: _Optional[str] = ..., updates_per_episode: _Optional[float] = ...) -> None: ...
 
 class ActorStatus(_message.Message):
     __slots__ = ("actor_id", "env_id", "episodes", "env_steps", "steps_per_s", "weights_version", "restarts", "paused", "rejected", "pid")

@@ -1,0 +1,125 @@
+"""The plateau trigger and repeated resets in a real run (`d2sr train`, FetchReach-v4): the
+switch comes from the plateau rule, a second reset follows, both show in metrics.csv and on
+the bus, and a kill -9 of the learner after the second reset plus --resume makes no third."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from support import free_port, wait_until
+
+from d2sr.core import codec
+from d2sr.core.config import ServiceConfig
+from d2sr.core.keys import Keys
+from d2sr.core.transport import open_session
+from d2sr.v1.learner_pb2 import LearnerMetrics
+
+BIN = Path(sys.executable).parent
+SMALL = """
+[learner]
+episodes_per_epoch = 4
+eval_episodes = 4
+batch_size = 64
+hidden_sizes = [64, 64]
+weights_every = 10
+[train]
+updates_per_episode = 15.625
+[replay]
+min_size_to_sample = 200
+"""
+PLATEAU = ["--switch-trigger", "plateau", "--plateau-epochs", "2", "--min-switch-epoch", "2", "--resets", "2"]
+
+
+def rows(run_dir: Path) -> list[dict[str, str]]:
+    try:
+        with open(run_dir / "metrics.csv", newline="") as f:
+            return list(csv.DictReader(f))
+    except FileNotFoundError:
+        return []
+
+
+def learner_pid(run_dir: Path) -> int | None:
+    """The learner process of the `d2sr train` writing `run_dir` (it runs in its own session)."""
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"d2sr.learner.main" in cmdline and str(run_dir / "config.yaml").encode() in cmdline:
+            return int(entry.name)
+    return None
+
+
+@pytest.mark.slow
+def test_plateau_switch_then_a_second_reset_survives_kill_and_resume(tmp_path: Path) -> None:
+    settings = tmp_path / "small.toml"
+    settings.write_text(SMALL)
+    port = free_port()
+    hub = f"tcp/127.0.0.1:{port}"
+    run_dir = tmp_path / "plateau"
+    args = ["--env", "FetchReach-v4", "--profile", "cpu", "--actors", "1", "--no-multicast", "--config", str(settings),
+            "--run", "plateau", "--runs-dir", str(tmp_path), "--epochs", "40", "--switch-epoch", "30", *PLATEAU]  # fmt: skip
+    first = subprocess.Popen(
+        [str(BIN / "d2sr"), "train", *args, "--hub", hub], stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
+    # Listen on the bus as an outside client would: LearnerMetrics carry the resets and triggers.
+    seen: list[LearnerMetrics] = []
+    lock = threading.Lock()
+
+    def on_metrics(sample: zenoh.Sample) -> None:
+        with lock:
+            seen.append(codec.parse(LearnerMetrics, sample.payload.to_bytes()))
+
+    time.sleep(3)  # the hub listens once `d2sr train` is up
+    session = open_session(ServiceConfig(connect=(hub,), no_multicast=True))
+    subscriber = session.declare_subscriber(Keys("plateau").metrics, on_metrics)
+    try:
+        wait_until(
+            lambda: any(r["trigger"].startswith("reset 2") for r in rows(run_dir)), 400, "a second reset in metrics.csv"
+        )
+        pid = learner_pid(run_dir)
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        assert first.wait(60) != 0  # the learner died: train stops the rest and says so
+    finally:
+        first.kill()
+        subscriber.undeclare()
+        session.close()
+
+    before = rows(run_dir)
+    switch = [r for r in before if r["trigger"].startswith("switch")]
+    resets = [r for r in before if r["trigger"].startswith("reset")]
+    assert len(switch) == 1 and "plateaued" in switch[0]["trigger"], [r["trigger"] for r in before]
+    assert int(switch[0]["epoch"]) < 30  # the plateau, not the backstop
+    assert int(switch[0]["epoch"]) >= 2  # never before the minimum
+    assert len(resets) == 1 and resets[0]["resets"] == "1"  # the row's epoch trained before it
+    assert switch[0]["phase"] == "dense" and switch[0]["resets"] == "0"
+    # The second reset came at least plateau_epochs after the switch.
+    assert int(resets[0]["epoch"]) - int(switch[0]["epoch"]) >= 3
+    with lock:
+        bus = {(m.epoch, m.resets, m.trigger) for m in seen}
+    assert (int(resets[0]["epoch"]), 1, resets[0]["trigger"]) in bus
+    assert any(t.startswith("switch") and r == 0 for _, r, t in bus)
+
+    # Resume: the counters and the last reset come back from the checkpoint; no third reset.
+    second = subprocess.run(
+        [str(BIN / "d2sr"), "train", "--resume", str(run_dir), "--epochs", str(int(before[-1]["epoch"]) + 5),
+         "--hub", f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=400,
+    )  # fmt: skip
+    assert second.returncode == 0, second.stdout + second.stderr
+    after = rows(run_dir)
+    assert len(after) > len(before)
+    assert [r["trigger"] for r in after if r["trigger"].startswith("reset")] == [resets[0]["trigger"]]
+    assert {r["resets"] for r in after[len(before) :]} == {"2"}
+    assert (run_dir / "curve.png").read_bytes()[:4] == b"\x89PNG"

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from d2sr.core import codec
+from d2sr.core.config import ActorConfig
 from d2sr.core.envs import EnvSpec
 from d2sr.core.networks import Actor, actor_from_proto
 from d2sr.core.normalizer import FrozenNormalizer
@@ -38,8 +39,13 @@ class Exploration:
     action range [-1, 1]) then clipping, and with probability `random_eps` a uniformly random
     action instead (HER's scheme)."""
 
-    action_noise: float = 0.2
-    random_eps: float = 0.3
+    action_noise: float
+    random_eps: float
+
+    @classmethod
+    def of(cls, cfg: ActorConfig) -> Exploration:
+        """The exploration an actor's settings describe (ActorConfig is their one home)."""
+        return cls(cfg.action_noise, cfg.random_eps)
 
 
 @dataclass(frozen=True)

@@ -233,7 +233,7 @@ class Worker:
         self.rng = np.random.default_rng(seeds[0])
         self.train_seeds = np.random.default_rng(seeds[1])
         self.eval_seeds = np.random.default_rng(seeds[2])
-        self.policy = Policy(self.spec, cfg.run, Exploration(cfg.action_noise, cfg.random_eps), self.rng)
+        self.policy = Policy(self.spec, cfg.run, Exploration.of(cfg), self.rng)
         self.rejections = Rejections(log)
         self.flow = FlowGate(self.keys, self.rejections)
         self._weights_inbox: deque[bytes] = deque(maxlen=64)

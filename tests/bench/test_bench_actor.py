@@ -23,6 +23,7 @@ from support import ServiceProcess, wait_until
 
 from d2sr.actor.policy import Exploration, Policy
 from d2sr.core import codec
+from d2sr.core.config import ActorConfig
 from d2sr.core.envs import env_spec, make_env
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE
@@ -60,7 +61,7 @@ def bare_loop_steps_per_s(
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        policy = Policy(spec, weights.run, Exploration(), np.random.default_rng(0))
+        policy = Policy(spec, weights.run, Exploration.of(ActorConfig()), np.random.default_rng(0))
         policy.offer(weights.SerializeToString())
         policy.commit()
         env = make_env(ENV)

@@ -171,14 +171,14 @@ DELIVERY_PROBE = r"""
 import sys, time
 import numpy as np
 from d2sr.actor.policy import Exploration, Policy, WeightsError
-from d2sr.core.config import ServiceConfig
+from d2sr.core.config import ActorConfig, ServiceConfig
 from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.transport import open_session, subscribe
 from d2sr.v1.learner_pb2 import PolicyWeights
 
 endpoint, run, env = sys.argv[1], sys.argv[2], sys.argv[3]
-policy = Policy(env_spec(env), run, Exploration(), np.random.default_rng(0))
+policy = Policy(env_spec(env), run, Exploration.of(ActorConfig()), np.random.default_rng(0))
 latencies = []
 
 def on_weights(sample):

@@ -218,7 +218,7 @@ def load_run(cfg: EvaluateConfig) -> Loaded:
         weights.observation_normalizer.CopyFrom(obs_norm.to_proto())
         weights.goal_normalizer.CopyFrom(goal_norm.to_proto())
         # The worker's policy, checked as broadcast weights are (shapes, NaN/inf, phase).
-        policy = Policy(spec, weights.run, Exploration(), np.random.default_rng(cfg.seed))
+        policy = Policy(spec, weights.run, Exploration(0.0, 0.0), np.random.default_rng(cfg.seed))
         policy.offer(weights.SerializeToString())
         policy.commit()
         epoch, env_steps = int(progress["epoch"]), int(progress["env_steps"])

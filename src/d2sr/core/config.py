@@ -21,7 +21,7 @@ from typing import Annotated, Any, ClassVar, Literal, TypeVar, get_type_hints
 import tyro
 import yaml
 
-from d2sr.core.envs import UnknownEnvError, env_spec
+from d2sr.core.envs import ENVS, UnknownEnvError, env_spec
 from d2sr.core.keys import KeyNameError, check_chunk
 from d2sr.core.methods import METHODS
 from d2sr.core.rewards import DENSE_REWARDS
@@ -31,13 +31,12 @@ from d2sr.core.trigger import PlateauIndicator, SwitchTrigger
 Profile = Literal["paper", "cpu"]
 ProfileChoice = Literal["auto", "paper", "cpu"]
 """`d2sr train`'s choice: `auto` is `paper` on CUDA and `cpu` otherwise."""
-MethodName = Literal["d2sr", "d2s", "d2s-recompute", "d2s-reset", "dense", "sparse"]
-DenseReward = Literal["r1", "r2", "r3", "r4"]
-EnvId = Literal["FetchPush-v4", "FetchPickAndPlace-v4", "FetchReach-v4"]
+# The choices come from the tables themselves (Literal of a tuple = Literal of its items), so
+# a new method, reward or env is a flag choice without a second list to keep in step.
+MethodName = Literal[tuple(METHODS)]  # type: ignore[valid-type]
+DenseReward = Literal[DENSE_REWARDS]  # type: ignore[valid-type]
+EnvId = Literal[tuple(ENVS)]  # type: ignore[valid-type]
 LogLevel = Literal["debug", "info", "warning", "error"]
-
-assert set(MethodName.__args__) == set(METHODS)  # type: ignore[attr-defined]
-assert set(DenseReward.__args__) == set(DENSE_REWARDS)  # type: ignore[attr-defined]
 
 # Paper profile = the dataclass defaults. `cpu` sizes the update for a 2-core machine; the
 # replay's rate limiter counts sampled transitions, so it is told the batch size too, and

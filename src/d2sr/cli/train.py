@@ -26,23 +26,24 @@ from d2sr.core.codec import CodecError, parse
 from d2sr.core.config import (
     ActorConfig,
     ConfigError,
-    DenseReward,
     EnvId,
     LearnerConfig,
-    MethodName,
+    MethodSettings,
     ProfileChoice,
+    RateSettings,
     ReplayConfig,
     ServiceConfig,
+    SwitchSettings,
     parse_args,
     resolve,
+    settings_of,
     to_dict,
 )
 from d2sr.core.keys import Keys
 from d2sr.core.logs import setup_logging
 from d2sr.core.methods import DENSE, method, phase_name
-from d2sr.core.target_clip import TargetClipMode
+from d2sr.core.shutdown import stop_on_signals
 from d2sr.core.transport import LOCAL_HUB, TransportError, open_session, subscribe
-from d2sr.core.trigger import PlateauIndicator, SwitchTrigger
 from d2sr.v1.learner_pb2 import LearnerMetrics
 
 log = logging.getLogger("d2sr.train")
@@ -52,7 +53,7 @@ EPISODE_LOG = "episodes.mcap"
 
 
 @dataclass
-class TrainConfig(ServiceConfig):
+class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
     """Train on this machine: one replay, one learner and `--actors` env workers.
 
     Examples:
@@ -70,30 +71,6 @@ class TrainConfig(ServiceConfig):
     """Preset: `paper` (batch 2048), `cpu` (batch 256); `auto`: paper with --device cuda, else cpu."""
     env: EnvId = "FetchPush-v4"
     """Gymnasium-Robotics Fetch env id."""
-    method: MethodName = "d2sr"
-    """Method of the paper's table."""
-    dense_reward: DenseReward = "r3"
-    """Dense reward before the switch."""
-    target_clip: TargetClipMode = "reward"
-    """TD target clip: `reward` each transition's own reward's range, `sparse` the authors' [-1/(1-gamma), 0] for all, `none`."""
-    updates_per_episode: float = 40.0
-    """Learner updates per inserted episode (paper: 40); the replay's rate limiter holds it whatever the batch size."""
-    epochs: int = 300
-    """Epochs of `episodes_per_epoch` episodes (learner setting, 50 in the paper)."""
-    switch_epoch: int = 150
-    """Epoch at which the switching methods switch (0: only on `d2sr switch`); the plateau trigger's backstop."""
-    switch_trigger: SwitchTrigger = "epoch"
-    """When to switch: `epoch` (at --switch-epoch, the paper), `plateau` (when the dense phase stops improving), `command`."""
-    min_switch_epoch: int = 0
-    """Fewest epochs before the plateau trigger may switch."""
-    plateau_epochs: int = 10
-    """Plateau: epochs without a gain of more than --plateau-delta over the best before them."""
-    plateau_delta: float = 0.02
-    """Plateau: the smallest gain that counts."""
-    plateau_indicator: PlateauIndicator = "success"
-    """Plateau indicator: test `success` or mean final `distance`."""
-    resets: int = 1
-    """Most network resets in all (paper: 1, at the switch); more reset again when the sparse phase plateaus."""
     seed: int = 0
     """Seed of the learner, the actors (seed + slot) and the sampler."""
     noise: float = 0.0
@@ -115,18 +92,16 @@ class TrainConfig(ServiceConfig):
 
     def validate(self) -> None:
         super().validate()
-        if self.actors <= 0 or self.epochs <= 0 or self.switch_epoch < 0 or self.noise < 0:
-            raise ConfigError("actors and epochs must be > 0, switch_epoch and noise >= 0")
+        self.validate_switch()
+        self.validate_rate()
+        if self.actors <= 0 or self.noise < 0:
+            raise ConfigError("actors must be > 0 and noise >= 0")
         if self.device not in ("cpu", "cuda"):
             raise ConfigError(f"device must be cpu or cuda, got {self.device!r}")
         if self.resume is not None and not (Path(self.resume) / CONFIG_FILE).is_file():
             raise ConfigError(f"--resume {self.resume}: no {CONFIG_FILE} there (not a d2sr run directory)")
-        if self.updates_per_episode <= 0:
-            raise ConfigError(f"updates_per_episode must be > 0, got {self.updates_per_episode}")
         if self.torch_threads is not None and self.torch_threads <= 0:
             raise ConfigError(f"torch_threads must be > 0, got {self.torch_threads}")
-        if self.plateau_epochs <= 0 or self.plateau_delta < 0 or self.resets < 0 or self.min_switch_epoch < 0:
-            raise ConfigError("plateau_epochs must be > 0; plateau_delta, resets and min_switch_epoch >= 0")
         if self.branch_from is not None:
             check_prefix(Path(self.branch_from), self)
 
@@ -189,17 +164,8 @@ def service_configs(cfg: TrainConfig, *, resuming: bool) -> Services:
     prefix_epoch = _done_so_far(Path(cfg.branch_from) / "metrics.csv")[0] if cfg.branch_from else 0
     learner = build(
         LearnerConfig,
-        method=cfg.method,
-        dense_reward=cfg.dense_reward,
-        target_clip=cfg.target_clip,
-        epochs=cfg.epochs,
-        switch_epoch=cfg.switch_epoch,
-        switch_trigger=cfg.switch_trigger,
-        min_switch_epoch=cfg.min_switch_epoch,
-        plateau_epochs=cfg.plateau_epochs,
-        plateau_delta=cfg.plateau_delta,
-        plateau_indicator=cfg.plateau_indicator,
-        resets=cfg.resets,
+        **settings_of(cfg, MethodSettings),
+        **settings_of(cfg, SwitchSettings),
         device=cfg.device,
         torch_threads=cfg.torch_threads or learner_threads(os.cpu_count() or 1, 1),
         out_dir=run_dir,
@@ -209,10 +175,9 @@ def service_configs(cfg: TrainConfig, *, resuming: bool) -> Services:
     return Services(
         replay=build(
             ReplayConfig,
-            method=cfg.method,
-            dense_reward=cfg.dense_reward,
+            **settings_of(cfg, MethodSettings),
+            **settings_of(cfg, RateSettings),
             reward_noise=cfg.noise,
-            updates_per_episode=cfg.updates_per_episode,
             batch_size=learner.batch_size,
             record=run_dir / EPISODE_LOG,
             load=(*prefix_logs, *own_logs),
@@ -332,11 +297,7 @@ def train(cfg: TrainConfig) -> int:
         for name in ("replay", "learner", "actor")
     }
     stopping = threading.Event()
-
-    def on_signal(signum: int, _frame: object) -> None:
-        stopping.set()
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    restore_signals = stop_on_signals(stopping)
     code = 0
     try:
         while not stopping.is_set():
@@ -353,8 +314,7 @@ def train(cfg: TrainConfig) -> int:
                 break
             time.sleep(0.2)
     finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
+        restore_signals()
         # The learner first (it checkpoints on SIGTERM), then the actors, then the replay.
         for name in ("learner", "actor", "replay"):
             _stop(name, procs[name], 30.0)

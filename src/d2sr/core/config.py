@@ -125,25 +125,74 @@ def _non_negative(cfg: object, *names: str) -> None:
 
 
 @dataclass
-class ReplayConfig(ServiceConfig):
+class MethodSettings:
+    """The run's method and dense reward: the replay rewards by them, the learner switches by
+    them, `d2sr train` gives both the same (defined here once)."""
+
+    method: MethodName = "d2sr"
+    """Method of the paper's table: dense, sparse, d2s, d2s-recompute, d2s-reset, d2sr."""
+    dense_reward: DenseReward = "r3"
+    """Dense reward before the switch: r1 -d2, r2 -d1-d2, r3 (1-tanh d1)+(1-tanh d2), r4 1-d1-d2."""
+
+
+@dataclass
+class RateSettings:
+    """How many updates the learner makes of each episode: the replay's rate limiter holds it."""
+
+    updates_per_episode: float = 40.0
+    """Learner updates (batches of `batch_size`) per inserted episode (paper: 40), whatever the batch size."""
+
+    def validate_rate(self) -> None:
+        _non_negative(self, "updates_per_episode")
+
+
+@dataclass
+class SwitchSettings:
+    """How long the learner trains, when it switches and resets, and how it clips TD targets."""
+
+    epochs: int = 300
+    """Epochs to train; an epoch is `episodes_per_epoch` inserted episodes (the paper: 50)."""
+    switch_epoch: int = 150
+    """Epoch after which the switching methods switch (0: only on `d2sr switch`); the plateau trigger's backstop."""
+    switch_trigger: SwitchTrigger = "epoch"
+    """When to switch: `epoch` at --switch-epoch (the paper), `plateau` when the dense phase stops improving, `command` only on `d2sr switch`."""
+    min_switch_epoch: int = 0
+    """Fewest epochs before the plateau trigger may switch."""
+    plateau_epochs: int = 10
+    """Plateau: this many epochs without a gain of more than --plateau-delta over the best before them."""
+    plateau_delta: float = 0.02
+    """Plateau: the smallest gain of the indicator that counts."""
+    plateau_indicator: PlateauIndicator = "success"
+    """Plateau indicator: test `success` (higher is better) or mean final `distance` (lower is better)."""
+    resets: int = 1
+    """Most network resets in all (paper: 1, at the switch); more reset again whenever the sparse phase plateaus."""
+    target_clip: TargetClipMode = "reward"
+    """TD target clip: `reward` each transition's own reward's return range, `sparse` all to [-1/(1-gamma), 0] (the authors' code), `none`."""
+
+    def validate_switch(self) -> None:
+        _positive(self, "epochs", "plateau_epochs")
+        _non_negative(self, "switch_epoch", "min_switch_epoch", "plateau_delta", "resets")
+
+
+def settings_of(cfg: object, group: type) -> dict[str, Any]:
+    """The values of one settings group's fields in `cfg` (to hand them on to a service)."""
+    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(group)}
+
+
+@dataclass
+class ReplayConfig(ServiceConfig, MethodSettings, RateSettings):
     """d2sr-replay: stores raw episodes, computes rewards on read (HER), rate-limits, logs MCAP."""
 
     section: ClassVar[str] = "replay"
 
     env: EnvId | None = None
     """Env of the run; default: taken from the first valid episode."""
-    method: MethodName = "d2sr"
-    """Method of the run (the paper's table): decides rewards across the switch."""
-    dense_reward: DenseReward = "r3"
-    """Dense reward before the switch: r1 -d2, r2 -d1-d2, r3 (1-tanh d1)+(1-tanh d2), r4 1-d1-d2."""
     capacity: int = 1_000_000
     """Capacity in transitions; whole episodes are evicted oldest first."""
     her_k: int = 4
     """HER 'future' ratio k: a goal is relabelled with probability 1 - 1/(1+k)."""
     reward_noise: float = 0.0
     """Noise experiment: uniform noise in [-x, x] added to every reward read."""
-    updates_per_episode: float = 40.0
-    """Rate limiter target: learner updates (batches of `batch_size`) per inserted episode (paper: 40)."""
     batch_size: int = 2048
     """The learner's batch size (the limiter counts sampled transitions: updates_per_episode * batch_size per episode)."""
     min_size_to_sample: int = 1000
@@ -169,7 +218,8 @@ class ReplayConfig(ServiceConfig):
         super().validate()
         _check_env(self.env)
         _positive(self, "capacity", "max_batch_size", "max_payload_bytes", "batch_size")
-        _non_negative(self, "her_k", "reward_noise", "updates_per_episode", "min_size_to_sample")
+        self.validate_rate()
+        _non_negative(self, "her_k", "reward_noise", "min_size_to_sample")
         if self.batch_size > self.max_batch_size:
             raise ConfigError(f"batch_size {self.batch_size} exceeds max_batch_size {self.max_batch_size}")
         for path in self.load:
@@ -235,43 +285,21 @@ def _host_chunk() -> str:
 
 
 @dataclass
-class LearnerConfig(ServiceConfig):
+class LearnerConfig(ServiceConfig, MethodSettings, SwitchSettings):
     """d2sr-learner: TD3 + HER from the replay, weights broadcast, epochs, switch + reset."""
 
     section: ClassVar[str] = "learner"
 
     env: EnvId = "FetchPush-v4"
     """Gymnasium-Robotics Fetch env id (for shapes and evaluation)."""
-    method: MethodName = "d2sr"
-    """Method of the paper's table: dense, sparse, d2s, d2s-recompute, d2s-reset, d2sr."""
-    dense_reward: DenseReward = "r3"
-    """Dense reward before the switch (must match the replay's)."""
-    target_clip: TargetClipMode = "reward"
-    """TD target clip: `reward` each row's own reward's return range, `sparse` all to [-1/(1-gamma), 0] (the authors' code), `none`."""
     device: Literal["cpu", "cuda"] = "cpu"
     """Torch device of the networks."""
     torch_threads: int | None = None
     """Torch CPU threads (default: OMP_NUM_THREADS, else a quarter of the cores, leaving the rest to actors and replay)."""
     seed: int = 0
     """Seed of the network initialisation and TD3 noise."""
-    epochs: int = 300
-    """Epochs to train; an epoch is `episodes_per_epoch` inserted episodes."""
     episodes_per_epoch: int = 50
     """Episodes inserted into the replay per epoch."""
-    switch_epoch: int = 150
-    """Epoch at whose start the switching methods switch (0: only on a `switch` command)."""
-    switch_trigger: SwitchTrigger = "epoch"
-    """When to switch: `epoch` at --switch-epoch (the paper), `plateau` when the dense phase stops improving (--switch-epoch is the backstop), `command` only on `d2sr switch`."""
-    min_switch_epoch: int = 0
-    """Fewest epochs before the plateau trigger may switch."""
-    plateau_epochs: int = 10
-    """Plateau: this many epochs without a gain of more than --plateau-delta over the best before them."""
-    plateau_delta: float = 0.02
-    """Plateau: the smallest gain of the indicator that counts."""
-    plateau_indicator: PlateauIndicator = "success"
-    """Plateau indicator: test `success` (higher is better) or mean final `distance` (lower is better)."""
-    resets: int = 1
-    """Most network resets in all (paper: 1, at the switch); more reset again whenever the sparse phase plateaus."""
     eval_episodes: int = 10
     """Deterministic test episodes at each epoch end."""
     batch_size: int = 2048
@@ -316,11 +344,10 @@ class LearnerConfig(ServiceConfig):
         _check_env(self.env)
         if self.branch_from is not None and not (Path(self.branch_from) / "checkpoint.pt").is_file():
             raise ConfigError(f"--branch-from {self.branch_from}: no checkpoint.pt there (not a finished prefix run)")
-        _positive(self, "epochs", "episodes_per_epoch", "batch_size", "policy_delay", "weights_every", "prefetch")
+        self.validate_switch()
+        _positive(self, "episodes_per_epoch", "batch_size", "policy_delay", "weights_every", "prefetch")
         _positive(self, "actor_lr", "critic_lr", "norm_eps", "norm_clip", "eval_timeout_s")
-        _positive(self, "plateau_epochs")
-        _non_negative(self, "min_switch_epoch", "plateau_delta", "resets")
-        _non_negative(self, "switch_epoch", "eval_episodes", "target_noise", "target_noise_clip", "action_l2")
+        _non_negative(self, "eval_episodes", "target_noise", "target_noise_clip", "action_l2")
         if not 0.0 < self.gamma < 1.0:
             raise ConfigError(f"gamma must be in (0, 1), got {self.gamma}")
         if not 0.0 <= self.polyak < 1.0:
@@ -484,6 +511,9 @@ def to_dict(cfg: ServiceConfig) -> dict[str, Any]:
 __all__ = [
     "PROFILES",
     "ActorConfig",
+    "MethodSettings",
+    "RateSettings",
+    "SwitchSettings",
     "ConfigError",
     "LearnerConfig",
     "ReplayConfig",

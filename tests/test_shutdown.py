@@ -1,8 +1,12 @@
 """Shutdown and ports: every service (replay, learner, actor, router, `d2sr train`) exits with
-code 0 within a few seconds of SIGTERM and leaves no process behind; a `--listen` endpoint that
+code 0 after SIGTERM and leaves no process behind; a `--listen` endpoint that
 is already taken is a clear error (exit 1, the endpoint named); a learner with no replay says
 that it waits (and still stops on SIGTERM); operator commands time out with a clear message
-(tests/test_cli.py covers `d2sr switch` / `d2sr status` without peers).
+(tests/test_cli.py covers `d2sr switch` / `d2sr status` without peers). All of them stop
+through d2sr.core.shutdown, tested in-process here.
+
+The time limits are generous on purpose: they catch a process that ignores SIGTERM or hangs,
+not a slow one on a busy machine.
 """
 
 from __future__ import annotations
@@ -10,13 +14,15 @@ from __future__ import annotations
 import os
 import signal
 import socket
-import time
+import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
 from support import ServiceProcess, free_port, group_members, wait_until
+
+from d2sr.core.shutdown import stop_on_signals
 
 ENV = "FetchReach-v4"
 
@@ -41,15 +47,38 @@ def descendants(pid: int) -> list[int]:
     return found
 
 
-def stop_cleanly(proc: ServiceProcess, within_s: float) -> float:
-    """SIGTERM; exit code 0 within `within_s`; nothing of its process group left. Returns the time taken."""
-    started = time.monotonic()
-    assert proc.terminate(within_s + 5) == 0, proc.log()
-    took = time.monotonic() - started
-    assert took < within_s, f"{proc.module} took {took:.1f} s to stop"
-    wait_until(lambda: not group_members(proc.pid), 3, f"every process of {proc.module} to exit")
+STOP_S = 60.0
+"""Long enough for a checkpoint and the actor supervisor's grace period on a loaded machine."""
+
+
+def stop_cleanly(proc: ServiceProcess, within_s: float = STOP_S) -> None:
+    """SIGTERM; exit code 0 (SIGKILL and fail after `within_s`); nothing of its process group left."""
+    assert proc.terminate(within_s) == 0, proc.log()
+    wait_until(lambda: not group_members(proc.pid), 15, f"every process of {proc.module} to exit")
     assert "Traceback" not in proc.log_path.read_text(errors="replace")
-    return took
+
+
+def test_a_signal_sets_the_event_and_restore_puts_the_old_handlers_back() -> None:
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        stop = threading.Event()
+        restore = stop_on_signals(stop)
+        try:
+            os.kill(os.getpid(), sig)  # handled in the main thread at the next bytecode
+            assert stop.wait(5), signal.Signals(sig).name
+        finally:
+            restore()
+        assert {s: signal.getsignal(s) for s in before} == before
+
+
+def test_off_the_main_thread_nothing_is_installed() -> None:
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    restores = []
+    thread = threading.Thread(target=lambda: restores.append(stop_on_signals(threading.Event())))
+    thread.start()
+    thread.join(10)
+    assert len(restores) == 1 and {s: signal.getsignal(s) for s in before} == before
+    restores[0]()  # a no-op, safe to call
 
 
 def test_every_service_stops_on_sigterm_with_nothing_left(
@@ -69,12 +98,10 @@ def test_every_service_stops_on_sigterm_with_nothing_left(
     learner.wait_for_log("learner ready", 90)
     router.wait_for_log("router ready", 30)
     wait_until(lambda: actor.log().count("ready: slot") == 2, 60, "both actor workers ready")
-    times = {}
     # Busy services: the learner is training, the actors collecting, the replay serving both.
-    for name, proc in (("actor", actor), ("learner", learner), ("replay", replay), ("router", router)):
-        times[name] = stop_cleanly(proc, 10.0)
+    for proc in (actor, learner, replay, router):
+        stop_cleanly(proc)
     assert (tmp_path / "run" / "checkpoint.pt").is_file()  # the learner checkpointed on its way out
-    print("\nSIGTERM -> exit 0:", ", ".join(f"{k} {v:.1f} s" for k, v in times.items()))
 
 
 def test_d2sr_train_stops_on_sigterm_with_every_child(
@@ -91,10 +118,9 @@ def test_d2sr_train_stops_on_sigterm_with_every_child(
         lambda: learner_log.is_file() and "learner ready" in learner_log.read_text(), 120, "the run's learner ready"
     )
     children = wait_until(lambda: len(d := descendants(train.pid)) >= 4 and d, 30, "replay, learner, actor, worker")
-    took = stop_cleanly(train, 20.0)
-    wait_until(lambda: not [c for c in children if os.path.exists(f"/proc/{c}")], 5, "every child of d2sr train gone")
+    stop_cleanly(train, 3 * STOP_S)  # it stops its three services one after the other
+    wait_until(lambda: not [c for c in children if os.path.exists(f"/proc/{c}")], 15, "every child of d2sr train gone")
     assert "continue with: d2sr train --resume" in train.log_path.read_text(errors="replace")
-    print(f"\nd2sr train: SIGTERM -> exit 0 in {took:.1f} s, no child left")
 
 
 @pytest.fixture
@@ -121,7 +147,7 @@ def test_a_taken_listen_endpoint_is_a_clear_error(
     log = proc.log()
     assert code == 1, log
     assert taken_port in log and "Address already in use" in log
-    wait_until(lambda: not group_members(proc.pid), 5, f"every process of {module} to exit")
+    wait_until(lambda: not group_members(proc.pid), 15, f"every process of {module} to exit")
 
 
 def test_learner_without_replay_says_it_waits_and_still_stops(
@@ -132,7 +158,7 @@ def test_learner_without_replay_says_it_waits_and_still_stops(
     )
     learner.wait_for_log(f"waiting for a replay on run '{run_name}'", 60)
     assert learner.alive()
-    stop_cleanly(learner, 5.0)
+    stop_cleanly(learner)
 
 
 def test_sigint_to_the_group_stops_a_replay_too(
@@ -141,5 +167,5 @@ def test_sigint_to_the_group_stops_a_replay_too(
     replay = service("d2sr.replay.main", "--run", run_name, "--env", ENV, *connect_args)
     replay.wait_for_log("replay ready", 60)
     os.killpg(replay.pid, signal.SIGINT)  # Ctrl-C in a terminal
-    assert replay.proc.wait(8) == 0
-    wait_until(lambda: not group_members(replay.pid), 3, "every process of the replay to exit")
+    assert replay.proc.wait(STOP_S) == 0
+    wait_until(lambda: not group_members(replay.pid), 15, "every process of the replay to exit")

@@ -6,13 +6,13 @@ d2sr-actor --n 2 --run NAME --env FetchPush-v4
 from __future__ import annotations
 
 import logging
-import signal
 import sys
 import threading
 
 from d2sr.actor.supervisor import Supervisor
 from d2sr.core.config import ActorConfig, parse_args
 from d2sr.core.logs import setup_logging
+from d2sr.core.shutdown import stop_on_signals
 from d2sr.core.transport import TransportError, zenoh_config
 
 log = logging.getLogger("d2sr.actor")
@@ -21,9 +21,7 @@ log = logging.getLogger("d2sr.actor")
 def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
     """Run the workers until `stop` is set (or SIGTERM / SIGINT); returns the exit code."""
     stop = stop if stop is not None else threading.Event()
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     if cfg.listen and cfg.n > 1:
         log.error("--listen %s with --n %d: every worker would bind the same endpoint; use --n 1", cfg.listen, cfg.n)
         return 2

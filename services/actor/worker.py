@@ -13,7 +13,6 @@ import contextlib
 import logging
 import os
 import queue
-import signal
 import threading
 import time
 from collections import Counter, deque
@@ -31,6 +30,7 @@ from d2sr.core.config import ActorConfig
 from d2sr.core.envs import EnvSpec, env_spec, make_env
 from d2sr.core.keys import Keys
 from d2sr.core.logs import RateLimitedLog, setup_logging
+from d2sr.core.shutdown import stop_on_signals
 from d2sr.core.transport import TransportError, fetch_latest, open_session, reliable_publisher, subscribe
 from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.learner_pb2 import ActorStatus, EvalRequest, EvalResult
@@ -244,7 +244,8 @@ class Worker:
         self.env_steps = 0
         self.paused = False
         self.steps_per_s = 0.0
-        self._declared: list[object] = []
+        # In declaration order; `close` undeclares them in reverse.
+        self._declared: list[zenoh.Publisher | zenoh.Subscriber | zenoh.Queryable | zenoh.LivelinessToken] = []
         self._parent = os.getppid()  # the supervisor; when it changes, the supervisor is gone
 
     # ---- Zenoh callbacks: parse or hand over, never block -------------------------------------
@@ -298,6 +299,8 @@ class Worker:
         self._publisher = reliable_publisher(s, k.episodes(self.actor_id))
         self._eval_publisher = reliable_publisher(s, k.eval)
         self._declared += [
+            self._publisher,
+            self._eval_publisher,
             subscribe(s, k.weights, self._on_weights),
             subscribe(s, k.evaluate(self.actor_id), self._on_eval),
             subscribe(s, k.replay_flow, self.flow.on_flow),
@@ -309,7 +312,7 @@ class Worker:
         latest = fetch_latest(s, k.weights)
         if latest is not None:
             self._queue_weights(latest)
-        self._token = s.liveliness().declare_token(k.alive("actor", self.actor_id))
+        self._declared.append(s.liveliness().declare_token(k.alive("actor", self.actor_id)))
 
     def _drain_weights(self) -> None:
         with self._weights_lock:
@@ -449,6 +452,14 @@ class Worker:
                 self.steps_per_s = self.spec.episode_steps / max(time.monotonic() - start, 1e-9)
 
     def close(self) -> None:
+        """Undeclare what `declare` declared, the liveliness token first (the replay and the
+        learner see the worker leave before its subscribers go), then close the env."""
+        while self._declared:
+            entity = self._declared.pop()
+            try:
+                entity.undeclare()
+            except zenoh.ZError as err:  # a session already closing: the entity goes with it
+                log.debug("undeclare failed: %s", err)
         self.env.close()
 
 
@@ -460,8 +471,7 @@ def run_worker(cfg: ActorConfig, slot: int, restarts: int) -> None:
     with contextlib.suppress(RuntimeError):
         torch.set_num_interop_threads(1)
     stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     try:
         session = open_session(cfg)
     except TransportError as err:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import os
-import signal
 import sys
 import threading
 
@@ -12,6 +11,7 @@ import torch
 
 from d2sr.core.config import LearnerConfig, parse_args
 from d2sr.core.logs import setup_logging
+from d2sr.core.shutdown import stop_on_signals
 from d2sr.core.transport import TransportError, open_session
 from d2sr.learner.learner import EXIT_TRANSPORT, Learner
 
@@ -20,11 +20,9 @@ log = logging.getLogger("d2sr.learner")
 
 def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
     """Train until `cfg.epochs` epochs are done (0) or `stop` is set / SIGTERM (checkpoint, 0)."""
-    if stop is None:
+    if stop is None:  # a caller's own `stop` keeps its signals to itself
         stop = threading.Event()
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                signal.signal(sig, lambda signum, frame: stop.set())
+        stop_on_signals(stop)
     if cfg.device == "cuda" and not torch.cuda.is_available():
         log.error("--device cuda: no CUDA device is available")
         return 2

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import signal
 import sys
 import threading
 
@@ -11,6 +10,7 @@ from d2sr.core.config import ReplayConfig, parse_args
 from d2sr.core.episode_log import EpisodeLog
 from d2sr.core.logs import setup_logging
 from d2sr.core.methods import phase_name
+from d2sr.core.shutdown import stop_on_signals
 from d2sr.core.transport import TransportError, open_session
 from d2sr.replay.core import ReplayCore
 from d2sr.replay.server import ReplayServer
@@ -18,21 +18,9 @@ from d2sr.replay.server import ReplayServer
 log = logging.getLogger("d2sr.replay")
 
 
-def _install_signal_handlers(stop: threading.Event) -> None:
-    if threading.current_thread() is not threading.main_thread():
-        return  # embedded in a test or another program: the caller owns `stop`
-
-    def handler(signum: int, _frame: object) -> None:
-        log.info("replay: %s received, stopping", signal.Signals(signum).name)
-        stop.set()
-
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
-
-
 def main(cfg: ReplayConfig, stop: threading.Event | None = None) -> int:
     stop = stop if stop is not None else threading.Event()
-    _install_signal_handlers(stop)
+    stop_on_signals(stop, log)
     try:
         core = ReplayCore(cfg)
     except ValueError as err:

@@ -18,6 +18,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -33,6 +34,7 @@ from d2sr.cli.train import CONFIG_FILE, TrainConfig, learner_threads
 from d2sr.core.config import ConfigError, parse_args, read_file, to_dict
 from d2sr.core.logs import setup_logging
 from d2sr.core.methods import DENSE, method
+from d2sr.core.shutdown import stop_on_signals
 
 log = logging.getLogger("d2sr.experiment")
 
@@ -323,15 +325,10 @@ def run_local(cfg: ExperimentConfig, runs: list[PlannedRun]) -> int:
     pool = LocalPool(cfg)
     pending = [r for r in runs if not _kept(root, r)]
     failed: set[str] = set()
-    stopping = False
-
-    def on_signal(signum: int, _frame: object) -> None:
-        nonlocal stopping
-        stopping = True
-
-    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    stopping = threading.Event()
+    restore_signals = stop_on_signals(stopping)
     try:
-        while (pending or pool.running) and not stopping:
+        while (pending or pool.running) and not stopping.is_set():
             for run in list(pending):
                 if len(pool.running) >= pool.slots:
                     break
@@ -350,9 +347,8 @@ def run_local(cfg: ExperimentConfig, runs: list[PlannedRun]) -> int:
             time.sleep(1.0)
     finally:
         pool.stop()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    if stopping:
+        restore_signals()
+    if stopping.is_set():
         print(f"stopped; run the same command again to resume ({root})")
         return 0
     if failed:

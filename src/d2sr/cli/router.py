@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import logging
-import signal
 import sys
 import threading
 from dataclasses import dataclass
@@ -14,6 +13,7 @@ import zenoh
 
 from d2sr.core.config import ConfigError, ServiceConfig, parse_args
 from d2sr.core.logs import setup_logging
+from d2sr.core.shutdown import stop_on_signals
 from d2sr.core.transport import TransportError, zenoh_config
 
 log = logging.getLogger("d2sr.router")
@@ -50,8 +50,7 @@ def run_router(cfg: RouterConfig, stop: threading.Event | None = None) -> int:
     if isinstance(listen, dict):
         listen = listen.get("router", listen)
     log.info("router ready: zid %s, listening on %s", session.zid(), listen)
-    for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, lambda *_: stop.set())
+    stop_on_signals(stop)
     stop.wait()
     session.close()
     log.info("router stopped")

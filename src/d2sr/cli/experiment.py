@@ -286,7 +286,11 @@ class LocalPool:
             )
         finally:
             out.close()
-        bar = self.tqdm(total=run.epochs, desc=run.name, unit="epoch", dynamic_ncols=True, leave=True)
+        try:  # a resumed or branched run starts its bar where it is, so the rate is its own
+            done = int(read_run_curve(self.root / run.name).epoch[-1])
+        except (OSError, ValueError, IndexError):
+            done = int(self.cfg.switch_epoch) if run.branch_from else 0
+        bar = self.tqdm(total=run.epochs, initial=done, desc=run.name, unit="epoch", dynamic_ncols=True, leave=True)
         self.running[run.name] = (run, proc, bar)
 
     def poll(self) -> list[tuple[PlannedRun, int]]:

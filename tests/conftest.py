@@ -8,17 +8,13 @@ them reach each other directly.
 
 from __future__ import annotations
 
-import contextlib
-import os
-import signal
-import subprocess
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
-from support import ServiceProcess, free_port
+from support import ServiceProcess, free_port, stop_all
 
 from d2sr.core.config import ServiceConfig
 from d2sr.core.transport import open_session
@@ -76,14 +72,4 @@ def service(tmp_path: Path) -> Iterator[Callable[..., ServiceProcess]]:
         return proc
 
     yield start
-    for proc in started:
-        if proc.alive():
-            proc.proc.send_signal(signal.SIGTERM)
-    for proc in started:
-        try:
-            proc.proc.wait(15)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.proc.pid, signal.SIGKILL)
-            proc.proc.wait()
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.proc.pid, signal.SIGKILL)  # leftovers of the group, if any
+    stop_all(started)

@@ -1,11 +1,11 @@
 """Actor unit tests in-process: weights checks, exploration, episode collection with a real
-MuJoCo env, and the supervisor's back-off. The service tests import `expert_weights`."""
+MuJoCo env, and the supervisor's back-off. The hand-built expert is in support.py."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
+from support import CENTRE, expert_action, expert_weights, normalizer_state
 
 from d2sr.actor.policy import Exploration, Policy, WeightsError, explore, load_weights
 from d2sr.actor.supervisor import FIRST_BACKOFF_S, STABLE_S, next_backoff
@@ -13,70 +13,11 @@ from d2sr.actor.worker import collect_episode
 from d2sr.core import codec
 from d2sr.core.envs import env_spec, make_env
 from d2sr.core.methods import DENSE
-from d2sr.core.networks import Actor, actor_to_proto
-from d2sr.v1.learner_pb2 import NormalizerState, PolicyWeights
+from d2sr.core.networks import Actor
+from d2sr.v1.learner_pb2 import PolicyWeights
 from d2sr.v1.tensor_pb2 import RewardPhase
 
 REACH = env_spec("FetchReach-v4")
-CENTRE = np.array([1.3, 0.75, 0.55], np.float32)
-SCALE = 0.2
-
-
-def normalizer_state(mean: np.ndarray, std: np.ndarray, clip: float = 5.0) -> NormalizerState:
-    state = NormalizerState(count=100, clip=clip)
-    codec.encode(np.asarray(mean, np.float32), state.mean)
-    codec.encode(np.asarray(std, np.float32), state.std)
-    return state
-
-
-def expert_actor(gain: float = 10.0) -> Actor:
-    """A hand-built FetchReach policy tanh(gain * (goal - gripper)), written as the ReLU MLP the
-    learner would send, behind the normalisers of `expert_weights` (so it only works if the
-    actor applies them as the learner does)."""
-    actor = Actor(REACH.obs_dim, REACH.goal_dim, REACH.act_dim, (6, 6))
-    first, second, out = actor.net[0], actor.net[2], actor.net[4]
-    w1 = torch.zeros(6, REACH.obs_dim + REACH.goal_dim)
-    b1 = torch.zeros(6)
-    for i in range(3):
-        # z_i = goal_i - grip_i = SCALE * goal_n_i + CENTRE_i - (SCALE * obs_n_i + CENTRE_i)
-        for sign, row in ((1.0, i), (-1.0, 3 + i)):
-            w1[row, REACH.obs_dim + i] = sign * gain * SCALE
-            w1[row, i] = -sign * gain * SCALE
-            b1[row] = 0.0
-    w3 = torch.zeros(REACH.act_dim, 6)
-    for i in range(3):
-        w3[i, i], w3[i, 3 + i] = 1.0, -1.0
-    with torch.no_grad():
-        first.weight.copy_(w1)
-        first.bias.copy_(b1)
-        second.weight.copy_(torch.eye(6))
-        second.bias.zero_()
-        out.weight.copy_(w3)
-        out.bias.zero_()
-    return actor
-
-
-def expert_weights(
-    run: str, version: int, *, actor: Actor | None = None, env_id: str = "FetchReach-v4"
-) -> PolicyWeights:
-    spec = env_spec(env_id)
-    weights = PolicyWeights(run=run, env_id=env_id, version=version, phase=DENSE, updates=version * 10)
-    actor_to_proto(actor if actor is not None else expert_actor(), weights)
-    obs_mean = np.zeros(spec.obs_dim, np.float32)
-    obs_std = np.ones(spec.obs_dim, np.float32)
-    obs_mean[:3], obs_std[:3] = CENTRE, SCALE
-    weights.observation_normalizer.CopyFrom(normalizer_state(obs_mean, obs_std))
-    weights.goal_normalizer.CopyFrom(normalizer_state(CENTRE, np.full(3, SCALE, np.float32)))
-    return weights
-
-
-def expert_action(observation: np.ndarray, goal: np.ndarray, gain: float = 10.0) -> np.ndarray:
-    """What expert_weights must make the actor do: tanh(gain * (goal - gripper)), gripper 0."""
-    out = np.zeros((*np.shape(goal)[:-1], 4), np.float32)
-    out[..., :3] = np.tanh(gain * (goal - observation[..., :3]))
-    return out
-
-
 NO_EXPLORATION = Exploration(0.0, 0.0)
 
 

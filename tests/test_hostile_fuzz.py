@@ -2,10 +2,10 @@
 in-process: structured mutations of valid Episode / SampleRequest / SetPhase / ControlRequest /
 PolicyWeights / SampleBatch payloads, then byte-level damage (truncation, flips, insertions).
 
-Each target is checked against an independent oracle written here (plain numpy / protobuf),
-never against itself: a payload is accepted exactly when the oracle says it is valid, a
-rejection is counted under the reason the oracle predicts, and stored state never changes on
-a rejection. Any other exception is a failure (a service would log it or die on it).
+Each target is checked against an independent oracle (plain numpy / protobuf; the episode
+oracle is in support.py), never against itself: a payload is accepted exactly when the oracle
+says it is valid, a rejection is counted under the reason the oracle predicts, and stored
+state never changes on a rejection. Any other exception is a failure (a service would log it or die on it).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
+from support import damaged, mutate_tensor, oracle_episode, varint
 
 from d2sr.actor.policy import WeightsError, load_weights
 from d2sr.core import codec
@@ -62,17 +63,6 @@ damage = st.one_of(
 )
 
 
-def damaged(payload: bytes, how: tuple | None) -> bytes:
-    if how is None or not payload:
-        return payload
-    at = min(int(how[1] * len(payload)), len(payload) - 1)
-    if how[0] == "truncate":
-        return payload[:at]
-    if how[0] == "flip":
-        return payload[:at] + bytes([payload[at] ^ how[2]]) + payload[at + 1 :]
-    return payload[:at] + how[2] + payload[at:]
-
-
 # -- episodes ----------------------------------------------------------------------------
 
 
@@ -105,41 +95,6 @@ episode_mutation = st.one_of(
 )
 
 
-def mutate_tensor(tensor: Tensor, mutation: tuple) -> None:
-    kind = mutation[0]
-    if kind == "dtype":
-        tensor.dtype = mutation[1] if 0 <= mutation[1] <= 6 else tensor.dtype  # proto3 enums are open, but
-        if not 0 <= mutation[1] <= 6:  # the Python setter refuses unknown values: go through bytes
-            raw = tensor.SerializeToString() + bytes([0x08]) + _varint(mutation[1] & (2**64 - 1))
-            tensor.ParseFromString(raw)
-    elif kind == "shape":
-        del tensor.shape[:]
-        tensor.shape.extend(mutation[1])
-    elif kind == "data_cut":
-        tensor.data = tensor.data[: max(0, len(tensor.data) - mutation[1])]
-    elif kind == "data_add":
-        tensor.data = tensor.data + mutation[1]
-    elif kind == "value":
-        arr = np.frombuffer(tensor.data, np.float32).copy() if len(tensor.data) % 4 == 0 else None
-        if arr is not None and arr.size:
-            arr[mutation[1] % arr.size] = mutation[2]
-            tensor.data = arr.tobytes()
-    elif kind == "as_float64" and tensor.dtype == 1 and len(tensor.data) % 4 == 0:
-        codec.encode(np.frombuffer(tensor.data, np.float32).astype(np.float64).reshape(-1), tensor)
-
-
-def _varint(value: int) -> bytes:
-    out = bytearray()
-    while True:
-        byte = value & 0x7F
-        value >>= 7
-        if value:
-            out.append(byte | 0x80)
-        else:
-            out.append(byte)
-            return bytes(out)
-
-
 def episode_payload(seed: int, mutations: list[tuple], how: tuple | None) -> bytes:
     ep = Episode(env_id=ENV, actor_id="f-0", episode_index=seed, phase=DENSE)  # type: ignore[arg-type]
     for name, array in valid_arrays(seed).items():
@@ -154,41 +109,6 @@ def episode_payload(seed: int, mutations: list[tuple], how: tuple | None) -> byt
         else:
             ep.ClearField(mutation[1])
     return damaged(ep.SerializeToString(), how)
-
-
-def oracle_episode(payload: bytes, key_actor: str, max_bytes: int) -> str | None:
-    """The rejection reason the replay must give, or None if the episode is valid. Written from
-    the contract (docs/design.md §7, the replay README), independently of the replay's code."""
-    if len(payload) > max_bytes:
-        return "oversized"
-    try:
-        ep = Episode.FromString(payload)
-    except Exception:
-        return "unparsable"
-    if ep.actor_id != key_actor:
-        return "actor_mismatch"
-    if ep.env_id not in ("FetchReach-v4", "FetchPush-v4", "FetchPickAndPlace-v4"):
-        return "unknown_env"
-    if ep.env_id != ENV:
-        return "wrong_env"
-    for name, shape in FIELDS.items():
-        tensor = getattr(ep, name)
-        if tensor.dtype not in range(1, 7):
-            return "bad_dtype"
-        if tensor.dtype != 1:
-            return "bad_dtype"
-        if any(d < 0 for d in tensor.shape):
-            return "bad_shape"
-        if tuple(tensor.shape) != shape:
-            return "bad_shape"
-        if len(tensor.data) != 4 * math.prod(shape):
-            return "bad_size"
-        if not np.isfinite(np.frombuffer(tensor.data, np.float32)).all():
-            return "non_finite"
-    success = np.frombuffer(ep.is_success.data, np.float32)
-    if not np.isin(success, (0.0, 1.0)).all():
-        return "bad_value"
-    return None
 
 
 def storage_digest(core: ReplayCore) -> str:
@@ -222,7 +142,7 @@ def test_replay_ingest_matches_the_contract_oracle(
     core = replay_core
     payload = episode_payload(seed, mutations, how)
     if pad:  # an oversized payload: unknown field 99 of `pad` bytes keeps it parsable
-        payload += b"\x9a\x06" + _varint(pad) + b"\x00" * pad
+        payload += b"\x9a\x06" + varint(pad) + b"\x00" * pad
     want = oracle_episode(payload, key_actor, core.cfg.max_payload_bytes)
     event(want or "accepted")
     before_digest = storage_digest(core)
@@ -277,7 +197,7 @@ def test_sample_requests_match_the_oracle(replay_core: ReplayCore, payload: byte
     payload=st.one_of(
         st.binary(max_size=48),
         st.builds(
-            lambda p, r, how: damaged(b"\x08" + _varint(p) + (b"\x10\x01" if r else b""), how),
+            lambda p, r, how: damaged(b"\x08" + varint(p) + (b"\x10\x01" if r else b""), how),
             st.integers(0, 2**64 - 1),
             st.booleans(),
             damage,

@@ -22,17 +22,27 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import ServiceProcess, wait_until
-from test_hostile_fuzz import _varint, damaged, mutate_tensor, oracle_episode
-from test_replay_service import publish_from_process
-from test_replay_unit import coded_arrays, make_episode
+from support import (
+    ServiceProcess,
+    actor_status,
+    coded_arrays,
+    control,
+    damaged,
+    make_episode,
+    mutate_tensor,
+    oracle_episode,
+    publish_from_process,
+    replay_stats,
+    varint,
+    wait_until,
+)
 
 from d2sr.core import codec
 from d2sr.core.keys import Keys
 from d2sr.core.transport import TransportError, query_one, reliable_publisher
 from d2sr.v1.episode_pb2 import Episode
-from d2sr.v1.learner_pb2 import ActorStatus, ControlReply, ControlRequest, EvalRequest, EvalResult, PolicyWeights
-from d2sr.v1.replay_pb2 import ReplayStats, SampleBatch, SampleRequest, SetPhase
+from d2sr.v1.learner_pb2 import ControlRequest, EvalRequest, EvalResult, PolicyWeights
+from d2sr.v1.replay_pb2 import SampleBatch, SampleRequest, SetPhase
 from d2sr.v1.tensor_pb2 import RewardPhase
 
 ENV = "FetchReach-v4"
@@ -83,7 +93,7 @@ def hostile_episode(rng: np.random.Generator, i: int) -> tuple[str, bytes]:
     elif kind == 6:
         mutate_tensor(field, ("data_cut", int(rng.integers(1, 40))))
     elif kind == 7:
-        return actor, ep.SerializeToString() + b"\x9a\x06" + _varint(MAX_PAYLOAD) + b"\x00" * MAX_PAYLOAD
+        return actor, ep.SerializeToString() + b"\x9a\x06" + varint(MAX_PAYLOAD) + b"\x00" * MAX_PAYLOAD
     elif kind == 8:
         ep.env_id = str(rng.choice(["FetchPush-v4", "CartPole-v1", "", "fetchreach-v4"]))
     elif kind == 9:
@@ -134,18 +144,6 @@ def coded_ok(batch: SampleBatch, sent: set[int]) -> tuple[int, set[int]]:
     ids = {int(x) for x in o[:, 0]}
     assert ids <= sent, f"transitions of episodes never sent as valid: {sorted(ids - sent)[:5]}"
     return int(mine.sum()), ids
-
-
-def stats(session: zenoh.Session, run: str) -> ReplayStats:
-    return ReplayStats.FromString(query_one(session, Keys(run).replay_stats, timeout_s=10))
-
-
-def actor_status(session: zenoh.Session, run: str) -> ActorStatus:
-    return ActorStatus.FromString(query_one(session, Keys(run).actor_status("h-0"), timeout_s=10))
-
-
-def control(session: zenoh.Session, run: str, payload: bytes) -> ControlReply:
-    return ControlReply.FromString(query_one(session, Keys(run).control, payload, timeout_s=30))
 
 
 def run_parallel(items: list, work: Callable[[object], None], threads: int = 8) -> None:
@@ -206,7 +204,7 @@ def test_ten_thousand_hostile_payloads_on_every_input_key(
             for e in range(20)
         ],
     )
-    wait_until(lambda: stats(hub, run_name).inserted_episodes >= 20, 30, "the valid episodes stored")
+    wait_until(lambda: replay_stats(hub, run_name).inserted_episodes >= 20, 30, "the valid episodes stored")
     before_rows, _ = coded_ok(
         SampleBatch.FromString(query_one(hub, keys.replay_sample, SampleRequest(batch_size=4096).SerializeToString())),
         sent_valid,
@@ -239,7 +237,7 @@ def test_ten_thousand_hostile_payloads_on_every_input_key(
         )
 
     def phase_payload(i: int) -> bytes:
-        return b"\x08" + _varint(int(rng.choice([0, 3, 7, 99, 2**31]))) if i % 3 == 1 else b"\x08\x02" * 2100
+        return b"\x08" + varint(int(rng.choice([0, 3, 7, 99, 2**31]))) if i % 3 == 1 else b"\x08\x02" * 2100
 
     request_sets = [
         (
@@ -296,7 +294,7 @@ def test_ten_thousand_hostile_payloads_on_every_input_key(
     weights_pub = reliable_publisher(hub, keys.weights)
     evaluate_pub = reliable_publisher(hub, keys.evaluate("h-0"))
     want_actor: Counter[str] = Counter(
-        {k: v for k, v in actor_status(hub, run_name).rejected.items() if not k.startswith("flow")}
+        {k: v for k, v in actor_status(hub, run_name, "h-0").rejected.items() if not k.startswith("flow")}
     )  # before the flood (the same weights from the subscriber and the late-joiner fetch: stale)
     current = PolicyWeights.FromString(query_one(hub, keys.weights, timeout_s=10))
     for burst in range(10):  # paced: a worker keeps at most 64 unread weights payloads
@@ -315,7 +313,7 @@ def test_ten_thousand_hostile_payloads_on_every_input_key(
                 )
         wait_until(
             lambda: (
-                sum(v for k, v in actor_status(hub, run_name).rejected.items() if not k.startswith("flow"))
+                sum(v for k, v in actor_status(hub, run_name, "h-0").rejected.items() if not k.startswith("flow"))
                 >= sum(want_actor.values())
             ),
             30,
@@ -324,15 +322,18 @@ def test_ten_thousand_hostile_payloads_on_every_input_key(
 
     # Every rejection counted by its reason; nothing valid refused; stored data bit-exact.
     got = wait_until(
-        lambda: (s := stats(hub, run_name)) and sum(s.rejected.values()) >= sum(expected.values()) and s,
+        lambda: (s := replay_stats(hub, run_name)) and sum(s.rejected.values()) >= sum(expected.values()) and s,
         120,
         "every hostile payload counted at the replay",
     )
     assert dict(got.rejected) == dict(expected)
-    status = actor_status(hub, run_name)
+    status = actor_status(hub, run_name, "h-0")
     assert {k: v for k, v in status.rejected.items() if not k.startswith("flow")} == dict(want_actor)
     wait_until(
-        lambda: stats(hub, run_name).inserted_episodes == len(sent_valid) + actor_status(hub, run_name).episodes,
+        lambda: (
+            replay_stats(hub, run_name).inserted_episodes
+            == len(sent_valid) + actor_status(hub, run_name, "h-0").episodes
+        ),
         30,
         "every valid episode (the test's and the actor's) stored",
     )
@@ -350,8 +351,10 @@ def test_ten_thousand_hostile_payloads_on_every_input_key(
     assert f"{COUNTS['eval']} eval results" in line.message
     # Valid weights still flow to the actor; nothing restarted; every process alive.
     latest = PolicyWeights.FromString(query_one(hub, keys.weights, timeout_s=10))
-    wait_until(lambda: actor_status(hub, run_name).weights_version >= latest.version, 30, "the actor on valid weights")
-    assert actor_status(hub, run_name).restarts == 0 and "died" not in actor.log()
+    wait_until(
+        lambda: actor_status(hub, run_name, "h-0").weights_version >= latest.version, 30, "the actor on valid weights"
+    )
+    assert actor_status(hub, run_name, "h-0").restarts == 0 and "died" not in actor.log()
     assert replay.alive() and learner.alive() and actor.alive()
     total = hostile_episodes + sum(COUNTS[k] for k in ("sample", "phase", "control", "eval", "weights", "evaluate"))
     print(f"\nhostile payloads sent: {total} ({hostile_episodes} episodes); replay rejected {dict(got.rejected)}")

@@ -14,14 +14,13 @@ from pathlib import Path
 
 import numpy as np
 import zenoh
-from support import ServiceProcess, random_episode, wait_until
+from support import ServiceProcess, control, random_episode, replay_stats, wait_until
 
 from d2sr.core import codec
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE, SPARSE
-from d2sr.core.transport import fetch_latest, query_one, reliable_publisher, subscribe
-from d2sr.v1.learner_pb2 import ControlReply, ControlRequest, LearnerMetrics, PolicyWeights
-from d2sr.v1.replay_pb2 import ReplayStats
+from d2sr.core.transport import fetch_latest, reliable_publisher, subscribe
+from d2sr.v1.learner_pb2 import LearnerMetrics, PolicyWeights
 
 ENV = "FetchReach-v4"
 SMALL = ["--hidden-sizes", "32", "32", "--batch-size", "64"]
@@ -55,15 +54,6 @@ def start_learner(
     if wait:
         proc.wait_for_log("learner ready", 90)
     return proc
-
-
-def control(session: zenoh.Session, run: str, command: str | bytes) -> ControlReply:
-    payload = command if isinstance(command, bytes) else ControlRequest(command=command).SerializeToString()
-    return codec.parse(ControlReply, query_one(session, Keys(run).control, payload, timeout_s=30))
-
-
-def replay_stats(session: zenoh.Session, run: str) -> ReplayStats:
-    return codec.parse(ReplayStats, query_one(session, Keys(run).replay_stats, timeout_s=5))
 
 
 def latest_weights(session: zenoh.Session, run: str) -> PolicyWeights:

@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import REPO, ServiceProcess, free_port, wait_until
+from support import REPO, ServiceProcess, free_port, replay_stats, wait_until
 
 from d2sr.core.keys import Keys
 from d2sr.core.transport import query_one
-from d2sr.v1.replay_pb2 import ReplayStats, SampleBatch, SampleRequest
+from d2sr.v1.replay_pb2 import SampleBatch, SampleRequest
 
 ENV = "FetchReach-v4"
 PUBLISHERS = 8
@@ -88,10 +88,6 @@ def rss_bytes(pid: int) -> int:
     raise AssertionError(f"no VmRSS for pid {pid}")
 
 
-def stats(session: zenoh.Session, run: str) -> ReplayStats:
-    return ReplayStats.FromString(query_one(session, Keys(run).replay_stats, timeout_s=30))
-
-
 @pytest.mark.slow
 def test_eight_publishers_at_full_rate_lose_nothing_in_bounded_memory(
     service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
@@ -105,7 +101,7 @@ def test_eight_publishers_at_full_rate_lose_nothing_in_bounded_memory(
     )
     replay.wait_for_log("replay ready", 60)
     rss_ready = rss_bytes(replay.pid)
-    empty = stats(hub, run_name)
+    empty = replay_stats(hub, run_name, timeout_s=30)
     storage_bytes = int(empty.capacity_transitions * empty.bytes_per_transition)
 
     publishers = [
@@ -145,7 +141,7 @@ def test_eight_publishers_at_full_rate_lose_nothing_in_bounded_memory(
         results = [json.loads(proc.stdout.readline()) for proc in publishers]  # type: ignore[union-attr]
         sent = sum(r["sent"] for r in results)
         final = wait_until(
-            lambda: (s := stats(hub, run_name)).inserted_episodes >= sent and s,
+            lambda: (s := replay_stats(hub, run_name, timeout_s=30)).inserted_episodes >= sent and s,
             120,
             f"all {sent} sent episodes inserted",
             interval_s=0.5,

@@ -4,10 +4,6 @@ and bad input of every class."""
 
 from __future__ import annotations
 
-import importlib.util
-import pickle
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -16,15 +12,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import REPO, ServiceProcess, wait_until
-from test_replay_unit import (
-    _bad_inputs,
+from support import (
+    ServiceProcess,
+    bad_inputs,
     check_her_batch,
     coded_arrays,
     decode_batch,
     independent_reward,
     make_episode,
+    publish_from_process,
     random_arrays,
+    replay_stats,
+    wait_until,
 )
 
 from d2sr.core.episode_log import read_episodes
@@ -34,50 +33,11 @@ from d2sr.core.transport import TransportError, query_one, reliable_publisher
 from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.replay_pb2 import FlowControl, ReplayStats, SampleBatch, SampleRequest, SetPhase
 
-PUBLISHER = r"""
-import pickle, sys, time
-import zenoh
-from d2sr.core.config import ServiceConfig
-from d2sr.core.transport import open_session, reliable_publisher
-
-job = pickle.loads(open(sys.argv[1], "rb").read())
-session = open_session(ServiceConfig(connect=(job["endpoint"],), no_multicast=True))
-publishers = {}
-for key, _ in job["items"]:
-    if key not in publishers:
-        publishers[key] = reliable_publisher(session, key)
-deadline = time.monotonic() + 20
-for pub in publishers.values():
-    while not pub.matching_status.matching and time.monotonic() < deadline:
-        time.sleep(0.05)
-for key, payload in job["items"]:
-    publishers[key].put(payload)
-time.sleep(0.5)
-for pub in publishers.values():
-    pub.undeclare()
-session.close()
-print("published", len(job["items"]))
-"""
-
-
-def publish_from_process(tmp_path: Path, endpoint: str, items: list[tuple[str, bytes]]) -> None:
-    """Publish (key, payload) items from a separate process, reliably, once subscribers match."""
-    job = tmp_path / f"job-{time.monotonic_ns()}.pkl"
-    job.write_bytes(pickle.dumps({"endpoint": endpoint, "items": items}))
-    out = subprocess.run(
-        [sys.executable, "-c", PUBLISHER, str(job)], cwd=REPO, capture_output=True, text=True, timeout=60
-    )
-    assert out.returncode == 0 and "published" in out.stdout, out.stderr
-
 
 def start_replay(
     service: Callable[..., ServiceProcess], connect_args: list[str], run: str, *args: str
 ) -> ServiceProcess:
     return service("d2sr.replay.main", "--run", run, *connect_args, *args)
-
-
-def stats_of(session: zenoh.Session, run: str) -> ReplayStats:
-    return ReplayStats.FromString(query_one(session, Keys(run).replay_stats, timeout_s=5.0))
 
 
 def sample(session: zenoh.Session, run: str, size: int, timeout_s: float = 10.0) -> SampleBatch:
@@ -92,7 +52,7 @@ def set_phase(session: zenoh.Session, run: str, phase: int, recompute: bool) -> 
 
 def wait_inserted(session: zenoh.Session, run: str, episodes: int, timeout_s: float = 20.0) -> ReplayStats:
     return wait_until(
-        lambda: (s := stats_of(session, run)).inserted_episodes >= episodes and s,
+        lambda: (s := replay_stats(session, run)).inserted_episodes >= episodes and s,
         timeout_s,
         f"{episodes} episodes inserted in run {run}",
         interval_s=0.1,
@@ -212,12 +172,14 @@ def test_her_statistics_and_every_bad_input_over_zenoh(
     proc.wait_for_log("replay ready")
     keys = Keys(run_name)
     items = [(keys.episodes("a-0"), make_episode(coded_arrays(e), index=e).SerializeToString()) for e in range(10)]
-    bad = _bad_inputs()
+    bad = bad_inputs()
     items += [(keys.episodes(actor), payload) for _, actor, payload in bad]
     items.append((keys.episodes("a-0"), make_episode(coded_arrays(10), index=10).SerializeToString()))
     publish_from_process(tmp_path, endpoint, items)
     stats = wait_until(
-        lambda: (s := stats_of(hub, run_name)).inserted_episodes == 11 and sum(s.rejected.values()) >= len(bad) and s,
+        lambda: (
+            (s := replay_stats(hub, run_name)).inserted_episodes == 11 and sum(s.rejected.values()) >= len(bad) and s
+        ),
         20,
         "all episodes handled",
     )
@@ -248,7 +210,7 @@ def test_her_statistics_and_every_bad_input_over_zenoh(
     for key, payload, reason in hostile:
         with pytest.raises(TransportError, match=reason):
             query_one(hub, key, payload, timeout_s=5.0)
-    stats = stats_of(hub, run_name)
+    stats = replay_stats(hub, run_name)
     for reason, count in {
         "sample_bad_batch_size": 2,
         "sample_unparsable": 1,
@@ -340,7 +302,7 @@ def test_rate_limiter_holds_samples_and_pauses_actors(
     assert isinstance(held.result, SampleBatch) and len(decode_batch(held.result)["reward"]) == 100
     put(2)  # diff 300 + 400 = 700: one more episode would overshoot -> pause
     wait_until(lambda: flow.paused() is True, 5, "pause")
-    stats = stats_of(hub, run_name)
+    stats = replay_stats(hub, run_name)
     assert stats.inserts_paused and stats.insert_pauses == 1 and stats.sample_waits == 1 and stats.sample_wait_s > 0.5
     sample(hub, run_name, 100)
     sample(hub, run_name, 100)  # diff 500: inserting fits again
@@ -353,7 +315,7 @@ def test_rate_limiter_holds_samples_and_pauses_actors(
     put(1)
     wait_until(held.done, 10, "the held sample after an insert")
     assert isinstance(held.result, SampleBatch)
-    stats = stats_of(hub, run_name)
+    stats = replay_stats(hub, run_name)
     assert stats.sample_waits == 2 and stats.sampled_transitions == 800 and stats.inserted_transitions == 250
     assert True in flow.seen and flow.seen[-1] is False
     pub.undeclare()
@@ -402,7 +364,7 @@ def test_mcap_record_kill9_then_load(
     second = start_replay(service, connect_args, run_name, *common, "--load", str(recorded))
     second.wait_for_log("replay ready")
     assert "stopped early" in second.log()  # no footer after kill -9
-    stats = stats_of(hub, run_name)
+    stats = replay_stats(hub, run_name)
     assert stats.episodes == 20 and stats.inserted_episodes == 20
     arr = decode_batch(sample(hub, run_name, 4096))
     old = arr["next_observation"][:, 3] == 0.0
@@ -412,7 +374,6 @@ def test_mcap_record_kill9_then_load(
     assert second.terminate() == 0
 
 
-@pytest.mark.skipif(importlib.util.find_spec("d2sr.actor.main") is None, reason="the actor service is not built")
 def test_real_actor_episodes_rewarded_and_paused(
     service: Callable[..., ServiceProcess], connect_args: list[str], hub: zenoh.Session, run_name: str
 ) -> None:
@@ -424,20 +385,20 @@ def test_real_actor_episodes_rewarded_and_paused(
     )  # fmt: skip
     replay.wait_for_log("replay ready")
     service("d2sr.actor.main", "--run", run_name, *connect_args, "--n", "1", "--env", "FetchReach-v4")
-    stats = wait_until(lambda: (s := stats_of(hub, run_name)).inserts_paused and s, 60, "the pause")
+    stats = wait_until(lambda: (s := replay_stats(hub, run_name)).inserts_paused and s, 60, "the pause")
     assert stats.env_id == "FetchReach-v4" and sum(stats.rejected.values()) == 0
     time.sleep(1.5)  # the episode in flight when the pause flipped arrives
-    held = stats_of(hub, run_name).inserted_episodes
+    held = replay_stats(hub, run_name).inserted_episodes
     time.sleep(1.5)
-    assert stats_of(hub, run_name).inserted_episodes == held  # paused actors insert nothing
+    assert replay_stats(hub, run_name).inserted_episodes == held  # paused actors insert nothing
     for _ in range(3):
         arr = decode_batch(sample(hub, run_name, 256))
         want = independent_reward("r3", arr["next_observation"][:, :3], arr["next_achieved_goal"], arr["goal"], False)
         np.testing.assert_allclose(arr["reward"], want, rtol=1e-5, atol=1e-5)
         assert np.allclose(arr["next_observation"][:, :3], arr["next_achieved_goal"])  # FetchReach: ag = grip
-    wait_until(lambda: stats_of(hub, run_name).inserted_episodes > held, 30, "the actor to resume")
+    wait_until(lambda: replay_stats(hub, run_name).inserted_episodes > held, 30, "the actor to resume")
     # Per-actor counts: every episode the worker sent arrived, in order (episode_index from 0).
-    stats = stats_of(hub, run_name)
+    stats = replay_stats(hub, run_name)
     assert len(stats.actors) == 1, stats.actors
     (counts,) = stats.actors.values()
     assert counts.episodes == stats.inserted_episodes and counts.next_index == counts.episodes

@@ -1,13 +1,12 @@
 """In-process tests of the replay's parts: storage, HER sampler, rewards on read, rate limiter,
 phases, validation and the MCAP log. Service tests over Zenoh are in test_replay_service.py.
 
-The helpers here (episode factories, the independent reward formulas) are shared with the
-service tests and the benchmark.
+The episode factories and the independent reward formulas are in support.py (the service
+tests use them too).
 """
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +15,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
+from support import (
+    bad_inputs,
+    check_her_batch,
+    coded_arrays,
+    decode_batch,
+    independent_reward,
+    make_episode,
+    random_arrays,
+)
 
-from d2sr.core.codec import encode
 from d2sr.core.config import ReplayConfig
 from d2sr.core.envs import env_spec
 from d2sr.core.episode_log import EpisodeLog, LoadResult, free_path, read_episodes
@@ -29,98 +36,9 @@ from d2sr.replay.rate_limiter import SampleToInsertRatio, default_error_buffer
 from d2sr.replay.sampler import HerSampler
 from d2sr.replay.storage import EpisodeStorage, Shapes
 from d2sr.v1.episode_pb2 import Episode
-from d2sr.v1.replay_pb2 import SampleBatch, SampleRequest, SetPhase
-from d2sr.v1.tensor_pb2 import DType
+from d2sr.v1.replay_pb2 import SampleRequest, SetPhase
 
-# -- helpers shared with the service tests ------------------------------------------------
-
-
-def independent_reward(
-    name: str, gripper: np.ndarray, achieved: np.ndarray, goal: np.ndarray, has_object: bool
-) -> np.ndarray:
-    """docs/design.md §1's table, written out again on purpose (not via d2sr.core.rewards)."""
-    g = np.asarray(gripper, np.float64)
-    a = np.asarray(achieved, np.float64)
-    d = np.asarray(goal, np.float64)
-    d2 = np.sqrt(((a - d) ** 2).sum(axis=-1))
-    d1 = np.sqrt(((g - a) ** 2).sum(axis=-1)) if has_object else np.zeros_like(d2)
-    if name == "r1":
-        return -d2
-    if name == "r2":
-        return -d1 - d2
-    if name == "r3":
-        return (1 - np.tanh(d1)) + (1 - np.tanh(d2))
-    if name == "r4":
-        return 1 - d1 - d2
-    if name == "sparse":
-        return np.where(d2 > 0.05, -1.0, 0.0)
-    raise AssertionError(name)
-
-
-def random_arrays(rng: np.random.Generator, env_id: str = "FetchPush-v4", marker: float = 0.0) -> dict[str, np.ndarray]:
-    """Plausible episode arrays; goals close enough that the sparse reward takes both values.
-    observation[:, 3] = `marker` tells tests which batch of episodes a transition came from."""
-    spec = env_spec(env_id)
-    t = spec.episode_steps
-    obs = rng.normal(0, 0.05, (t + 1, spec.obs_dim)).astype(np.float32) + 1.0
-    obs[:, 3] = marker
-    ag = (obs[:, 0:3] + rng.normal(0, 0.04, (t + 1, 3))).astype(np.float32)
-    goal = np.repeat(ag[-1:] + rng.normal(0, 0.04, (1, 3)), t, axis=0).astype(np.float32)
-    if not spec.has_object:
-        ag = obs[:, 0:3].copy()
-    action = rng.uniform(-1, 1, (t, spec.act_dim)).astype(np.float32)
-    success = (np.linalg.norm(ag[1:] - goal, axis=-1) < 0.05).astype(np.float32)
-    return {"observation": obs, "achieved_goal": ag, "desired_goal": goal, "action": action, "is_success": success}
-
-
-def coded_arrays(episode_id: int, env_id: str = "FetchPush-v4") -> dict[str, np.ndarray]:
-    """Arrays whose values encode (episode, t): achieved_goal[t] = (episode, t, 1),
-    desired_goal[t] = (episode, t, -1), observation[t, 0:3] = (episode, t, 7), action[t, 0] = t."""
-    spec = env_spec(env_id)
-    t = spec.episode_steps
-    steps = np.arange(t + 1, dtype=np.float32)
-    obs = np.zeros((t + 1, spec.obs_dim), np.float32)
-    obs[:, 0], obs[:, 1], obs[:, 2] = episode_id, steps, 7
-    ag = np.stack([np.full(t + 1, episode_id), steps, np.ones(t + 1)], axis=1).astype(np.float32)
-    goal = np.stack([np.full(t, episode_id), steps[:t], -np.ones(t)], axis=1).astype(np.float32)
-    action = np.zeros((t, spec.act_dim), np.float32)
-    action[:, 0] = steps[:t]
-    return {
-        "observation": obs,
-        "achieved_goal": ag,
-        "desired_goal": goal,
-        "action": action,
-        "is_success": np.zeros(t, np.float32),
-    }
-
-
-def make_episode(
-    arrays: dict[str, np.ndarray],
-    env_id: str = "FetchPush-v4",
-    actor_id: str = "a-0",
-    index: int = 0,
-    restarts: int = 0,
-) -> Episode:
-    ep = Episode(env_id=env_id, actor_id=actor_id, episode_index=index, phase=DENSE, restarts=restarts)
-    for name, array in arrays.items():
-        encode(array, getattr(ep, name))
-    return ep
-
-
-def decode_batch(batch: SampleBatch) -> dict[str, np.ndarray]:
-    from d2sr.core.codec import decode
-
-    names = (
-        "observation",
-        "action",
-        "reward",
-        "next_observation",
-        "goal",
-        "next_achieved_goal",
-        "relabeled",
-        "reward_phase",
-    )
-    return {n: decode(getattr(batch, n), n) for n in names}
+# -- helpers ---------------------------------------------------------------------------------
 
 
 def replay_cfg(**kw: object) -> ReplayConfig:
@@ -191,26 +109,6 @@ def _coded_storage(episodes: int) -> EpisodeStorage:
         a = coded_arrays(e)
         storage.add(a["observation"], a["achieved_goal"], a["desired_goal"], a["action"], a["is_success"], DENSE)
     return storage
-
-
-def check_her_batch(b: dict[str, np.ndarray], steps: int, k: int) -> None:
-    """The future-goal rule on a batch drawn from coded episodes (see coded_arrays)."""
-    rel = b["relabeled"]
-    ep = b["observation"][:, 0]
-    t = b["observation"][:, 1]
-    assert np.array_equal(b["action"][:, 0], t)
-    assert np.array_equal(b["next_observation"][:, 0], ep) and np.array_equal(b["next_observation"][:, 1], t + 1)
-    assert np.array_equal(b["next_achieved_goal"][:, :2], np.stack([ep, t + 1], axis=1))
-    goal = b["goal"]
-    # Not relabelled: the episode's own desired goal at t.
-    assert np.array_equal(goal[~rel], np.stack([ep, t, -np.ones_like(t)], axis=1)[~rel])
-    # Relabelled: the achieved goal at t' in [t+1, T] of the same episode.
-    assert np.all(goal[rel, 2] == 1) and np.array_equal(goal[rel, 0], ep[rel])
-    assert np.all(goal[rel, 1] >= t[rel] + 1) and np.all(goal[rel, 1] <= steps)
-    n = len(rel)
-    p = 1 - 1 / (1 + k)
-    sd = math.sqrt(n * p * (1 - p)) if 0 < p < 1 else 0
-    assert abs(rel.sum() - n * p) <= 5 * sd + 1e-9
 
 
 def test_her_future_rule_and_relabel_share() -> None:
@@ -432,49 +330,13 @@ def test_rate_limiter_never_deadlocks_when_accepted(
 # -- validation ----------------------------------------------------------------------------
 
 
-def _bad_inputs() -> list[tuple[str, str, bytes]]:
-    """(expected reason, actor id of the key, payload) for every bad-input class."""
-    rng = np.random.default_rng(9)
-    good = random_arrays(rng)
-    out: list[tuple[str, str, bytes]] = [("unparsable", "a-0", b"\x0a\xff\xff\xff\x01garbage")]
-    wrong_shape = dict(good, observation=good["observation"][:, :10].copy())
-    out.append(("bad_shape", "a-0", make_episode(wrong_shape).SerializeToString()))
-    wrong_dtype = dict(good, action=good["action"].astype(np.float64))
-    out.append(("bad_dtype", "a-0", make_episode(wrong_dtype).SerializeToString()))
-    nan = {k: v.copy() for k, v in good.items()}
-    nan["achieved_goal"][3, 1] = np.nan
-    out.append(("non_finite", "a-0", make_episode(nan).SerializeToString()))
-    inf = {k: v.copy() for k, v in good.items()}
-    inf["desired_goal"][0, 0] = np.inf
-    out.append(("non_finite", "a-0", make_episode(inf).SerializeToString()))
-    short = make_episode(good)
-    short.observation.data = short.observation.data[:-4]
-    out.append(("bad_size", "a-0", short.SerializeToString()))
-    out.append(("unknown_env", "a-0", make_episode(good, env_id="CartPole-v1").SerializeToString()))
-    out.append(
-        (
-            "wrong_env",
-            "a-0",
-            make_episode(random_arrays(rng, "FetchReach-v4"), env_id="FetchReach-v4").SerializeToString(),
-        )
-    )
-    out.append(("actor_mismatch", "a-1", make_episode(good, actor_id="a-0").SerializeToString()))
-    out.append(("oversized", "a-0", b"\x00" * 300_000))
-    bad_success = dict(good, is_success=np.full(50, 0.5, np.float32))
-    out.append(("bad_value", "a-0", make_episode(bad_success).SerializeToString()))
-    unspecified = make_episode(good)
-    unspecified.action.dtype = DType.DTYPE_UNSPECIFIED
-    out.append(("bad_dtype", "a-0", unspecified.SerializeToString()))
-    return out
-
-
 def test_every_bad_input_is_rejected_by_reason_and_touches_nothing() -> None:
     core = ReplayCore(replay_cfg(max_payload_bytes=200_000))
     rng = np.random.default_rng(1)
     assert ingest(core, make_episode(random_arrays(rng)))
     before = [a.copy() for a in (core.storage.records, core.storage.success, core.storage.phase)]
     expected: dict[str, int] = {}
-    for reason, actor, payload in _bad_inputs():
+    for reason, actor, payload in bad_inputs():
         assert not core.ingest(core.keys.episodes(actor), payload), reason
         expected[reason] = expected.get(reason, 0) + 1
     assert not core.ingest("d2sr/other/episodes/a-0", make_episode(random_arrays(rng)).SerializeToString())

@@ -2,16 +2,13 @@
 the same policy network (same weights, same exploration) measured in the same run, and the
 aggregate steps/s of `--n 1` and `--n 2`. Prints figures, asserts nothing about timings.
 
-Episodes go to a live replay process when `d2sr.replay.main` exists (rate limiter off, as no
-learner samples here); otherwise to a subscriber in this test, which the output says.
+Episodes go to a live replay process (rate limiter off, as no learner samples here).
 """
 
 from __future__ import annotations
 
-import importlib.util
 import multiprocessing as mp
 import os
-import threading
 import time
 from collections.abc import Callable
 
@@ -157,22 +154,8 @@ def test_bench_actor_steps_per_s(
     latest = LatestValue(hub, keys.weights)
     latest.put(weights.SerializeToString())
 
-    received = [0]
-    lock = threading.Lock()
-    if importlib.util.find_spec("d2sr.replay.main") is not None:
-        replay = service("d2sr.replay.main", "--run", run_name, "--env", ENV, "--no-rate-limit", *connect_args)
-        replay.wait_for_log("replay ready", 60)
-        sink = "a live d2sr-replay process (rate limiter off)"
-        token = None
-    else:
-        sink = "a subscriber in the test process (d2sr.replay.main does not exist yet)"
-        token = hub.liveliness().declare_token(keys.alive("replay", "bench"))
-
-        def count(_: zenoh.Sample) -> None:
-            with lock:
-                received[0] += 1
-
-        hub.declare_subscriber(keys.all_episodes, count)
+    replay = service("d2sr.replay.main", "--run", run_name, "--env", ENV, "--no-rate-limit", *connect_args)
+    replay.wait_for_log("replay ready", 60)
 
     # Interleaved, so that load from elsewhere on the machine biases both sides alike.
     load_before = os.getloadavg()[0]
@@ -184,7 +167,10 @@ def test_bench_actor_steps_per_s(
     assert bare_beside is not None
     baseline = (bare + bare_after) / 2
 
-    print(f"\nd2sr-actor benchmark on {ENV}, 3x256 actor with exploration, episodes published to {sink}")
+    print(
+        f"\nd2sr-actor benchmark on {ENV}, 3x256 actor with exploration, "
+        "episodes published to a live d2sr-replay (rate limiter off)"
+    )
     print(
         f"  load average (1 min) before: {load_before:.2f}, after: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
     )
@@ -198,7 +184,4 @@ def test_bench_actor_steps_per_s(
     )
     print(f"  aggregate --n 1: {one:7.0f} steps/s")
     print(f"  aggregate --n 2: {two:7.0f} steps/s (workers: {', '.join(f'{x:.0f}' for x in per_two)})")
-    if token is not None:
-        print(f"  episodes received by the test subscriber: {received[0]}")
-        token.undeclare()
     latest.undeclare()

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-from support import REPO, ServiceProcess, time_update, wait_until
+from support import REPO, ServiceProcess, replay_stats, time_update, wait_until
 
 from d2sr.core.config import ReplayConfig
 from d2sr.core.envs import env_spec
@@ -25,7 +25,7 @@ from d2sr.core.transport import query_one
 from d2sr.replay.core import ReplayCore
 from d2sr.replay.sampler import HerSampler
 from d2sr.replay.storage import EpisodeStorage
-from d2sr.v1.replay_pb2 import ReplayStats, SampleRequest
+from d2sr.v1.replay_pb2 import SampleRequest
 
 pytestmark = pytest.mark.bench
 
@@ -158,11 +158,11 @@ def test_bench_ingest_and_sample_over_zenoh(
             p.stdin.write("go\n")
             p.stdin.flush()
 
-        def stats() -> ReplayStats:
-            return ReplayStats.FromString(query_one(hub, keys.replay_stats, timeout_s=10))
-
         final = wait_until(
-            lambda: (s := stats()).inserted_episodes >= 2 * per_publisher and s, 300, "all episodes", interval_s=0.02
+            lambda: (s := replay_stats(hub, run_name)).inserted_episodes >= 2 * per_publisher and s,
+            300,
+            "all episodes",
+            interval_s=0.02,
         )
         elapsed = time.perf_counter() - t0
         for p in publishers:

@@ -6,7 +6,7 @@ TORCH ?= torch==2.13.0
 STAMP := $(VENV)/.d2sr-installed
 ARGS ?=
 
-.PHONY: train test bench lint format proto clean
+.PHONY: train test test-fast bench lint format proto clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -22,6 +22,11 @@ test: $(STAMP)  ## lint, format check and the whole test suite
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
 	$(PY) -m pytest -m "not bench" $(ARGS)
+
+test-fast: $(STAMP)  ## lint, format check and the tests not marked slow (training runs, faults, load, deploy): < 3 min on 2 cores
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+	$(PY) -m pytest -m "not slow and not bench" $(ARGS)
 
 bench: $(STAMP)  ## benchmarks: each prints what it measured (about 15 min on 2 cores; SB3 for the end-to-end one)
 	$(PY) -m pip install --quiet "$(TORCH)" -e ".[dev,sb3]"

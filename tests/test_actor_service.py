@@ -91,6 +91,7 @@ def start_actor(
     return proc
 
 
+@pytest.mark.slow
 def test_episodes_weights_bad_weights_pause_and_eval(
     hub: zenoh.Session, run_name: str, connect_args: list[str], service: Callable[..., ServiceProcess]
 ) -> None:
@@ -205,6 +206,7 @@ def _proc_state(pid: int) -> str | None:
         return None
 
 
+@pytest.mark.slow
 def test_kill9_restart_late_weights_and_sigterm(
     hub: zenoh.Session, run_name: str, connect_args: list[str], service: Callable[..., ServiceProcess]
 ) -> None:
@@ -280,6 +282,7 @@ def test_main_in_process_stops_on_event(hub: zenoh.Session, run_name: str, endpo
     token.undeclare()
 
 
+@pytest.mark.slow
 def test_ctrl_c_stops_every_process(
     hub: zenoh.Session, run_name: str, connect_args: list[str], service: Callable[..., ServiceProcess]
 ) -> None:

@@ -13,6 +13,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import pytest
 import zenoh
 from support import ServiceProcess
 
@@ -22,6 +23,8 @@ from d2sr.core.methods import DENSE, SPARSE
 from d2sr.core.transport import query_one, subscribe
 from d2sr.v1.learner_pb2 import ControlReply, ControlRequest, LearnerMetrics
 from d2sr.v1.replay_pb2 import ReplayStats
+
+pytestmark = pytest.mark.slow  # a whole learning run
 
 ENV = "FetchReach-v4"
 EPISODES_PER_EPOCH = 10

@@ -105,6 +105,7 @@ def test_mp4_is_h264_yuv420p(tmp_path: Path) -> None:
     assert iio.imread(path).shape == (30, 240, 320, 3)
 
 
+@pytest.mark.slow
 def test_agrees_with_the_learners_last_test(run_dir: Path, tmp_path: Path) -> None:
     result = d2sr("evaluate", str(run_dir), "--episodes", "40", "--json")
     assert result.returncode == 0, result.stderr
@@ -135,6 +136,7 @@ def test_agrees_with_the_learners_last_test(run_dir: Path, tmp_path: Path) -> No
     assert len(again.stdout.strip().splitlines()) == 2
 
 
+@pytest.mark.slow
 def test_video_gif_frames_decode(run_dir: Path, tmp_path: Path) -> None:
     gif = tmp_path / "x.gif"
     result = d2sr("evaluate", str(run_dir), "--episodes", "2", "--video", str(gif), "--video-episodes", "1",
@@ -147,6 +149,7 @@ def test_video_gif_frames_decode(run_dir: Path, tmp_path: Path) -> None:
     assert json.loads((tmp_path / "e.json").read_text())["episodes"] == 2
 
 
+@pytest.mark.slow
 def test_missing_gl_backend_fails_before_any_episode(run_dir: Path, tmp_path: Path) -> None:
     result = d2sr("evaluate", str(run_dir), "--video", str(tmp_path / "x.gif"), env={"MUJOCO_GL": "bogus"})
     assert result.returncode == 2
@@ -170,6 +173,7 @@ def _fails(argv: list[str], message: str, capsys: pytest.CaptureFixture[str]) ->
     assert err and err[-1].startswith("d2sr evaluate: error:") and message in err[-1], err
 
 
+@pytest.mark.slow
 def test_errors_exit_2_with_one_line(run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     _fails([str(tmp_path)], "no checkpoint.pt (not a d2sr run directory)", capsys)
     _fails([str(run_dir), "--episodes", "0"], "--episodes must be > 0", capsys)

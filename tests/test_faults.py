@@ -19,6 +19,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 from support import ServiceProcess, actor_status, control, replay_stats, wait_until
 
@@ -29,6 +30,8 @@ from d2sr.core.methods import SPARSE
 from d2sr.core.transport import TransportError, subscribe
 from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.learner_pb2 import ActorStatus, PolicyWeights
+
+pytestmark = pytest.mark.slow  # runs that train, are killed and resume
 
 ENV = "FetchReach-v4"
 T, OBS, GOAL, ACT = 50, 10, 3, 4

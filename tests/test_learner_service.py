@@ -13,6 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import pytest
 import zenoh
 from support import ServiceProcess, control, random_episode, replay_stats, wait_until
 
@@ -21,6 +22,8 @@ from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE, SPARSE
 from d2sr.core.transport import fetch_latest, reliable_publisher, subscribe
 from d2sr.v1.learner_pb2 import LearnerMetrics, PolicyWeights
+
+pytestmark = pytest.mark.slow  # each test trains a learner process against a replay
 
 ENV = "FetchReach-v4"
 SMALL = ["--hidden-sizes", "32", "32", "--batch-size", "64"]

@@ -8,6 +8,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+import pytest
 import zenoh
 from support import ServiceProcess, wait_until
 
@@ -19,6 +20,7 @@ def d2sr(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([str(BIN / "d2sr"), *args], capture_output=True, text=True, timeout=60)
 
 
+@pytest.mark.slow
 def test_status_then_switch_then_a_second_switch(
     service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
 ) -> None:

@@ -374,6 +374,7 @@ def test_mcap_record_kill9_then_load(
     assert second.terminate() == 0
 
 
+@pytest.mark.slow
 def test_real_actor_episodes_rewarded_and_paused(
     service: Callable[..., ServiceProcess], connect_args: list[str], hub: zenoh.Session, run_name: str
 ) -> None:

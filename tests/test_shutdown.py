@@ -81,6 +81,7 @@ def test_off_the_main_thread_nothing_is_installed() -> None:
     restores[0]()  # a no-op, safe to call
 
 
+@pytest.mark.slow
 def test_every_service_stops_on_sigterm_with_nothing_left(
     service: Callable[..., ServiceProcess], connect_args: list[str], run_name: str, tmp_path: Path
 ) -> None:
@@ -104,6 +105,7 @@ def test_every_service_stops_on_sigterm_with_nothing_left(
     assert (tmp_path / "run" / "checkpoint.pt").is_file()  # the learner checkpointed on its way out
 
 
+@pytest.mark.slow
 def test_d2sr_train_stops_on_sigterm_with_every_child(
     service: Callable[..., ServiceProcess], run_name: str, tmp_path: Path
 ) -> None:

@@ -77,10 +77,14 @@ def make_batch(
     goal_norm: Normalizer,
     device: torch.device | str = "cpu",
 ) -> Batch:
-    """Normalise raw numpy inputs (no gradient flows through the normaliser) and move them to `device`."""
+    """Normalise raw numpy inputs (no gradient flows through the normaliser) and move them to
+    `device`. On CUDA each array goes through pinned host memory with a non-blocking copy, so the
+    transfer overlaps the previous update's kernels."""
+    cuda = torch.device(device).type == "cuda"
 
     def t(x: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.array(x, dtype=np.float32), device=device)
+        host = torch.from_numpy(np.array(x, dtype=np.float32))
+        return host.pin_memory().to(device, non_blocking=True) if cuda else host
 
     return Batch(
         obs=t(obs_norm(obs)),

@@ -13,11 +13,17 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+import torch
 import zenoh
 from support import ServiceProcess, free_port, stop_all
 
 from d2sr.core.config import ServiceConfig
 from d2sr.core.transport import open_session
+
+# The tests' own torch work is tiny: a second intra-op thread only spins against the service
+# processes and whatever else runs on a small machine (400 Adam steps of a 32-unit net: 0.5 s
+# on one thread, 30 s on two on a busy 2-core machine). Service processes choose their own.
+torch.set_num_threads(1)
 
 
 @pytest.fixture

@@ -41,18 +41,19 @@ def save(path: Path, state: dict[str, Any]) -> None:
 
 
 def load(path: Path) -> dict[str, Any]:
+    """A learner checkpoint's state; CheckpointError naming the file for a missing, corrupt or
+    foreign one (`d2sr train --resume`, `--branch-from` and `d2sr evaluate` all read it here)."""
     path = Path(path)
     if not path.is_file():
-        raise CheckpointError(
-            f"--resume: no checkpoint at {path} (train without --resume first, or check --out-dir/--run)"
-        )
+        raise CheckpointError(f"no checkpoint at {path} (train without --resume first, or check --out-dir/--run)")
     try:
         # Our own file (numpy arrays and python objects inside), so a full unpickle is intended.
         state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as err:  # a corrupt file can raise nearly anything from unpickling
-        raise CheckpointError(f"--resume: cannot read checkpoint {path}: {err}") from None
+        text = " ".join(f"{type(err).__name__}: {err}".split())[:200]  # torch's errors span several lines
+        raise CheckpointError(f"corrupt checkpoint {path}, cannot read it: {text}") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise CheckpointError(f"--resume: {path} is not a d2sr learner checkpoint (format {FORMAT})")
+        raise CheckpointError(f"{path} is not a d2sr learner checkpoint (format {FORMAT})")
     return state
 
 

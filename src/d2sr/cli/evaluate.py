@@ -29,6 +29,7 @@ from d2sr.cli.args import positional
 from d2sr.core.config import ConfigError, EnvId, LogLevel, ServiceConfig, parse_args
 from d2sr.core.envs import ENVS, EnvSpec
 from d2sr.core.logs import setup_logging
+from d2sr.learner import checkpoint
 
 if TYPE_CHECKING:
     from d2sr.actor.policy import Policy
@@ -36,8 +37,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("d2sr.evaluate")
 
 PROG = "d2sr evaluate"
-CHECKPOINT = "checkpoint.pt"  # the learner's checkpoint file and format (d2sr.learner.checkpoint)
-CHECKPOINT_FORMAT = 1
+CHECKPOINT = checkpoint.FILENAME
 CONFIG_FILE = "config.yaml"
 RESULT_FILE = "evaluation.json"
 VIDEO_SUFFIXES = (".gif", ".mp4")
@@ -174,7 +174,6 @@ def _one_line(err: BaseException, limit: int = 300) -> str:
 
 def load_run(cfg: EvaluateConfig) -> Loaded:
     """The checkpoint's policy, as a worker would hold it; EvaluateError naming the problem."""
-    import torch
 
     from d2sr.actor.policy import Exploration, Policy, WeightsError
     from d2sr.core.networks import Actor, actor_to_proto
@@ -182,14 +181,11 @@ def load_run(cfg: EvaluateConfig) -> Loaded:
     from d2sr.v1.learner_pb2 import PolicyWeights
 
     assert cfg.run_dir is not None
-    path = cfg.run_dir / CHECKPOINT
+    path = checkpoint.path_in(cfg.run_dir)
     try:
-        # The learner's own file (numpy arrays and python objects inside): a full unpickle.
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # a corrupt file can raise nearly anything from unpickling
-        raise EvaluateError(f"{path}: corrupt checkpoint, cannot read it ({_one_line(err)})") from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
-        raise EvaluateError(f"{path}: not a d2sr learner checkpoint (format {CHECKPOINT_FORMAT})")
+        state = checkpoint.load(path)
+    except checkpoint.CheckpointError as err:
+        raise EvaluateError(str(err)) from None
     env_id = state.get("env_id")
     if env_id not in ENVS:
         raise EvaluateError(f"{path}: corrupt checkpoint, unknown env {env_id!r}")

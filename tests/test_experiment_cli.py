@@ -146,12 +146,13 @@ def test_baselines_two_seeds_in_parallel_branch_from_one_prefix_and_report(tmp_p
         assert Path(starts["d2s"]["branch_from"]) == prefix
         # Their first own epoch is the one after the switch, and their settings differ only by method.
         configs = {m: yaml.safe_load((d / "config.yaml").read_text()) for m, d in branches.items()}
+        own = ("run", "method", "hub")  # what differs by design: the name, the method, a free port
         for m, d in branches.items():
             assert first_row(d)["epoch"] == "2"
-            train = {k: v for k, v in configs[m]["train"].items() if k not in ("run", "method")}
-            assert train == {k: v for k, v in configs["d2sr"]["train"].items() if k not in ("run", "method")}
+            train = {k: v for k, v in configs[m]["train"].items() if k not in own}
+            assert train == {k: v for k, v in configs["d2sr"]["train"].items() if k not in own}
         assert first_row(branches["d2sr"])["phase"] == "sparse" and first_row(branches["dense"])["phase"] == "dense"
-        assert "branch_from" not in (yaml.safe_load((root / f"sparse-s{seed}" / "config.yaml").read_text())["train"])
+        assert yaml.safe_load((root / f"sparse-s{seed}" / "config.yaml").read_text())["train"]["branch_from"] is None
         assert first_row(root / f"sparse-s{seed}")["epoch"] == "1"
     assert (root / "baselines.png").read_bytes()[:4] == b"\x89PNG"
     report = (root / "report.md").read_text()

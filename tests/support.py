@@ -140,20 +140,26 @@ def wait_until(predicate: Callable[[], object], timeout_s: float, what: str, int
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
-def group_members(pgid: int) -> list[int]:
-    """Live (non-zombie) processes of a process group, from /proc."""
-    pids = []
+def proc_stats() -> dict[int, list[str]]:
+    """pid -> the fields of /proc/<pid>/stat after the command name (state first), for every
+    live, non-zombie process."""
+    stats: dict[int, list[str]] = {}
     for name in os.listdir("/proc"):
         if not name.isdigit():
             continue
         try:
             with open(f"/proc/{name}/stat") as f:
                 fields = f.read().rsplit(")", 1)[1].split()
-        except (FileNotFoundError, ProcessLookupError):
+        except (FileNotFoundError, ProcessLookupError, PermissionError):
             continue
-        if int(fields[2]) == pgid and fields[0] != "Z":
-            pids.append(int(name))
-    return pids
+        if fields[0] != "Z":
+            stats[int(name)] = fields
+    return stats
+
+
+def group_members(pgid: int) -> list[int]:
+    """Live (non-zombie) processes of a process group, from /proc."""
+    return [pid for pid, fields in proc_stats().items() if int(fields[2]) == pgid]
 
 
 # -- queries to running services -----------------------------------------------------------

@@ -42,7 +42,7 @@ from pathlib import Path
 import pytest
 import yaml
 import zenoh
-from support import REPO, free_port
+from support import REPO, free_port, proc_stats
 
 from d2sr.cli.train import learner_threads
 from d2sr.core import codec
@@ -80,18 +80,7 @@ ROLES = ("learner", "replay", "actor", "train")
 
 def proc_table() -> dict[int, tuple[int, int, int]]:
     """pid -> (parent pid, utime + stime ticks, start time) of every live, non-zombie process."""
-    table: dict[int, tuple[int, int, int]] = {}
-    for name in os.listdir("/proc"):
-        if not name.isdigit():
-            continue
-        try:
-            with open(f"/proc/{name}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except (FileNotFoundError, ProcessLookupError, PermissionError):
-            continue
-        if fields[0] != "Z":
-            table[int(name)] = (int(fields[1]), int(fields[11]) + int(fields[12]), int(fields[19]))
-    return table
+    return {pid: (int(f[1]), int(f[11]) + int(f[12]), int(f[19])) for pid, f in proc_stats().items()}
 
 
 def tree(root: int, table: dict[int, tuple[int, int, int]]) -> list[int]:

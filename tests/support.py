@@ -447,19 +447,24 @@ def varint(value: int) -> bytes:
             return bytes(out)
 
 
-def oracle_episode(payload: bytes, key_actor: str, max_bytes: int, env_id: str = "FetchReach-v4") -> str | None:
-    """The rejection reason a replay of `env_id` episodes must give, or None if the episode is
-    valid. Written from the contract (docs/design.md §7, the replay README), independently of
-    the replay's code."""
+def episode_fields(env_id: str) -> dict[str, tuple[int, ...]]:
+    """The shape of every tensor of an `env_id` Episode, from the contract (docs/design.md §7)."""
     spec = env_spec(env_id)
     t = spec.episode_steps
-    fields = {
+    return {
         "observation": (t + 1, spec.obs_dim),
         "achieved_goal": (t + 1, spec.goal_dim),
         "desired_goal": (t, spec.goal_dim),
         "action": (t, spec.act_dim),
         "is_success": (t,),
     }
+
+
+def oracle_episode(payload: bytes, key_actor: str, max_bytes: int, env_id: str = "FetchReach-v4") -> str | None:
+    """The rejection reason a replay of `env_id` episodes must give, or None if the episode is
+    valid. Written from the contract (docs/design.md §7, the replay README), independently of
+    the replay's code."""
+    fields = episode_fields(env_id)
     if len(payload) > max_bytes:
         return "oversized"
     try:

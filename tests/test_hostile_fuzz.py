@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
-from support import damaged, mutate_tensor, oracle_episode, varint
+from support import damaged, episode_fields, mutate_tensor, oracle_episode, varint
 
 from d2sr.actor.policy import WeightsError, load_weights
 from d2sr.core import codec
@@ -38,13 +38,7 @@ from d2sr.v1.tensor_pb2 import Tensor
 ENV = "FetchReach-v4"
 SPEC = env_spec(ENV)
 T = SPEC.episode_steps
-FIELDS = {
-    "observation": (T + 1, SPEC.obs_dim),
-    "achieved_goal": (T + 1, SPEC.goal_dim),
-    "desired_goal": (T, SPEC.goal_dim),
-    "action": (T, SPEC.act_dim),
-    "is_success": (T,),
-}
+FIELDS = episode_fields(ENV)
 FUZZ = settings(
     max_examples=500,
     deadline=None,

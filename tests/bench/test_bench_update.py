@@ -82,6 +82,16 @@ def normalise_into(x: np.ndarray, norm: Normalizer, out: np.ndarray) -> None:
     np.clip(out, -norm.clip, norm.clip, out=out)
 
 
+def polyak_all(td3: TD3, polyak: float) -> None:
+    """The three target updates of a TD3 step (the variants below share them)."""
+    for target, online in (
+        (td3.target_actor, td3.actor),
+        (td3.target_critic1, td3.critic1),
+        (td3.target_critic2, td3.critic2),
+    ):
+        td3_mod.polyak_update(target, online, polyak)
+
+
 class OneBuffer:
     """make_batch into one preallocated float32 buffer whose fields are contiguous slices;
     the Batch holds `torch.from_numpy` views of it, made once. The buffer is overwritten by the
@@ -355,12 +365,7 @@ class CompiledTD3(TD3):
             self.actor_opt.zero_grad(set_to_none=True)
             loss_pi.backward()
             self.actor_opt.step()
-            for target, online in (
-                (self.target_actor, self.actor),
-                (self.target_critic1, self.critic1),
-                (self.target_critic2, self.critic2),
-            ):
-                td3_mod.polyak_update(target, online, p.polyak)
+            polyak_all(self, p.polyak)
             metrics["actor_loss"] = float(loss_pi.detach())
         return metrics
 
@@ -396,12 +401,7 @@ class LazyMetricsTD3(TD3):
             self.actor_opt.zero_grad(set_to_none=True)
             loss_pi.backward()
             self.actor_opt.step()
-            for target, online in (
-                (self.target_actor, self.actor),
-                (self.target_critic1, self.critic1),
-                (self.target_critic2, self.critic2),
-            ):
-                td3_mod.polyak_update(target, online, p.polyak)
+            polyak_all(self, p.polyak)
             metrics["actor_loss"] = loss_pi.detach()
         return metrics
 

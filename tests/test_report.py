@@ -244,3 +244,34 @@ def test_curve_arrays_are_numeric(exp: Path) -> None:
     curve = read_run_curve(exp / "d2s-s0")  # a CSV with columns added after CSV_FIELDS
     assert curve.wall_time_s is not None and not np.isnan(curve.wall_time_s).any()
     assert np.all(np.diff(curve.env_steps) > 0) and np.all(np.diff(curve.wall_time_s) > 0)
+
+
+def test_switch_and_reset_epochs_are_reported_per_run(exp: Path) -> None:
+    # A plateau run: trained from scratch, switched after epoch 3, reset again after epochs 6 and 9.
+    run = Path(shutil.copytree(exp / "sparse-s0", exp / "d2sr-plateau-resets-s0"))
+    table_rows = rows(run)
+    for r in table_rows:
+        epoch = int(r["epoch"])
+        r.update(phase="sparse" if epoch > 3 else "dense", switched="1" if epoch > 3 else "0")
+        r["trigger"] = {3: "plateau", 6: "reset 2", 9: "reset 3"}.get(epoch, "")
+    with open(run / "metrics.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(table_rows[0]))
+        writer.writeheader()
+        writer.writerows(table_rows)
+    config = yaml.safe_load((run / "config.yaml").read_text())
+    config["train"].update(method="d2sr", switch_trigger="plateau", resets=3)
+    (run / "config.yaml").write_text(yaml.safe_dump(config))
+
+    text = report(exp)
+    per_run = {r["run"].removesuffix(" (prefix)"): r for r in table(text, "run")}
+    assert (
+        per_run["d2sr-plateau-resets-s0"]["switched after"],
+        per_run["d2sr-plateau-resets-s0"]["reset again after"],
+    ) == ("3", "6, 9")
+    # The branches switched after the prefix's last epoch (4), the sparse runs never.
+    assert per_run["d2sr-s0"]["switched after"] == "4" and per_run["d2sr-s0"]["reset again after"] == "—"
+    assert per_run["sparse-s1"]["switched after"] == "—"
+    assert per_run["prefix-s0"]["switched after"] == "—"
+    # The header names the odd switch epoch beside the common one.
+    assert "switch after epoch 4 (most runs; also 3, see Runs)" in text
+    assert (exp / "exp.png").read_bytes()[:4] == b"\x89PNG"

@@ -297,6 +297,7 @@ def plot_runs(
             groups[_group_label(Path(run_dir), label_by)].append(read_run_curve(Path(run_dir)))
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
     switches: set[float] = set()
+    used: set[str] = set()
     for label, curves in sorted(groups.items(), key=lambda item: group_order(item[0])):
         # Seeds are aligned on the epochs they all have (a run still going is shorter).
         epochs = reduce(np.intersect1d, [c.epoch for c in curves])
@@ -321,8 +322,28 @@ def plot_runs(
             ax.plot(xs[:shared], mean[:shared], color=line.get_color(), linestyle="--", alpha=0.5, linewidth=1.2)
         ax.fill_between(xs, mean - std, mean + std, alpha=0.2)
         switches |= {at for c in curves if (at := _switch_at(c, x)) is not None}
+        # Each seed's own switch and later resets, on its group's mean line: a plateau trigger
+        # switches each seed at a different epoch, so a grey line alone cannot say whose it is.
+        point = {int(e): i for i, e in enumerate(epochs)}
+        for c in curves:
+            events = [("v", c.switch_epoch - 1)] if c.switch_epoch is not None else []
+            events += [("^", int(c.epoch[i])) for i in c.resets_after()]
+            for marker, epoch in events:
+                if epoch in point:
+                    ax.plot(
+                        xs[point[epoch]],
+                        mean[point[epoch]],
+                        marker,
+                        color=line.get_color(),
+                        markeredgecolor="black",
+                        markersize=6,
+                    )
+                    used.add(marker)
     for i, at in enumerate(sorted(switches)):
         ax.axvline(at, color="grey", linestyle="--", linewidth=0.8, label="switch" if i == 0 else None)
+    for marker, text in (("v", "a seed's switch"), ("^", "a seed's reset again (plateau)")):
+        if marker in used:
+            ax.plot([], [], marker, color="white", markeredgecolor="black", label=text)
     ax.set(xlabel="epoch" if x == "epoch" else "env steps", ylabel="test success rate", ylim=(-0.02, 1.02), title=title)
     ax.grid(alpha=0.3)
     if groups:

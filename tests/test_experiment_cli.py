@@ -8,6 +8,7 @@ import json
 import re
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -174,3 +175,42 @@ def test_submitit_local_executor_runs_the_slurm_path(tmp_path: Path) -> None:
         assert (root / f"{label}-s0" / "branch.json").is_file()
         assert first_row(root / f"{label}-s0")["epoch"] == "2"
     assert (root / "report.md").is_file() and (root / "submitit").is_dir()
+
+
+def test_an_existing_run_with_other_settings_is_refused_before_anything_starts(tmp_path: Path) -> None:
+    from d2sr.cli.experiment import resolved_settings
+
+    args = ["adaptive", "--seeds", "1", *tiny_args(tmp_path)]
+    cfg = parse_args(ExperimentConfig, ["--experiment", *args], prog="t")
+    run = next(r for r in plan(cfg) if r.name == "sparse-s0")
+    run_dir = tmp_path / "adaptive" / "sparse-s0"
+    run_dir.mkdir(parents=True)
+
+    def store(edit: Callable[[dict], None]) -> subprocess.CompletedProcess:
+        settings = resolved_settings(cfg, run)  # the tables `d2sr train` writes to config.yaml
+        settings["train"].update(hub="tcp/127.0.0.1:1", epochs=1, torch_threads=2)  # where and how long: free to differ
+        edit(settings)
+        (run_dir / "config.yaml").write_text(yaml.safe_dump(settings))
+        return d2sr("experiment", *args, "--dry-run")
+
+    assert store(lambda s: None).returncode == 0
+    # A run from before a setting existed ran at its default, which is what is planned.
+    assert store(lambda s: s["train"].pop("resets")).returncode == 0
+
+    out = store(lambda s: s["train"].update(updates_per_episode=40.0))
+    assert out.returncode == 2 and "train.updates_per_episode: has 40.0, planned 6.25" in out.stderr, out.stderr
+    assert "sparse-s0" in out.stderr and "another --root" in out.stderr
+    # A service setting the --config file sets (TINY's learner batch 32) is compared as resolved.
+    out = store(lambda s: s["learner"].update(batch_size=256))
+    assert out.returncode == 2 and "learner.batch_size: has 256, planned 32" in out.stderr, out.stderr
+    out = store(lambda s: s["train"].update(method="d2sr"))
+    assert out.returncode == 2 and "train.method: has 'd2sr', planned 'sparse'" in out.stderr
+    assert sorted(p.name for p in (tmp_path / "adaptive").iterdir()) == ["sparse-s0"]  # nothing planned or started
+
+
+def test_a_config_file_setting_no_service_has_fails_before_anything_starts(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[replay]\nsamples_per_insert = 100.0\n")
+    out = d2sr("experiment", "baselines", "--runs-dir", str(tmp_path), "--config", str(bad))
+    assert out.returncode == 2 and f"--config {bad}: unknown replay setting 'samples_per_insert'" in out.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.toml"]

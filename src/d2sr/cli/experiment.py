@@ -18,6 +18,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Sequence
@@ -28,10 +29,10 @@ from typing import Any, Literal
 import yaml
 
 from d2sr.cli.args import positional
-from d2sr.cli.plot import read_run_curve
+from d2sr.cli.plot import read_run_config, read_run_curve
 from d2sr.cli.report import report
-from d2sr.cli.train import CONFIG_FILE, TrainConfig, learner_threads
-from d2sr.core.config import ConfigError, parse_args, read_file, to_dict
+from d2sr.cli.train import CONFIG_FILE, TrainConfig, learner_threads, service_configs
+from d2sr.core.config import ConfigError, parse_args, read_file, resolve, to_dict
 from d2sr.core.logs import setup_logging
 from d2sr.core.methods import DENSE, method
 from d2sr.core.shutdown import stop_on_signals
@@ -221,10 +222,8 @@ EXPERIMENT_ONLY = {f.name for f in dataclasses.fields(ExperimentConfig)} - {
 NOT_IN_FILE = {"config", "profile", "resume", "hub", "branch_from", "run", "runs_dir"}
 
 
-def train_argv(cfg: ExperimentConfig, run: PlannedRun, threads: int | None) -> list[str]:
-    """The `d2sr train` arguments of one run: its settings in a YAML file beside the runs
-    (the user's --config tables with this run's `train` table), so nothing is lost in quoting."""
-    root = cfg.experiment_dir
+def planned_settings(cfg: ExperimentConfig, run: PlannedRun, threads: int | None = None) -> dict[str, Any]:
+    """The run's settings file: the user's --config tables with this run's `train` table."""
     data: dict[str, Any] = read_file(cfg.config) if cfg.config is not None else {}
     if data and not any(isinstance(v, dict) for v in data.values()):
         data = {"train": data}  # a flat file holds train settings
@@ -233,16 +232,85 @@ def train_argv(cfg: ExperimentConfig, run: PlannedRun, threads: int | None) -> l
     own.update(switch_trigger=run.switch_trigger, resets=run.resets)
     own["torch_threads"] = cfg.torch_threads or threads
     data["train"] = {**(data.get("train") or {}), **own}
+    return data
+
+
+def train_argv(cfg: ExperimentConfig, run: PlannedRun, threads: int | None) -> list[str]:
+    """The `d2sr train` arguments of one run: its settings in a YAML file beside the runs, so
+    nothing is lost in quoting."""
+    root = cfg.experiment_dir
     plan_dir = root / PLAN_DIR
     plan_dir.mkdir(parents=True, exist_ok=True)
     plan_file = plan_dir / f"{run.name}.yaml"
-    plan_file.write_text(yaml.safe_dump(data, sort_keys=False))
+    plan_file.write_text(yaml.safe_dump(planned_settings(cfg, run, threads), sort_keys=False))
     argv = ["--config", str(plan_file), "--profile", cfg.profile, "--run", run.name, "--runs-dir", str(root)]
     if run.branch_from:
         argv += ["--branch-from", str(root / run.branch_from)]
     if (root / run.name / CONFIG_FILE).is_file():
         argv += ["--resume", str(root / run.name)]
     return argv
+
+
+REUSE_IGNORES = NOT_IN_FILE - {"profile"} | {
+    "epochs", "torch_threads", "device", "log_level", "actors", "zenoh_config", "mode", "connect", "listen",
+    "no_multicast",
+}  # fmt: skip
+"""Settings a kept or resumed run may differ in from the plan: where, how long and on what it
+runs, not what it computes (a branch computes what its prefix would have)."""
+_TRAIN_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
+
+
+def resolved_settings(cfg: ExperimentConfig, run: PlannedRun) -> dict[str, dict[str, Any]]:
+    """The run's tables as `d2sr train` will resolve them (the command's settings over the
+    --config file's, over the profile's). ConfigError, naming the file, for a setting no
+    service has: found here, before any run starts, not when that run does."""
+    with tempfile.TemporaryDirectory() as tmp:
+        plan_file = Path(tmp) / f"{run.name}.yaml"
+        plan_file.write_text(yaml.safe_dump(planned_settings(cfg, run)))
+        try:
+            train = dataclasses.replace(
+                resolve(TrainConfig, profile=cfg.profile, config_file=plan_file),
+                run=run.name,
+                runs_dir=cfg.experiment_dir,
+            )
+            services = service_configs(train, resuming=False)
+        except ConfigError as err:
+            raise ConfigError(str(err).replace(str(plan_file), f"--config {cfg.config}")) from None
+    return {
+        "train": to_dict(train),
+        **{name: to_dict(getattr(services, name)) for name in ("replay", "learner", "actor")},
+    }
+
+
+def reuse_conflicts(cfg: ExperimentConfig, run: PlannedRun) -> list[str]:
+    """How an existing run directory of this name differs from the run the experiment plans
+    ('table.setting: has X, planned Y'; none for a new run). Finished runs are kept and stopped
+    ones resumed by name, so a run made with other settings (another experiment's, an older
+    protocol's) would otherwise slip into the comparison unnoticed.
+
+    Compared: every `train` setting but REUSE_IGNORES, and each service setting the --config
+    file sets, as `d2sr train` resolves it."""
+    run_dir = cfg.experiment_dir / run.name
+    if not (run_dir / CONFIG_FILE).is_file():
+        return []
+    stored = read_run_config(run_dir)
+    resolved = resolved_settings(cfg, run)
+    conflicts = []
+    for table, settings in planned_settings(cfg, run).items():
+        if table == "train":
+            wanted = {k: v for k, v in resolved["train"].items() if k not in REUSE_IGNORES}
+            have = {**_TRAIN_DEFAULTS, **(stored.get("train") or {})}  # a setting added later ran at its default
+        elif table in resolved and isinstance(settings, dict):
+            wanted = {k: resolved[table][k] for k in settings if k in resolved[table]}
+            have = stored.get(table) or {}
+        else:
+            continue  # e.g. a `common` table: spread over the services' tables when the run started
+        conflicts += [
+            f"{table}.{key}: has {have[key]!r}, planned {want!r}"
+            for key, want in wanted.items()
+            if key in have and have[key] != want
+        ]
+    return conflicts
 
 
 def free_hub() -> str:
@@ -429,6 +497,23 @@ def run_experiment(cfg: ExperimentConfig) -> int:
     if cfg.dry_run:
         for run in runs:
             print(run.line(root))
+    try:
+        for run in runs:
+            resolved_settings(cfg, run)
+        conflicts = {run.name: found for run in runs if (found := reuse_conflicts(cfg, run))}
+    except ConfigError as err:
+        print(f"d2sr experiment: error: {err}", file=sys.stderr)
+        return 2
+    for name, found in conflicts.items():
+        log.error("%s exists with other settings than planned: %s", root / name, "; ".join(found))
+    if conflicts:
+        print(
+            f"d2sr experiment: {len(conflicts)} existing run(s) differ from the plan ({', '.join(conflicts)}); "
+            "pick another --root, or remove them to train them anew",
+            file=sys.stderr,
+        )
+        return 2
+    if cfg.dry_run:
         return 0
     experiment = EXPERIMENTS[cfg.experiment]
     print(f"{cfg.experiment} ({experiment.figure}) on {cfg.env}: {len(runs)} runs in {root}")

@@ -120,3 +120,43 @@ def test_inspect_and_replay_log_into_a_fresh_replay(
             return 0
 
     wait_until(lambda: inserted() == count, 20, f"the fresh replay to hold all {count} episodes")
+
+
+def test_a_resumed_branch_keeps_its_prefix_whatever_settings_file_it_reads(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from d2sr.cli.train import TrainConfig
+    from d2sr.core.config import parse_args
+
+    def run_dir(name: str, branch_from: Path | None) -> Path:
+        d = tmp_path / name
+        d.mkdir()
+        train = {
+            "env": "FetchReach-v4",
+            "method": "d2sr",
+            "seed": 0,
+            "branch_from": str(branch_from) if branch_from else None,
+        }
+        (d / "config.yaml").write_text(yaml.safe_dump({"train": train}))
+        (d / "checkpoint.pt").write_bytes(b"")
+        (d / "episodes.mcap").write_bytes(b"")
+        return d
+
+    prefix, other = run_dir("prefix-s0", None), run_dir("other-s0", None)
+    branch, scratch = run_dir("d2sr-s0", prefix), run_dir("sparse-s0", None)
+    plan = tmp_path / "plan.yaml"  # an experiment's settings file for the run: it names no prefix
+    plan.write_text(yaml.safe_dump({"train": {"env": "FetchReach-v4", "method": "d2sr", "seed": 0}}))
+
+    def parse(*args: str) -> TrainConfig:
+        return parse_args(TrainConfig, ["--config", str(plan), *args], prog="d2sr train")
+
+    # Its replay must reload the prefix's episodes, so the resume goes on from it.
+    assert parse("--resume", str(branch)).branch_from == prefix
+    assert parse("--resume", str(branch), "--branch-from", str(prefix)).branch_from == prefix
+    assert parse("--resume", str(scratch)).branch_from is None
+    for resumed, given, says in ((branch, other, f"branched from {prefix}"), (scratch, prefix, "trained from scratch")):
+        with pytest.raises(SystemExit) as exit_:
+            parse("--resume", str(resumed), "--branch-from", str(given))
+        assert exit_.value.code == 2
+        err = capsys.readouterr().err
+        assert says in err and f"cannot go on from --branch-from {given}" in err, err

@@ -244,10 +244,10 @@ def train_argv(cfg: ExperimentConfig, run: PlannedRun, threads: int | None) -> l
     plan_file = plan_dir / f"{run.name}.yaml"
     plan_file.write_text(yaml.safe_dump(planned_settings(cfg, run, threads), sort_keys=False))
     argv = ["--config", str(plan_file), "--profile", cfg.profile, "--run", run.name, "--runs-dir", str(root)]
-    if run.branch_from:
-        argv += ["--branch-from", str(root / run.branch_from)]
     if (root / run.name / CONFIG_FILE).is_file():
-        argv += ["--resume", str(root / run.name)]
+        argv += ["--resume", str(root / run.name)]  # a resumed branch keeps its own prefix
+    elif run.branch_from:
+        argv += ["--branch-from", str(root / run.branch_from)]
     return argv
 
 

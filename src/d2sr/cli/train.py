@@ -98,8 +98,8 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
             raise ConfigError("actors must be > 0 and noise >= 0")
         if self.device not in ("cpu", "cuda"):
             raise ConfigError(f"device must be cpu or cuda, got {self.device!r}")
-        if self.resume is not None and not (Path(self.resume) / CONFIG_FILE).is_file():
-            raise ConfigError(f"--resume {self.resume}: no {CONFIG_FILE} there (not a d2sr run directory)")
+        if self.resume is not None:
+            self._keep_the_runs_prefix()
         if self.torch_threads is not None and self.torch_threads <= 0:
             raise ConfigError(f"torch_threads must be > 0, got {self.torch_threads}")
         if self.branch_from is not None:
@@ -108,6 +108,22 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
     @property
     def run_dir(self) -> Path:
         return Path(self.resume) if self.resume is not None else self.runs_dir / self.run
+
+    def _keep_the_runs_prefix(self) -> None:
+        """A resumed branch goes on from the prefix it branched from, whatever settings file the
+        resume reads (its replay reloads that prefix's episodes); ConfigError for another one."""
+        path = Path(self.resume) / CONFIG_FILE
+        if not path.is_file():
+            raise ConfigError(f"--resume {self.resume}: no {CONFIG_FILE} there (not a d2sr run directory)")
+        recorded = ((yaml.safe_load(path.read_text()) or {}).get("train") or {}).get("branch_from")
+        if self.branch_from is None:
+            self.branch_from = Path(recorded) if recorded else None
+        elif recorded is None or Path(self.branch_from).resolve() != Path(recorded).resolve():
+            raise ConfigError(
+                f"--resume {self.resume}: the run "
+                + (f"branched from {recorded}" if recorded else "trained from scratch")
+                + f"; it cannot go on from --branch-from {self.branch_from}"
+            )
 
 
 def check_prefix(prefix: Path, cfg: TrainConfig) -> None:

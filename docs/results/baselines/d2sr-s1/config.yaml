@@ -24,10 +24,10 @@ train:
   noise: 0.0
   actors: 2
   device: cpu
-  torch_threads: null
+  torch_threads: 1
   branch_from: /work/exp/push/prefix-s1
   runs_dir: /work/exp/push
-  hub: tcp/127.0.0.1:7472
+  hub: tcp/127.0.0.1:7611
 replay:
   updates_per_episode: 20.0
   method: d2sr
@@ -37,7 +37,7 @@ replay:
   zenoh_config: null
   mode: null
   connect:
-  - tcp/127.0.0.1:7472
+  - tcp/127.0.0.1:7611
   listen: []
   no_multicast: false
   log_level: info
@@ -73,7 +73,7 @@ learner:
   zenoh_config: null
   mode: null
   connect:
-  - tcp/127.0.0.1:7472
+  - tcp/127.0.0.1:7611
   listen: []
   no_multicast: false
   log_level: info
@@ -110,7 +110,7 @@ actor:
   zenoh_config: null
   mode: null
   connect:
-  - tcp/127.0.0.1:7472
+  - tcp/127.0.0.1:7611
   listen: []
   no_multicast: false
   log_level: info

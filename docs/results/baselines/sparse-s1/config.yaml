@@ -24,10 +24,10 @@ train:
   noise: 0.0
   actors: 2
   device: cpu
-  torch_threads: null
+  torch_threads: 1
   branch_from: null
   runs_dir: /work/exp/push
-  hub: tcp/127.0.0.1:7471
+  hub: tcp/127.0.0.1:50249
 replay:
   updates_per_episode: 20.0
   method: sparse
@@ -37,7 +37,7 @@ replay:
   zenoh_config: null
   mode: null
   connect:
-  - tcp/127.0.0.1:7471
+  - tcp/127.0.0.1:50249
   listen: []
   no_multicast: false
   log_level: info
@@ -53,6 +53,7 @@ replay:
   max_payload_bytes: 16777216
   record: /work/exp/push/sparse-s1/episodes.mcap
   load:
+  - /work/exp/push/sparse-s1/episodes-1.mcap
   - /work/exp/push/sparse-s1/episodes.mcap
   id: '0'
   seed: 1
@@ -73,7 +74,7 @@ learner:
   zenoh_config: null
   mode: null
   connect:
-  - tcp/127.0.0.1:7471
+  - tcp/127.0.0.1:50249
   listen: []
   no_multicast: false
   log_level: info
@@ -110,7 +111,7 @@ actor:
   zenoh_config: null
   mode: null
   connect:
-  - tcp/127.0.0.1:7471
+  - tcp/127.0.0.1:50249
   listen: []
   no_multicast: false
   log_level: info

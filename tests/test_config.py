@@ -110,6 +110,10 @@ def test_bad_file_settings_are_errors(tmp_path: Path, text: str, message: str) -
         (["--gamma", "1.5"], "gamma must be in"),
         (["--config", "/nonexistent.toml"], "config file not found"),
         (["--connect", "localhost"], "invalid Zenoh endpoint"),
+        (
+            ["--plateau-epochs", "10", "--reset-plateau-epochs", "5"],
+            "reset_plateau_epochs must be 0 (as plateau_epochs) or >= plateau_epochs (10), got 5",
+        ),
     ],
 )
 def test_bad_cli_arguments_exit_2_with_a_message(argv: list[str], message: str, capsys: pytest.CaptureFixture) -> None:

@@ -36,7 +36,8 @@ updates_per_episode = 15.625
 [replay]
 min_size_to_sample = 200
 """
-PLATEAU = ["--switch-trigger", "plateau", "--plateau-epochs", "2", "--min-switch-epoch", "2", "--resets", "2"]
+PLATEAU = ["--switch-trigger", "plateau", "--plateau-epochs", "2", "--reset-plateau-epochs", "3", "--min-switch-epoch", "2",
+           "--resets", "2"]  # fmt: skip
 
 
 def rows(run_dir: Path) -> list[dict[str, str]]:
@@ -105,8 +106,9 @@ def test_plateau_switch_then_a_second_reset_survives_kill_and_resume(tmp_path: P
     assert int(switch[0]["epoch"]) >= 2  # never before the minimum
     assert len(resets) == 1 and resets[0]["resets"] == "1"  # the row's epoch trained before it
     assert switch[0]["phase"] == "dense" and switch[0]["resets"] == "0"
-    # The second reset came at least plateau_epochs after the switch.
-    assert int(resets[0]["epoch"]) - int(switch[0]["epoch"]) >= 3
+    # The second reset came after a plateau of its own, longer, window: 3 epochs and one before them.
+    assert int(resets[0]["epoch"]) - int(switch[0]["epoch"]) >= 4
+    assert "in the last 3 epochs" in resets[0]["trigger"] and "in the last 2 epochs" in switch[0]["trigger"]
     with lock:
         bus = {(m.epoch, m.resets, m.trigger) for m in seen}
     assert (int(resets[0]["epoch"]), 1, resets[0]["trigger"]) in bus

@@ -13,6 +13,7 @@ thread, in `run`.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import random
@@ -67,6 +68,7 @@ class Learner:
         self.ckpt_path = checkpoint.path_in(self.run_dir)
         self.control = Control(self.keys.control, cfg)
         self.plateau = PlateauRule(cfg.plateau_delta, cfg.plateau_epochs, cfg.plateau_indicator)
+        self.reset_plateau = dataclasses.replace(self.plateau, epochs=cfg.reset_plateau_epochs or cfg.plateau_epochs)
         self._rlog = RateLimitedLog(log)
         self._session_start = time.monotonic()
         self._last_reassert = -math.inf
@@ -337,7 +339,7 @@ class Learner:
             return f"switch: {reason}" if result.ok else ""
         if not (p.switched and self.method.reset):
             return ""
-        reason = reset_reason(self._indicator(), self.plateau, resets=p.resets, max_resets=self.cfg.resets)
+        reason = reset_reason(self._indicator(), self.reset_plateau, resets=p.resets, max_resets=self.cfg.resets)
         if reason is None:
             return ""
         self.td3.reset()  # the same reset as the switch's: buffer, normalisers and rewards stay

@@ -166,12 +166,20 @@ class SwitchSettings:
     """Plateau indicator: test `success` (higher is better) or mean final `distance` (lower is better)."""
     resets: int = 1
     """Most network resets in all (paper: 1, at the switch); more reset again whenever the sparse phase plateaus."""
+    reset_plateau_epochs: int = 0
+    """Plateau window of those later resets (0: --plateau-epochs); the sparse phase may take far longer to show progress."""
     target_clip: TargetClipMode = "reward"
     """TD target clip: `reward` each transition's own reward's return range, `sparse` all to [-1/(1-gamma), 0] (the authors' code), `none`."""
 
     def validate_switch(self) -> None:
         _positive(self, "epochs", "plateau_epochs")
-        _non_negative(self, "switch_epoch", "min_switch_epoch", "plateau_delta", "resets")
+        _non_negative(self, "switch_epoch", "min_switch_epoch", "plateau_delta", "resets", "reset_plateau_epochs")
+        if 0 < self.reset_plateau_epochs < self.plateau_epochs:
+            # A shorter window would reset within --plateau-epochs of the last switch or reset.
+            raise ConfigError(
+                f"reset_plateau_epochs must be 0 (as plateau_epochs) or >= plateau_epochs ({self.plateau_epochs}), "
+                f"got {self.reset_plateau_epochs}"
+            )
 
 
 def settings_of(cfg: object, group: type) -> dict[str, Any]:

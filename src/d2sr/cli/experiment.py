@@ -282,19 +282,18 @@ def resolved_settings(cfg: ExperimentConfig, run: PlannedRun) -> dict[str, dict[
     }
 
 
-def reuse_conflicts(cfg: ExperimentConfig, run: PlannedRun) -> list[str]:
+def reuse_conflicts(cfg: ExperimentConfig, run: PlannedRun, resolved: dict[str, dict[str, Any]]) -> list[str]:
     """How an existing run directory of this name differs from the run the experiment plans
     ('table.setting: has X, planned Y'; none for a new run). Finished runs are kept and stopped
     ones resumed by name, so a run made with other settings (another experiment's, an older
     protocol's) would otherwise slip into the comparison unnoticed.
 
     Compared: every `train` setting but REUSE_IGNORES, and each service setting the --config
-    file sets, as `d2sr train` resolves it."""
+    file sets, as `d2sr train` resolves it (`resolved`: the run's resolved_settings)."""
     run_dir = cfg.experiment_dir / run.name
     if not (run_dir / CONFIG_FILE).is_file():
         return []
     stored = read_run_config(run_dir)
-    resolved = resolved_settings(cfg, run)
     conflicts = []
     for table, settings in planned_settings(cfg, run).items():
         if table == "train":
@@ -498,12 +497,11 @@ def run_experiment(cfg: ExperimentConfig) -> int:
         for run in runs:
             print(run.line(root))
     try:
-        for run in runs:
-            resolved_settings(cfg, run)
-        conflicts = {run.name: found for run in runs if (found := reuse_conflicts(cfg, run))}
+        resolved = {run.name: resolved_settings(cfg, run) for run in runs}
     except ConfigError as err:
         print(f"d2sr experiment: error: {err}", file=sys.stderr)
         return 2
+    conflicts = {run.name: found for run in runs if (found := reuse_conflicts(cfg, run, resolved[run.name]))}
     for name, found in conflicts.items():
         log.error("%s exists with other settings than planned: %s", root / name, "; ".join(found))
     if conflicts:

@@ -21,7 +21,7 @@ from typing import Any
 import yaml
 import zenoh
 
-from d2sr.cli.plot import plot_run, read_curve
+from d2sr.cli.plot import plot_run, read_curve, read_run_config
 from d2sr.core.codec import CodecError, parse
 from d2sr.core.config import (
     ActorConfig,
@@ -115,7 +115,7 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
         path = Path(self.resume) / CONFIG_FILE
         if not path.is_file():
             raise ConfigError(f"--resume {self.resume}: no {CONFIG_FILE} there (not a d2sr run directory)")
-        recorded = ((yaml.safe_load(path.read_text()) or {}).get("train") or {}).get("branch_from")
+        recorded = (read_run_config(Path(self.resume)).get("train") or {}).get("branch_from")
         if self.branch_from is None:
             self.branch_from = Path(recorded) if recorded else None
         elif recorded is None or Path(self.branch_from).resolve() != Path(recorded).resolve():
@@ -135,7 +135,7 @@ def check_prefix(prefix: Path, cfg: TrainConfig) -> None:
         raise ConfigError(f"--branch-from {prefix}: no episodes*.mcap there (its replay's contents)")
     if method(cfg.method).initial_phase != DENSE:
         raise ConfigError(f"--branch-from: method {cfg.method!r} does not start dense, so it shares no prefix")
-    train = (yaml.safe_load((prefix / CONFIG_FILE).read_text()) or {}).get("train", {})
+    train = read_run_config(prefix).get("train") or {}
     for name in ("env", "dense_reward", "noise", "seed", "target_clip", "updates_per_episode"):
         was, now = train.get(name), getattr(cfg, name)
         if was is not None and was != now:

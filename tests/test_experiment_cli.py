@@ -15,7 +15,11 @@ import pytest
 import yaml
 
 from d2sr.cli.experiment import EXPERIMENTS, ExperimentConfig, plan
+from d2sr.core.codec import parse
 from d2sr.core.config import parse_args
+from d2sr.core.episode_log import read_episodes
+from d2sr.core.run_dir import episode_logs
+from d2sr.v1.episode_pb2 import Episode
 
 BIN = Path(sys.executable).parent
 TINY = """
@@ -155,6 +159,16 @@ def test_baselines_two_seeds_in_parallel_branch_from_one_prefix_and_report(tmp_p
         assert first_row(branches["d2sr"])["phase"] == "sparse" and first_row(branches["dense"])["phase"] == "dense"
         assert yaml.safe_load((root / f"sparse-s{seed}" / "config.yaml").read_text())["train"]["branch_from"] is None
         assert first_row(root / f"sparse-s{seed}")["epoch"] == "1"
+
+    # Independent streams: a branch draws no episode of its prefix, and seed 0 none of seed 1.
+    def env_seeds(run: str) -> list[int]:
+        return [parse(Episode, e.data).seed for log in episode_logs(root / run) for e in read_episodes(log)]
+
+    for seed in (0, 1):
+        prefix, branch = env_seeds(f"prefix-s{seed}"), env_seeds(f"d2sr-s{seed}")
+        assert prefix and branch and len(set(prefix + branch)) == len(prefix + branch)
+    seeds = {seed: {s for r in ("prefix", "d2sr", "sparse") for s in env_seeds(f"{r}-s{seed}")} for seed in (0, 1)}
+    assert not seeds[0] & seeds[1]
     assert (root / "baselines.png").read_bytes()[:4] == b"\x89PNG"
     report = (root / "report.md").read_text()
     assert "D2SR" in report and "Sparse" in report
@@ -210,7 +224,7 @@ def test_an_existing_run_with_other_settings_is_refused_before_anything_starts(t
 
 def test_a_config_file_setting_no_service_has_fails_before_anything_starts(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
-    bad.write_text("[replay]\nsamples_per_insert = 100.0\n")
+    bad.write_text("[replay]\nsample_ratio = 100.0\n")
     out = d2sr("experiment", "baselines", "--runs-dir", str(tmp_path), "--config", str(bad))
-    assert out.returncode == 2 and f"--config {bad}: unknown replay setting 'samples_per_insert'" in out.stderr
+    assert out.returncode == 2 and f"--config {bad}: unknown replay setting 'sample_ratio'" in out.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.toml"]

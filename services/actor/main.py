@@ -12,7 +12,7 @@ import threading
 from d2sr.actor.supervisor import Supervisor
 from d2sr.core.config import ActorConfig, parse_args
 from d2sr.core.logs import setup_logging
-from d2sr.core.shutdown import stop_on_signals
+from d2sr.core.shutdown import stop_on_signals, stop_with_parent
 from d2sr.core.transport import TransportError, zenoh_config
 
 log = logging.getLogger("d2sr.actor")
@@ -22,6 +22,7 @@ def main(cfg: ActorConfig, stop: threading.Event | None = None) -> int:
     """Run the workers until `stop` is set (or SIGTERM / SIGINT); returns the exit code."""
     stop = stop if stop is not None else threading.Event()
     stop_on_signals(stop)
+    stop_with_parent(stop, log)
     if cfg.listen and cfg.n > 1:
         log.error("--listen %s with --n %d: every worker would bind the same endpoint; use --n 1", cfg.listen, cfg.n)
         return 2

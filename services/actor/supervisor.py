@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import os
 import time
 from dataclasses import dataclass, field
 from multiprocessing.context import ForkServerProcess
@@ -62,7 +63,9 @@ class Supervisor:
 
     def _spawn(self, slot: Slot) -> None:
         process = self._ctx.Process(
-            target=run_worker, args=(self.cfg, slot.index, slot.restarts), name=f"d2sr-actor-{slot.actor_id}"
+            target=run_worker,
+            args=(self.cfg, slot.index, slot.restarts, os.getpid()),
+            name=f"d2sr-actor-{slot.actor_id}",
         )
         # Daemonic: multiprocessing terminates it should the supervisor exit without stop().
         process.daemon = True

@@ -30,7 +30,8 @@ from d2sr.core.config import ActorConfig
 from d2sr.core.envs import EnvSpec, env_spec, make_env
 from d2sr.core.keys import Keys
 from d2sr.core.logs import RateLimitedLog, setup_logging
-from d2sr.core.shutdown import stop_on_signals
+from d2sr.core.seeding import Purpose, stream
+from d2sr.core.shutdown import stop_on_signals, stop_with_parent
 from d2sr.core.transport import TransportError, fetch_latest, open_session, reliable_publisher, subscribe
 from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.learner_pb2 import ActorStatus, EvalRequest, EvalResult
@@ -70,6 +71,20 @@ class EpisodeArrays:
     def success(self) -> bool:
         """The paper's success: is_success at the episode's last step."""
         return bool(self.is_success[-1] > 0.5)
+
+
+def worker_streams(
+    cfg: ActorConfig, slot: int, restarts: int
+) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
+    """(exploration, training episode seeds, test episode seeds) of one worker incarnation.
+
+    A restarted worker, a resumed run (its start) and a branch (its seed stream) take new
+    streams, so none repeats the episodes of another (d2sr.core.seeding)."""
+    entropy = stream(
+        Purpose.ACTOR_WORKER, seed=cfg.seed, start=cfg.start, seed_stream=cfg.seed_stream, slot=slot, restarts=restarts
+    )
+    exploration, train_seeds, eval_seeds = (np.random.default_rng(s) for s in entropy.spawn(3))
+    return exploration, train_seeds, eval_seeds
 
 
 def _noisy(x: np.ndarray, scale: float, rng: np.random.Generator) -> np.ndarray:
@@ -225,14 +240,7 @@ class Worker:
         self.actor_id = cfg.actor_id(slot)
         self.spec = env_spec(cfg.env)
         self.env = make_env(cfg.env)
-        # Independent streams for actions, episode seeds and evaluation seeds; a restarted
-        # worker (or a branch of a run, by its seed stream) takes new streams, so it does not
-        # replay the episodes already sent.
-        entropy = [cfg.seed + slot, restarts] + ([cfg.seed_stream] if cfg.seed_stream else [])
-        seeds = np.random.SeedSequence(entropy).spawn(3)
-        self.rng = np.random.default_rng(seeds[0])
-        self.train_seeds = np.random.default_rng(seeds[1])
-        self.eval_seeds = np.random.default_rng(seeds[2])
+        self.rng, self.train_seeds, self.eval_seeds = worker_streams(cfg, slot, restarts)
         self.policy = Policy(self.spec, cfg.run, Exploration.of(cfg), self.rng)
         self.rejections = Rejections(log)
         self.flow = FlowGate(self.keys, self.rejections)
@@ -463,8 +471,9 @@ class Worker:
         self.env.close()
 
 
-def run_worker(cfg: ActorConfig, slot: int, restarts: int) -> None:
-    """Entry point of a worker process (forked by the supervisor's forkserver)."""
+def run_worker(cfg: ActorConfig, slot: int, restarts: int, supervisor_pid: int) -> None:
+    """Entry point of a worker process (forked by the supervisor's forkserver); it stops when
+    the supervisor dies, however it dies."""
     actor_id = cfg.actor_id(slot)
     setup_logging(cfg.log_level, name=f"[{actor_id}]")
     torch.set_num_threads(1)
@@ -472,6 +481,7 @@ def run_worker(cfg: ActorConfig, slot: int, restarts: int) -> None:
         torch.set_num_interop_threads(1)
     stop = threading.Event()
     stop_on_signals(stop)
+    stop_with_parent(stop, log, parent_pid=supervisor_pid)
     try:
         session = open_session(cfg)
     except TransportError as err:

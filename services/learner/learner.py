@@ -34,7 +34,7 @@ from d2sr.core.methods import SPARSE, method, phase_name
 from d2sr.core.networks import actor_to_proto
 from d2sr.core.normalizer import Normalizer
 from d2sr.core.target_clip import TargetClip
-from d2sr.core.transport import LatestValue, TransportError
+from d2sr.core.transport import LatestValue, Rivals, TransportError, process_ident
 from d2sr.core.trigger import PlateauRule, reset_reason, switch_reason
 from d2sr.learner import checkpoint, startup
 from d2sr.learner.control import Control
@@ -106,11 +106,15 @@ class Learner:
 
     def run(self) -> int:
         cfg = self.cfg
+        rivals = Rivals(self.session, self.keys, "learner")
         try:
             state, branch = startup.initial_state(cfg)
             stats = startup.wait_for_replay(self.session, cfg, self.stop)
             if stats is None:
                 return EXIT_OK
+            # Before anything that touches the replay or the run directory: one learner a run.
+            if others := rivals.wait(stop=self.stop):
+                raise RefusalError(rivals.refusal(cfg.run, others))
             startup.check_replay(cfg, stats)
             self._build(stats, state)
             min_epoch = startup.agree_on_phase(cfg, stats, self.progress, self.method, self._set_phase)
@@ -120,6 +124,8 @@ class Learner:
         except TransportError as err:
             log.error("refusing to start: the replay did not acknowledge the run's phase: %s", err)
             return EXIT_REFUSED
+        finally:
+            rivals.close()
 
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if branch:
@@ -134,7 +140,7 @@ class Learner:
             self.progress.phase,
             min_epoch,
         )
-        token = self.session.liveliness().declare_token(self.keys.alive("learner", "0"))
+        token = self.session.liveliness().declare_token(self.keys.alive("learner", process_ident()))
         self.weights = LatestValue(self.session, self.keys.weights)
         self.evaluator = Evaluator(self.session, self.keys, cfg.eval_timeout_s)
         queryable = self.session.declare_queryable(self.keys.control, self.control.on_query, complete=True)

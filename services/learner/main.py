@@ -11,7 +11,7 @@ import torch
 
 from d2sr.core.config import LearnerConfig, parse_args
 from d2sr.core.logs import setup_logging
-from d2sr.core.shutdown import stop_on_signals
+from d2sr.core.shutdown import stop_on_signals, stop_with_parent
 from d2sr.core.transport import TransportError, open_session
 from d2sr.learner.learner import EXIT_TRANSPORT, Learner
 
@@ -23,6 +23,7 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
     if stop is None:  # a caller's own `stop` keeps its signals to itself
         stop = threading.Event()
         stop_on_signals(stop)
+        stop_with_parent(stop, log)
     if cfg.device == "cuda" and not torch.cuda.is_available():
         log.error("--device cuda: no CUDA device is available")
         return 2

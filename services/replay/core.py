@@ -19,6 +19,7 @@ from d2sr.core.episode_log import EpisodeLog, LoadResult, read_episodes
 from d2sr.core.keys import Keys
 from d2sr.core.logs import RateLimitedLog
 from d2sr.core.methods import DENSE, SPARSE, method, phase_name
+from d2sr.core.seeding import Purpose, stream
 from d2sr.replay.ledger import ActorLedger
 from d2sr.replay.rate_limiter import SampleToInsertRatio
 from d2sr.replay.sampler import HerSampler
@@ -72,7 +73,9 @@ class ReplayCore:
         self.method = method(cfg.method)
         self.phase = int(self.method.initial_phase)
         self.phase_epoch = 0
-        self.sampler = HerSampler(cfg.dense_reward, cfg.her_k, cfg.reward_noise, cfg.seed)
+        # Its own stream for each start of the run (d2sr.core.seeding), not cfg.seed again.
+        streams = stream(Purpose.HER_SAMPLER, seed=cfg.seed, start=cfg.start, seed_stream=cfg.seed_stream)
+        self.sampler = HerSampler(cfg.dense_reward, cfg.her_k, cfg.reward_noise, streams)
         # Every Fetch task has episodes of the same length; before the env is known, check
         # the limiter with the longest (the deadlock bound grows with T).
         steps = env_spec(cfg.env).episode_steps if cfg.env else max(s.episode_steps for s in ENVS.values())

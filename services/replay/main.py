@@ -6,26 +6,58 @@ import logging
 import sys
 import threading
 
+import zenoh
+
+from d2sr.core import provenance
 from d2sr.core.config import ReplayConfig, parse_args
-from d2sr.core.episode_log import EpisodeLog
+from d2sr.core.episode_log import PROVENANCE_METADATA, EpisodeLog
+from d2sr.core.keys import Keys
 from d2sr.core.logs import setup_logging
 from d2sr.core.methods import phase_name
-from d2sr.core.shutdown import stop_on_signals
-from d2sr.core.transport import TransportError, open_session
+from d2sr.core.shutdown import stop_on_signals, stop_with_parent
+from d2sr.core.transport import Rivals, TransportError, open_session
 from d2sr.replay.core import ReplayCore
 from d2sr.replay.server import ReplayServer
 
 log = logging.getLogger("d2sr.replay")
 
+EXIT_REFUSED = 3
+"""Another replay of the run is alive."""
+
 
 def main(cfg: ReplayConfig, stop: threading.Event | None = None) -> int:
     stop = stop if stop is not None else threading.Event()
     stop_on_signals(stop, log)
+    stop_with_parent(stop, log)
     try:
         core = ReplayCore(cfg)
     except ValueError as err:
         log.error("replay: refusing to start: %s", err)
         return 2
+    try:
+        session = open_session(cfg)
+    except TransportError as err:
+        log.error("replay: %s", err)
+        return 1
+    try:
+        # One replay a run: a second would take the episodes and answer the learner too. Checked
+        # before the record file is made, so a refused replay leaves the run directory as it was.
+        rivals = Rivals(session, Keys(cfg.run), "replay")
+        try:
+            others = rivals.wait(stop=stop)
+        finally:
+            rivals.close()
+        if others:
+            log.error("replay: refusing to start: %s", rivals.refusal(cfg.run, others))
+            return EXIT_REFUSED
+        if stop.is_set():
+            return 0
+        return _serve(cfg, core, session, stop)
+    finally:
+        session.close()
+
+
+def _serve(cfg: ReplayConfig, core: ReplayCore, session: zenoh.Session, stop: threading.Event) -> int:
     if cfg.load:
         core.load(cfg.load)
     if cfg.record is not None:
@@ -34,14 +66,11 @@ def main(cfg: ReplayConfig, stop: threading.Event | None = None) -> int:
         except OSError as err:
             log.error("replay: cannot record to %s: %s", cfg.record, err)
             return 1
+        core.record.add_metadata(
+            PROVENANCE_METADATA,
+            provenance.flat(provenance.collect(run=cfg.run, start=cfg.start, seed=cfg.seed, method=cfg.method)),
+        )
         log.info("recording accepted episodes to %s", core.record.path)
-    try:
-        session = open_session(cfg)
-    except TransportError as err:
-        log.error("replay: %s", err)
-        if core.record is not None:
-            core.record.close()
-        return 1
     server = ReplayServer(core, session)
     try:
         server.declare()
@@ -66,7 +95,6 @@ def main(cfg: ReplayConfig, stop: threading.Event | None = None) -> int:
         if core.record is not None:
             core.record.close()
             log.info("record: %d episodes in %s", core.record.written, core.record.path)
-        session.close()
     log.info("replay stopped")
     return 0
 

@@ -48,7 +48,9 @@ class Batch:
 class HerSampler:
     """Draws batches from an EpisodeStorage; all randomness comes from its own generator."""
 
-    def __init__(self, dense_reward: str, her_k: int = 4, reward_noise: float = 0.0, seed: int = 0) -> None:
+    def __init__(
+        self, dense_reward: str, her_k: int = 4, reward_noise: float = 0.0, seed: int | np.random.SeedSequence = 0
+    ) -> None:
         if her_k < 0:
             raise ValueError(f"her_k must be >= 0, got {her_k}")
         if reward_noise < 0:

@@ -27,7 +27,7 @@ from typing import NamedTuple
 import zenoh
 
 from d2sr.core.methods import phase_name
-from d2sr.core.transport import reliable_publisher
+from d2sr.core.transport import process_ident, reliable_publisher
 from d2sr.replay.core import ReplayCore, RequestError
 from d2sr.v1.replay_pb2 import FlowControl
 
@@ -165,7 +165,7 @@ class ReplayServer:
             s.declare_queryable(keys.replay_phase, self._on_phase, complete=True),
             self._flow_pub,
         ]
-        self._token = s.liveliness().declare_token(keys.alive("replay", self.core.cfg.id))
+        self._token = s.liveliness().declare_token(keys.alive("replay", process_ident(self.core.cfg.id)))
         self._declared.append(self._token)
 
     # -- worker --------------------------------------------------------------------------

@@ -29,13 +29,14 @@ from typing import Any, Literal
 import yaml
 
 from d2sr.cli.args import positional
-from d2sr.cli.plot import read_run_config, read_run_curve
+from d2sr.cli.plot import read_run_curve
 from d2sr.cli.report import report
 from d2sr.cli.train import CONFIG_FILE, TrainConfig, learner_threads, service_configs
 from d2sr.core.config import ConfigError, parse_args, read_file, resolve, to_dict
 from d2sr.core.logs import setup_logging
 from d2sr.core.methods import DENSE, method
-from d2sr.core.shutdown import stop_on_signals
+from d2sr.core.run_dir import read_config
+from d2sr.core.shutdown import child_env, stop_on_signals
 
 log = logging.getLogger("d2sr.experiment")
 
@@ -293,7 +294,7 @@ def reuse_conflicts(cfg: ExperimentConfig, run: PlannedRun, resolved: dict[str, 
     run_dir = cfg.experiment_dir / run.name
     if not (run_dir / CONFIG_FILE).is_file():
         return []
-    stored = read_run_config(run_dir)
+    stored = read_config(run_dir)
     conflicts = []
     for table, settings in planned_settings(cfg, run).items():
         if table == "train":
@@ -321,7 +322,7 @@ def free_hub() -> str:
 def train_command(argv: Sequence[str]) -> int:
     """Run `d2sr train ARGV` with a hub port of its own; its exit status. (A Slurm job runs this.)"""
     command = [sys.executable, "-m", "d2sr.cli.main", "train", *argv, "--hub", free_hub()]
-    return subprocess.run(command, check=False).returncode
+    return subprocess.run(command, check=False, env=child_env()).returncode
 
 
 # --- launchers ------------------------------------------------------------------------------
@@ -349,6 +350,7 @@ class LocalPool:
                 [sys.executable, "-m", "d2sr.cli.main", "train", *argv, "--hub", free_hub()],
                 stdout=out,
                 stderr=subprocess.STDOUT,
+                env=child_env(),  # a run stops should this process die, however it dies
                 start_new_session=True,  # Ctrl-C here stops them in order (SIGTERM), not mid-write
             )
         finally:

@@ -15,24 +15,22 @@ from collections import defaultdict
 from dataclasses import dataclass
 from functools import reduce
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import matplotlib
 
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt
 import numpy as np
-import yaml
 from matplotlib.figure import Figure
 
 from d2sr.cli.args import positional
 from d2sr.core.config import ConfigError, ServiceConfig, parse_args
 from d2sr.core.methods import METHODS
+from d2sr.core.run_dir import CONFIG_FILE, METRICS_FILE, read_config
 
 log = logging.getLogger("d2sr.plot")
 
-CONFIG_FILE = "config.yaml"
-METRICS_FILE = "metrics.csv"
 REQUIRED_COLUMNS = ("epoch", "env_steps", "test_success", "switched")
 
 XAxis = Literal["epoch", "env_steps"]
@@ -106,19 +104,6 @@ def group_order(name: str) -> tuple[int, str]:
     return (order.index(name), "") if name in order else (len(order), name)
 
 
-def read_run_config(run_dir: Path) -> dict[str, Any]:
-    """A run directory's config.yaml ({} when it has none); ValueError if it is not a mapping."""
-    path = Path(run_dir) / CONFIG_FILE
-    if not path.is_file():
-        return {}
-    data = yaml.safe_load(path.read_text())
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: not a mapping of tables")
-    return data
-
-
 def branch_source(run_dir: Path) -> Path | None:
     """The prefix run directory a branch continues (config.yaml's `train.branch_from`), or None.
 
@@ -126,7 +111,7 @@ def branch_source(run_dir: Path) -> Path | None:
     branches side by side, and a copy of the folder, e.g. docs/results/<exp>/, must read its
     own files), then the path as written. ValueError, naming the prefix, when neither exists.
     """
-    train = read_run_config(run_dir).get("train") or {}
+    train = read_config(run_dir).get("train") or {}
     branch_from = train.get("branch_from")
     if not branch_from:
         return None
@@ -269,7 +254,7 @@ def prefix_runs(run_dirs: list[Path]) -> set[Path]:
 def _group_label(run_dir: Path, label_by: LabelBy) -> str:
     if label_by == "label":
         return display_name(run_label(run_dir))
-    config = read_run_config(run_dir).get("train") or {}
+    config = read_config(run_dir).get("train") or {}
     name = METHODS[config["method"]].paper_name
     if label_by == "method":
         return name

@@ -22,23 +22,20 @@ import numpy as np
 
 from d2sr.cli.args import positional
 from d2sr.cli.plot import (
-    CONFIG_FILE,
-    METRICS_FILE,
     Curve,
     XAxis,
     display_name,
     group_order,
     plot_runs,
-    read_run_config,
     read_run_curve,
     run_label,
 )
 from d2sr.core.config import ConfigError, ServiceConfig, parse_args
 from d2sr.core.logs import setup_logging
+from d2sr.core.run_dir import CONFIG_FILE, EVALUATION_FILE, METRICS_FILE, read_config
 
 log = logging.getLogger("d2sr.report")
 
-EVALUATION_FILE = "evaluation.json"
 REPORT_FILE = "report.md"
 SOON_AFTER = 5
 """The default middle column: this many epochs after the last dense epoch."""
@@ -145,7 +142,7 @@ def collect(experiment_dir: Path) -> Experiment:
         runs.append(
             Run(
                 run_dir=run_dir,
-                train=read_run_config(run_dir).get("train") or {},
+                train=read_config(run_dir).get("train") or {},
                 curve=read_run_curve(run_dir),
                 evaluation=read_evaluation(evaluation) if evaluation.is_file() else None,
             )

@@ -18,10 +18,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
 import zenoh
 
-from d2sr.cli.plot import plot_run, read_curve, read_run_config
+from d2sr.cli.plot import plot_run, read_curve
+from d2sr.core import provenance
+from d2sr.core import run_dir as run_files
 from d2sr.core.codec import CodecError, parse
 from d2sr.core.config import (
     ActorConfig,
@@ -42,14 +43,12 @@ from d2sr.core.config import (
 from d2sr.core.keys import Keys
 from d2sr.core.logs import setup_logging
 from d2sr.core.methods import DENSE, method, phase_name
-from d2sr.core.shutdown import stop_on_signals
+from d2sr.core.run_dir import CONFIG_FILE, EPISODE_LOG, read_config
+from d2sr.core.shutdown import child_env, stop_on_signals, stop_with_parent
 from d2sr.core.transport import LOCAL_HUB, TransportError, open_session, subscribe
 from d2sr.v1.learner_pb2 import LearnerMetrics
 
 log = logging.getLogger("d2sr.train")
-
-CONFIG_FILE = "config.yaml"
-EPISODE_LOG = "episodes.mcap"
 
 
 @dataclass
@@ -115,7 +114,7 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
         path = Path(self.resume) / CONFIG_FILE
         if not path.is_file():
             raise ConfigError(f"--resume {self.resume}: no {CONFIG_FILE} there (not a d2sr run directory)")
-        recorded = (read_run_config(Path(self.resume)).get("train") or {}).get("branch_from")
+        recorded = (read_config(Path(self.resume)).get("train") or {}).get("branch_from")
         if self.branch_from is None:
             self.branch_from = Path(recorded) if recorded else None
         elif recorded is None or Path(self.branch_from).resolve() != Path(recorded).resolve():
@@ -135,7 +134,7 @@ def check_prefix(prefix: Path, cfg: TrainConfig) -> None:
         raise ConfigError(f"--branch-from {prefix}: no episodes*.mcap there (its replay's contents)")
     if method(cfg.method).initial_phase != DENSE:
         raise ConfigError(f"--branch-from: method {cfg.method!r} does not start dense, so it shares no prefix")
-    train = read_run_config(prefix).get("train") or {}
+    train = read_config(prefix).get("train") or {}
     for name in ("env", "dense_reward", "noise", "seed", "target_clip", "updates_per_episode"):
         was, now = train.get(name), getattr(cfg, name)
         if was is not None and was != now:
@@ -155,8 +154,9 @@ class Services:
     actor: ActorConfig
 
 
-def service_configs(cfg: TrainConfig, *, resuming: bool) -> Services:
-    """The three services' configs: profile and config file, then this command's settings."""
+def service_configs(cfg: TrainConfig, *, resuming: bool, start: int = 0) -> Services:
+    """The three services' configs: profile and config file, then this command's settings.
+    `start`: how many times the run was started before (the streams of d2sr.core.seeding)."""
     run_dir = cfg.run_dir
     common: dict[str, Any] = {
         "run": cfg.run,
@@ -177,7 +177,8 @@ def service_configs(cfg: TrainConfig, *, resuming: bool) -> Services:
     # A branch's replay starts with its prefix's episodes (each keeps its recorded phase).
     prefix_logs = sorted(Path(cfg.branch_from).glob("episodes*.mcap")) if cfg.branch_from else []
     own_logs = sorted(run_dir.glob("episodes*.mcap")) if resuming else []
-    prefix_epoch = _done_so_far(Path(cfg.branch_from) / "metrics.csv")[0] if cfg.branch_from else 0
+    prefix_epoch = _done_so_far(Path(cfg.branch_from) / run_files.METRICS_FILE)[0] if cfg.branch_from else 0
+    streams = {"start": start, "seed_stream": prefix_epoch}
     learner = build(
         LearnerConfig,
         **settings_of(cfg, MethodSettings),
@@ -193,25 +194,27 @@ def service_configs(cfg: TrainConfig, *, resuming: bool) -> Services:
             ReplayConfig,
             **settings_of(cfg, MethodSettings),
             **settings_of(cfg, RateSettings),
+            **streams,
             reward_noise=cfg.noise,
             batch_size=learner.batch_size,
             record=run_dir / EPISODE_LOG,
             load=(*prefix_logs, *own_logs),
         ),
         learner=learner,
-        actor=build(ActorConfig, n=cfg.actors, obs_noise=cfg.noise, seed_stream=prefix_epoch),
+        actor=build(ActorConfig, **streams, n=cfg.actors, obs_noise=cfg.noise),
     )
 
 
-def write_run_config(cfg: TrainConfig, services: Services) -> Path:
-    """runs/<name>/config.yaml: the resolved settings of the command and every service."""
-    path = cfg.run_dir / CONFIG_FILE
+def write_run_config(cfg: TrainConfig, services: Services, start: int) -> Path:
+    """runs/<name>/config.yaml: the resolved settings of the command and every service, and
+    what made each start of the run (the earlier starts' records are kept)."""
     train = {k: v for k, v in to_dict(cfg).items() if k not in ("config", "resume")}
     data = {"train": train, **{name: to_dict(getattr(services, name)) for name in ("replay", "learner", "actor")}}
     for section in data.values():
         section.pop("config", None)
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    return path
+    earlier = run_files.starts(cfg.run_dir) if cfg.resume is not None else []
+    record = provenance.collect(start=start, resumed=cfg.resume is not None, branch_from=train["branch_from"])
+    return run_files.write_config(cfg.run_dir, data, [*earlier, record])
 
 
 class Progress:
@@ -259,7 +262,7 @@ def _start(module: str, config_path: Path, threads: int, log_path: Path) -> subp
             [sys.executable, "-m", module, "--config", str(config_path)],
             stdout=log_file,
             stderr=subprocess.STDOUT,
-            env={**os.environ, **pools, "PYTHONUNBUFFERED": "1"},
+            env=child_env({**pools, "PYTHONUNBUFFERED": "1"}),  # they stop should this process die
             start_new_session=True,  # Ctrl-C reaches this process only; it stops the services in order
         )
     finally:
@@ -291,8 +294,9 @@ def train(cfg: TrainConfig) -> int:
     if lock is None:
         print(f"d2sr train: {run_dir} is in use by another d2sr train; wait for it or stop it first", file=sys.stderr)
         return 2
-    services = service_configs(cfg, resuming=resuming)
-    config_path = write_run_config(cfg, services)
+    start = run_files.next_start(run_dir) if resuming else 0
+    services = service_configs(cfg, resuming=resuming, start=start)
+    config_path = write_run_config(cfg, services, start)
 
     try:
         hub = open_session(ServiceConfig(listen=(cfg.hub,), no_multicast=cfg.no_multicast))
@@ -314,6 +318,7 @@ def train(cfg: TrainConfig) -> int:
     }
     stopping = threading.Event()
     restore_signals = stop_on_signals(stopping)
+    stop_with_parent(stopping, log)  # started by `d2sr experiment`: go when it goes
     code = 0
     try:
         while not stopping.is_set():

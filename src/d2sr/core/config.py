@@ -57,6 +57,8 @@ def auto_profile(device: str) -> str:
 
 
 SECTIONS = ("common", "replay", "actor", "learner", "train")
+RECORDS = ("provenance",)
+"""Tables of a run's config.yaml that record what happened, not settings: skipped when it is read as settings."""
 
 
 class ConfigError(ValueError):
@@ -182,13 +184,27 @@ class SwitchSettings:
             )
 
 
+@dataclass
+class StreamSettings:
+    """Which start of which run a random stream belongs to (d2sr.core.seeding): `d2sr train`
+    sets both for the actors and the replay, so neither a resume nor a branch draws again."""
+
+    start: int = 0
+    """How many times this run was started before (0 fresh, 1 after the first resume, ...)."""
+    seed_stream: int = 0
+    """A branch's start epoch (0 from scratch), so it does not draw its prefix's streams again."""
+
+    def validate_streams(self) -> None:
+        _non_negative(self, "start", "seed_stream")
+
+
 def settings_of(cfg: object, group: type) -> dict[str, Any]:
     """The values of one settings group's fields in `cfg` (to hand them on to a service)."""
     return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(group)}
 
 
 @dataclass
-class ReplayConfig(ServiceConfig, MethodSettings, RateSettings):
+class ReplayConfig(ServiceConfig, MethodSettings, RateSettings, StreamSettings):
     """d2sr-replay: stores raw episodes, computes rewards on read (HER), rate-limits, logs MCAP."""
 
     section: ClassVar[str] = "replay"
@@ -227,6 +243,7 @@ class ReplayConfig(ServiceConfig, MethodSettings, RateSettings):
         _check_env(self.env)
         _positive(self, "capacity", "max_batch_size", "max_payload_bytes", "batch_size")
         self.validate_rate()
+        self.validate_streams()
         _non_negative(self, "her_k", "reward_noise", "min_size_to_sample")
         if self.batch_size > self.max_batch_size:
             raise ConfigError(f"batch_size {self.batch_size} exceeds max_batch_size {self.max_batch_size}")
@@ -244,7 +261,7 @@ class ReplayConfig(ServiceConfig, MethodSettings, RateSettings):
 
 
 @dataclass
-class ActorConfig(ServiceConfig):
+class ActorConfig(ServiceConfig, StreamSettings):
     """d2sr-actor: N worker processes step Fetch envs and publish whole episodes."""
 
     section: ClassVar[str] = "actor"
@@ -254,9 +271,7 @@ class ActorConfig(ServiceConfig):
     n: int = 2
     """Number of env worker processes."""
     seed: int = 0
-    """Base seed; worker `slot` uses seed + slot."""
-    seed_stream: int = 0
-    """Extra seed entropy: a branched run uses its start epoch, so its actors do not replay the prefix's episodes."""
+    """The run's seed; each worker's streams come from (seed, slot, start, restarts, seed stream)."""
     id_prefix: str | None = None
     """Actor ids are <id_prefix>-<slot> (default: this host's name)."""
     action_noise: float = 0.2
@@ -272,7 +287,8 @@ class ActorConfig(ServiceConfig):
         super().validate()
         _check_env(self.env)
         _positive(self, "n", "max_restart_backoff_s")
-        _non_negative(self, "action_noise", "obs_noise", "seed", "seed_stream")
+        self.validate_streams()
+        _non_negative(self, "action_noise", "obs_noise", "seed")
         if not 0.0 <= self.random_eps <= 1.0:
             raise ConfigError(f"random_eps must be in [0, 1], got {self.random_eps}")
         if self.id_prefix is not None:
@@ -394,15 +410,46 @@ def read_file(path: Path) -> dict[str, Any]:
         raise ConfigError(f"config file {path}: {err}") from None
     if not isinstance(data, dict):
         raise ConfigError(f"config file {path}: expected a table of settings at top level")
-    return data
+    return migrate(data, str(path))
+
+
+def migrate(data: dict[str, Any], source: str) -> dict[str, Any]:
+    """Settings written by an earlier d2sr, as today's (a run's config.yaml, so old runs resume).
+
+    The one migration so far: the replay's `samples_per_insert` (sampled transitions per
+    inserted transition) became `updates_per_episode`, the same rate counted in the learner's
+    batches: updates_per_episode = samples_per_insert * episode_steps / batch_size. The train
+    table, which had no rate, gets it too. ConfigError naming the setting where it cannot be
+    worked out."""
+    replay = data.get("replay")
+    if not isinstance(replay, dict) or "samples_per_insert" not in replay:
+        return data
+    replay = dict(replay)
+    old = replay.pop("samples_per_insert")
+    learner = data.get("learner") if isinstance(data.get("learner"), dict) else {}
+    train = data.get("train") if isinstance(data.get("train"), dict) else {}
+    batch = replay.get("batch_size") or learner.get("batch_size")
+    env = replay.get("env") or learner.get("env") or train.get("env")
+    if not isinstance(old, int | float) or not isinstance(batch, int) or env not in ENVS:
+        raise ConfigError(
+            f"{source}: replay.samples_per_insert={old!r} (an earlier version's setting) cannot be migrated to "
+            "updates_per_episode: it needs a number, the learner's batch_size and the env"
+        )
+    rate = round(float(old) * env_spec(env).episode_steps / batch, 6)
+    replay.setdefault("updates_per_episode", rate)
+    replay.setdefault("batch_size", batch)
+    migrated = {**data, "replay": replay}
+    if isinstance(data.get("train"), dict):
+        migrated["train"] = {**train, "updates_per_episode": train.get("updates_per_episode", rate)}
+    return migrated
 
 
 def section_of(data: Mapping[str, Any], section: str, fields: set[str], source: str) -> dict[str, Any]:
     """The settings of `section` in file data: `common` plus the section's own table, or the
     whole mapping where the file has no tables. Unknown tables or keys raise ConfigError."""
-    if not any(isinstance(v, dict) for v in data.values()):
-        return dict(data)
-    unknown = [k for k in data if k not in SECTIONS]
+    if not any(isinstance(v, dict) for k, v in data.items() if k not in RECORDS):
+        return {k: v for k, v in data.items() if k not in RECORDS}
+    unknown = [k for k in data if k not in SECTIONS + RECORDS]
     if unknown:
         raise ConfigError(f"{source}: unknown table(s) {unknown}; expected {list(SECTIONS)}")
     common = {k: v for k, v in (data.get("common") or {}).items() if k in fields}
@@ -521,6 +568,7 @@ __all__ = [
     "ActorConfig",
     "MethodSettings",
     "RateSettings",
+    "StreamSettings",
     "SwitchSettings",
     "ConfigError",
     "LearnerConfig",

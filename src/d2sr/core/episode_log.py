@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import BinaryIO, NamedTuple
 
 from mcap.exceptions import McapError
-from mcap.records import Channel, Message, Schema
+from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
@@ -32,6 +32,8 @@ from d2sr.v1.episode_pb2 import Episode
 log = logging.getLogger(__name__)
 
 EPISODE_SCHEMA = Episode.DESCRIPTOR.full_name
+PROVENANCE_METADATA = "d2sr.provenance"
+"""Name of the metadata record with what made the log: the run, its start, the code, the machine."""
 
 
 def free_path(path: Path) -> Path:
@@ -79,6 +81,11 @@ class EpisodeLog:
         self._pending += 1
         self.written += 1
         self.maybe_flush()
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """An MCAP metadata record (e.g. PROVENANCE_METADATA), flushed to the file at once."""
+        self._writer.add_metadata(name, data)
+        self.flush()
 
     def maybe_flush(self) -> None:
         """Flush when messages wait and the interval has passed (call it periodically too)."""
@@ -145,3 +152,16 @@ def read_episodes(path: Path, result: LoadResult | None = None) -> Iterator[Logg
             result.truncated = f"{type(err).__name__}: {err}"
     if not complete and result.truncated is None:
         result.truncated = "unknown"
+
+
+def read_metadata(path: Path) -> dict[str, dict[str, str]]:
+    """The metadata records of an MCAP log by name (a cut-off file: those before the cut)."""
+    found: dict[str, dict[str, str]] = {}
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f, record_size_limit=1 << 30).records:
+                if isinstance(record, Metadata):
+                    found[record.name] = dict(record.metadata)
+        except Exception as err:  # a cut-off or damaged file: what came before the damage
+            log.debug("%s: metadata read stopped: %s", path, err)
+    return found

@@ -7,14 +7,19 @@ machines a session connects to routers (`--connect`, or a JSON5 `--zenoh-config`
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import os
+import socket
 import threading
+import time
 from collections.abc import Callable
 
 import zenoh
 
 from d2sr.core.config import ServiceConfig
+from d2sr.core.keys import Keys
 
 log = logging.getLogger(__name__)
 
@@ -150,3 +155,66 @@ def subscribe(session: zenoh.Session, key: str, callback: Callable[[zenoh.Sample
             log.exception("handler for %s failed", sample.key_expr)
 
     return session.declare_subscriber(key, guarded)
+
+
+RIVAL_SETTLE_S = 2.0
+"""How long a starting learner or replay watches for another one of its run before it goes on:
+peers meet one by one (gossip), so a token already on the bus may take a moment to show."""
+
+
+def process_ident(base: str | None = None) -> str:
+    """A liveliness id that names the process, `[<base>-]<host>-pid<pid>`, so a refusal can say
+    which process holds the run."""
+    host = "".join(c if c.isalnum() or c in "_.-" else "-" for c in socket.gethostname()) or "host"
+    return f"{base + '-' if base else ''}{host}-pid{os.getpid()}"
+
+
+class Rivals:
+    """The other live services of one role on a run, watched from before this one declares its
+    own token (a liveliness subscriber with history, so tokens already there count).
+
+    A run has one learner and one replay: a second one (a resume beside an orphan, a second
+    `d2sr-learner --run R`) would train it twice. The starting service refuses; one already
+    running is left alone, whatever starts beside it."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys, role: str) -> None:
+        self._keys = keys
+        self._role = role
+        self._lock = threading.Lock()
+        self._seen: set[str] = set()
+        self._since = time.monotonic()
+        self._subscriber = session.liveliness().declare_subscriber(
+            f"{keys.root}/alive/{role}/*", self._on_token, history=True
+        )
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        parsed = self._keys.parse_alive(str(sample.key_expr))
+        if parsed is None or parsed[0] != self._role:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._seen.add(parsed[1])
+            else:
+                self._seen.discard(parsed[1])
+
+    def wait(self, settle_s: float = RIVAL_SETTLE_S, stop: threading.Event | None = None) -> list[str]:
+        """Ids of the others alive once `settle_s` has passed since the watch began (a token
+        that goes within it, e.g. a replay just killed before its restart, does not count)."""
+        remaining = settle_s - (time.monotonic() - self._since)
+        if remaining > 0:
+            if stop is not None:
+                stop.wait(remaining)
+            else:
+                time.sleep(remaining)
+        with self._lock:
+            return sorted(self._seen)
+
+    def refusal(self, run: str, others: list[str]) -> str:
+        return (
+            f"another {self._role} of run {run!r} is alive ({', '.join(others)}); refusing to start a second one. "
+            f"Stop that process first, or pick another --run"
+        )
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._subscriber.undeclare()

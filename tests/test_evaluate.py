@@ -1,6 +1,8 @@
 """`d2sr evaluate` on a FetchReach-v4 run trained by the real `d2sr train` (real processes,
 real MuJoCo): agreement with the learner's own test, the JSON outputs, a rendered GIF, and
-every error that must stop it (exit 2, one clear line) before any episode runs."""
+every error that must stop it (exit 2, one clear line) before any episode runs. Then the
+shipped policy.pt (the same numbers as its checkpoint, read with weights_only=True, under
+1 MB) and the zero and random floors, checked against the envs' own resets."""
 
 from __future__ import annotations
 
@@ -13,13 +15,20 @@ import subprocess
 import sys
 from pathlib import Path
 
+import gymnasium as gym
+import gymnasium_robotics
 import imageio.v3 as iio
 import numpy as np
 import pytest
+import torch
 import yaml
-from support import free_port
+from support import CENTRE, SCALE, expert_actor, free_port
 
 from d2sr.cli.evaluate import VIDEO_FPS, cli, episode_seeds, wilson_interval, write_video
+from d2sr.core.envs import ENVS
+from d2sr.core.networks import Actor
+from d2sr.core.shipped_policy import POLICY_FILE, ShippedPolicyError, load_policy, save_policy
+from d2sr.learner import checkpoint
 
 BIN = Path(sys.executable).parent
 # Solves FetchReach in 3 epochs of 10 episodes (test success 1.0 from epoch 2 here), in ~35 s.
@@ -38,6 +47,7 @@ KEYS = {
     "ci95",
     "mean_final_distance",
     "env_id",
+    "policy",
     "method",
     "epoch",
     "env_steps",
@@ -114,6 +124,7 @@ def test_agrees_with_the_learners_last_test(run_dir: Path, tmp_path: Path) -> No
     assert set(data) == KEYS
     success, test_episodes, env_steps = learner_last_test(run_dir)
     assert data["env_id"] == "FetchReach-v4" and data["method"] == "sparse" and data["seed"] == 0
+    assert data["policy"] == "checkpoint"
     assert data["epoch"] == 3 and data["env_steps"] == env_steps and data["episodes"] == 40
     assert data["success_rate"] == data["successes"] / 40
     low, high = data["ci95"]
@@ -175,7 +186,7 @@ def _fails(argv: list[str], message: str, capsys: pytest.CaptureFixture[str]) ->
 
 @pytest.mark.slow
 def test_errors_exit_2_with_one_line(run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    _fails([str(tmp_path)], "no checkpoint.pt (not a d2sr run directory)", capsys)
+    _fails([str(tmp_path)], "no checkpoint.pt or policy.pt (not a d2sr run directory)", capsys)
     _fails([str(run_dir), "--episodes", "0"], "--episodes must be > 0", capsys)
     _fails([str(run_dir), "--video", str(tmp_path / "x.avi")], "must end in .gif or .mp4", capsys)
     _fails(
@@ -189,3 +200,221 @@ def test_errors_exit_2_with_one_line(run_dir: Path, tmp_path: Path, capsys: pyte
     (corrupt / "checkpoint.pt").write_bytes(b"not a checkpoint")
     _fails([str(corrupt)], "corrupt checkpoint", capsys)
     assert not (corrupt / "evaluation.json").exists() and not (tmp_path / "x.avi").exists()
+
+
+# -- the shipped policy --------------------------------------------------------------------
+
+
+def _normalizer_state(mean: np.ndarray, std: np.ndarray, count: int = 1000) -> dict:
+    """A learner Normalizer state dict whose statistics are `mean` and `std`."""
+    mean, std = np.asarray(mean, np.float64), np.asarray(std, np.float64)
+    return {"sum": count * mean, "sumsq": count * (std**2 + mean**2), "count": count, "eps": 0.01, "clip": 5.0}
+
+
+def fake_run(run_dir: Path, env_id: str = "FetchReach-v4", obs_noise: float = 0.0) -> Path:
+    """A run directory with a checkpoint.pt in the learner's layout (the keys evaluate reads) and
+    config.yaml: for FetchReach, support's hand-built expert behind its normalisers (so episodes
+    succeed); otherwise a random paper-sized (3 x 256) actor."""
+    spec = ENVS[env_id]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    obs_mean, obs_std = np.zeros(spec.obs_dim), np.ones(spec.obs_dim)
+    goal_mean, goal_std = np.zeros(spec.goal_dim), np.ones(spec.goal_dim)
+    if env_id == "FetchReach-v4":
+        actor = expert_actor()
+        obs_mean[:3], obs_std[:3], goal_mean[:], goal_std[:] = CENTRE, SCALE, CENTRE, SCALE
+    else:
+        torch.manual_seed(0)
+        actor = Actor(spec.obs_dim, spec.goal_dim, spec.act_dim, (256, 256, 256))
+    state = {
+        "method": "d2sr",
+        "env_id": env_id,
+        "config": {"run": "fake", "hidden_sizes": list(actor.hidden_sizes)},
+        "td3": {"actor": actor.state_dict(), "critic1": {}},
+        "obs_norm": _normalizer_state(obs_mean, obs_std),
+        "goal_norm": _normalizer_state(goal_mean, goal_std),
+        "progress": {"epoch": 7, "env_steps": 17500, "weights_version": 12, "phase": 2},
+    }
+    checkpoint.save(checkpoint.path_in(run_dir), state)
+    (run_dir / "config.yaml").write_text(yaml.safe_dump({"actor": {"obs_noise": obs_noise}}))
+    return run_dir
+
+
+def _json(argv: list[str], capsys: pytest.CaptureFixture[str]) -> dict:
+    cli([*argv, "--json"])
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+def test_policy_file_is_plain_small_and_reads_back(tmp_path: Path) -> None:
+    run = fake_run(tmp_path / "push", "FetchPush-v4")
+    path = save_policy(run)
+    size = path.stat().st_size
+    print(
+        f"policy.pt of a 3 x 256 FetchPush actor: {size:,} bytes (checkpoint.pt here: {checkpoint.path_in(run).stat().st_size:,})"
+    )
+    assert path == run / POLICY_FILE and size < 1_000_000
+    assert not [p for p in run.iterdir() if p.name.startswith(".")]  # no temporary file left
+    data = torch.load(path, weights_only=True)  # plain tensors and Python values only
+    assert data["kind"] == "d2sr-policy" and data["format"] == 1
+    assert data["env_id"] == "FetchPush-v4" and data["method"] == "d2sr" and data["hidden_sizes"] == [256, 256, 256]
+    assert data["epoch"] == 7 and data["env_steps"] == 17500 and data["obs_noise"] == 0.0
+    assert set(data["obs_norm"]) == {"mean", "std", "count", "clip"} and data["obs_norm"]["count"] == 1000
+    policy = load_policy(path)
+    state = checkpoint.load(checkpoint.path_in(run))
+    assert list(policy.actor) == list(state["td3"]["actor"])
+    assert all(torch.equal(policy.actor[k], v) for k, v in state["td3"]["actor"].items())
+
+
+def test_shipped_policy_evaluates_as_its_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = fake_run(tmp_path / "reach", obs_noise=0.002)
+    from_checkpoint = _json([str(run), "--episodes", "12", "--ship"], capsys)
+    assert from_checkpoint["policy"] == "checkpoint" and (run / POLICY_FILE).is_file()
+    assert from_checkpoint["successes"] >= 6, from_checkpoint  # the expert reaches: episodes worth comparing
+    only_policy = tmp_path / "shipped"
+    only_policy.mkdir()
+    shutil.copy(run / POLICY_FILE, only_policy / POLICY_FILE)
+    with_config = tmp_path / "shipped-with-config"
+    with_config.mkdir()
+    shutil.copy(run / POLICY_FILE, with_config / POLICY_FILE)
+    shutil.copy(run / "config.yaml", with_config / "config.yaml")
+    for shipped_dir in (only_policy, with_config):
+        shipped = _json([str(shipped_dir), "--episodes", "12"], capsys)
+        assert shipped == {**from_checkpoint, "policy": "shipped"}  # the obs noise travels in policy.pt
+        assert json.loads((shipped_dir / "evaluation.json").read_text()) == shipped
+    # Both files in one run: the checkpoint by default, policy.pt on request; same numbers.
+    assert _json([str(run), "--episodes", "12", "--policy", "shipped"], capsys) == {
+        **from_checkpoint,
+        "policy": "shipped",
+    }
+    assert _json([str(run), "--episodes", "12"], capsys)["policy"] == "checkpoint"
+    cli([str(only_policy), "--episodes", "2"])
+    out = capsys.readouterr().out
+    assert "FetchReach-v4 d2sr, epoch 7 (17,500 env steps), policy.pt: success" in out
+
+
+def _write(path: Path, data: object) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(data, path)
+    return path
+
+
+def test_corrupt_or_foreign_policy_files_fail_naming_the_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    good = torch.load(save_policy(fake_run(tmp_path / "run")), weights_only=True)
+    cases = [
+        (
+            "truncated",
+            (tmp_path / "run" / POLICY_FILE).read_bytes()[:2000],
+            "not a d2sr policy file, torch.load(weights_only=True) cannot read it",
+        ),
+        ("foreign", {"weight": torch.zeros(3)}, "not a d2sr policy file (no kind 'd2sr-policy')"),
+        ("pickled", {"kind": "d2sr-policy", "array": np.zeros(3)}, "cannot read it"),  # weights_only refuses numpy
+        ("newer", {**good, "format": 2}, "policy file format 2, this d2sr reads format 1 only"),
+        ("missing", {k: v for k, v in good.items() if k != "goal_norm"}, "corrupt policy file, missing goal_norm"),
+        ("shapes", {**good, "hidden_sizes": [7, 7]}, "corrupt policy file (ValueError: actor parameters"),
+        ("nan", {**good, "actor": {k: v * float("nan") for k, v in good["actor"].items()}}, "corrupt policy file"),
+        ("std", {**good, "goal_norm": {**good["goal_norm"], "std": torch.zeros(3)}}, "corrupt policy file"),
+    ]
+    for name, data, message in cases:
+        path = tmp_path / name / POLICY_FILE
+        if isinstance(data, bytes):
+            path.parent.mkdir()
+            path.write_bytes(data)
+        else:
+            _write(path, data)
+        _fails([str(path.parent)], message, capsys)
+        _fails([str(path.parent)], str(path), capsys)
+        assert not (path.parent / "evaluation.json").exists()
+        if name in ("truncated", "foreign", "newer", "missing"):
+            with pytest.raises(ShippedPolicyError, match="policy file"):
+                load_policy(path)
+    _fails(
+        [str(tmp_path / "run"), "--policy", "shipped", "--env", "FetchPush-v4"],
+        "the policy file is of FetchReach-v4, not --env FetchPush-v4",
+        capsys,
+    )
+
+
+def test_bad_combinations_fail_before_anything_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "e.json"
+    run = fake_run(tmp_path / "run")
+    only_policy = tmp_path / "shipped"
+    only_policy.mkdir()
+    save_policy(run).rename(only_policy / POLICY_FILE)
+    _fails(["--policy", "zero", "--out", str(out)], "--policy zero needs --env ENV (one of FetchReach-v4", capsys)
+    _fails([str(run), "--policy", "random", "--env", "FetchReach-v4"], "--policy random takes no run directory", capsys)
+    _fails(["--policy", "zero", "--env", "FetchPush-v4", "--ship"], "not with --policy zero", capsys)
+    _fails([], "give a run directory: d2sr evaluate RUN_DIR (or --policy zero|random --env ENV", capsys)
+    _fails([str(run), "--policy", "shipped"], "no policy.pt for --policy shipped (write it with --ship)", capsys)
+    _fails([str(only_policy), "--policy", "checkpoint"], "no checkpoint.pt (not a d2sr run directory)", capsys)
+    _fails([str(only_policy), "--ship"], f"not possible, {only_policy} has no checkpoint.pt", capsys)
+    _fails([str(only_policy), "--policy", "shipped", "--ship"], "not possible, --policy shipped", capsys)
+    _fails(["--policy", "zero", "--env", "FetchPush-v4", "--episodes", "0"], "--episodes must be > 0", capsys)
+    assert not out.exists() and not (run / POLICY_FILE).exists() and not (only_policy / "evaluation.json").exists()
+
+
+# -- the floor: zero and random actions ----------------------------------------------------
+
+
+def initial_distances(env_id: str, seeds: list[int]) -> np.ndarray:
+    """||achieved goal - desired goal|| right after each seed's reset, from the env itself."""
+    gym.register_envs(gymnasium_robotics)
+    env = gym.make(env_id)
+    try:
+        return np.array(
+            [np.linalg.norm(o["achieved_goal"] - o["desired_goal"]) for o, _ in (env.reset(seed=s) for s in seeds)]
+        )
+    finally:
+        env.close()
+
+
+def test_zero_policy_succeeds_where_the_object_starts_at_the_goal(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    n = 60
+    out = tmp_path / "zero.json"
+    data = _json(["--policy", "zero", "--env", "FetchPush-v4", "--episodes", str(n), "--out", str(out)], capsys)
+    assert json.loads(out.read_text()) == data and set(data) == KEYS
+    assert data["policy"] == "zero" and data["env_id"] == "FetchPush-v4" and data["episodes"] == n
+    assert data["method"] is None and data["epoch"] is None and data["env_steps"] is None
+    start = initial_distances("FetchPush-v4", episode_seeds(0, n))
+    solved = int((start < ENVS["FetchPush-v4"].distance_threshold).sum())
+    assert 0 < solved < n  # the sample holds both kinds of episode
+    # Doing nothing leaves the object where it started: success iff it started within 5 cm.
+    assert data["successes"] == solved, (data, sorted(start)[:8])
+    assert data["mean_final_distance"] == pytest.approx(float(start.mean()), abs=1e-3)
+
+
+def test_random_policy_is_reproducible_for_a_seed(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["--policy", "random", "--env", "FetchReach-v4", "--episodes", "6"]
+    first = _json([*argv, "--seed", "3"], capsys)
+    assert first["policy"] == "random" and first["seed"] == 3
+    assert _json([*argv, "--seed", "3"], capsys) == first
+    assert _json([*argv, "--seed", "4"], capsys)["mean_final_distance"] != first["mean_final_distance"]
+    zero = _json(["--policy", "zero", "--env", "FetchReach-v4", "--episodes", "6", "--seed", "3"], capsys)
+    assert zero["mean_final_distance"] != first["mean_final_distance"]  # it does move the arm
+    assert not list(tmp_path.iterdir()) and not Path("evaluation.json").exists()  # no --out: nothing written
+    cli([*argv, "--seed", "3"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("FetchReach-v4 random policy: success"), lines
+
+
+@pytest.mark.slow
+def test_shipped_policy_of_a_real_run(run_dir: Path, tmp_path: Path) -> None:
+    run = tmp_path / "reach"
+    run.mkdir()
+    for name in ("checkpoint.pt", "config.yaml"):
+        shutil.copy(run_dir / name, run / name)
+    result = d2sr("evaluate", str(run), "--episodes", "20", "--ship")
+    assert result.returncode == 0, result.stderr
+    assert f"wrote {run / 'evaluation.json'} and {run / POLICY_FILE}" in result.stdout
+    policy = run / POLICY_FILE
+    print(f"policy.pt of the 64 x 64 FetchReach run: {policy.stat().st_size:,} bytes")
+    assert policy.stat().st_size < 1_000_000 and torch.load(policy, weights_only=True)["epoch"] == 3
+    from_checkpoint = json.loads((run / "evaluation.json").read_text())
+    shipped_dir = tmp_path / "shipped"
+    shipped_dir.mkdir()
+    shutil.copy(policy, shipped_dir / POLICY_FILE)
+    again = d2sr("evaluate", str(shipped_dir), "--episodes", "20", "--json")
+    assert again.returncode == 0, again.stderr
+    assert json.loads(again.stdout) == {**from_checkpoint, "policy": "shipped"}

@@ -5,6 +5,16 @@ distance, `evaluation.json` and optionally a GIF/MP4 of the first episodes.
 The policy and the episode loop are the actor workers' own (`d2sr.actor.policy.Policy`,
 `d2sr.actor.worker.collect_episode`), fed the checkpoint's actor and normaliser statistics
 through the same `PolicyWeights` message the learner broadcasts, so they pass the same checks.
+
+A run directory with no checkpoint.pt but a shipped `policy.pt` (`d2sr.core.shipped_policy`)
+is evaluated from that file, through the same path: the same seeds give the same numbers.
+`--ship` writes policy.pt from the checkpoint it evaluates. It is a flag rather than a file
+written on every evaluation because evaluate otherwise writes only its JSON (and with --out
+leaves the run directory untouched), and because shipping is a deliberate act: the file
+written is the very policy this evaluation measured, read from checkpoint.pt once.
+
+`--policy zero|random --env ENV` measures the floor a trained policy must beat: all-zero or
+uniformly random actions on the same fresh episode seeds, with no run directory.
 """
 
 from __future__ import annotations
@@ -18,28 +28,30 @@ import sys
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, ClassVar, NoReturn
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, NoReturn
 
 import gymnasium as gym
 import numpy as np
 import tyro
-import yaml
 
 from d2sr.cli.args import positional
 from d2sr.core.config import ConfigError, EnvId, LogLevel, ServiceConfig, parse_args
 from d2sr.core.envs import ENVS, EnvSpec
 from d2sr.core.logs import setup_logging
+from d2sr.core.run_dir import CONFIG_FILE, EVALUATION_FILE
+from d2sr.core.shipped_policy import POLICY_FILE, ShippedPolicy, ShippedPolicyError, from_run, load_policy, write_policy
 from d2sr.learner import checkpoint
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from d2sr.actor.policy import Policy
 
 log = logging.getLogger("d2sr.evaluate")
 
 PROG = "d2sr evaluate"
 CHECKPOINT = checkpoint.FILENAME
-CONFIG_FILE = "config.yaml"
-RESULT_FILE = "evaluation.json"
+RESULT_FILE = EVALUATION_FILE
 VIDEO_SUFFIXES = (".gif", ".mp4")
 VIDEO_SIZE = (320, 240)  # width, height: both multiples of 16, as H.264 wants
 VIDEO_FPS = 25  # the Fetch envs step 0.04 s of simulated time: real time
@@ -54,6 +66,12 @@ SEED_STREAM = 0x6576616C
 """Mixed into the SeedSequence ("eval" in ASCII) so this stream is not the one any service spawns."""
 SEED_BASE = 2**31
 """Workers draw every training and test episode seed from [0, 2**31); ours lie in [2**31, 2**32)."""
+ACTION_STREAM = 0x72616E64
+"""Mixed into each episode's seed ("rand" in ASCII) for the random policy's actions."""
+
+PolicyChoice = Literal["run", "checkpoint", "shipped", "zero", "random"]
+BASELINES = ("zero", "random")
+"""The policies that need no run: the floor a trained one must beat."""
 
 
 class EvaluateError(RuntimeError):
@@ -68,12 +86,17 @@ class EvaluateConfig(ServiceConfig):
     checkpoint's statistics (the run's observation noise, if any, is applied as the actors'
     test episodes do). Prints the success rate (is_success at the last step) with its 95 %
     Wilson score interval and the mean final achieved-goal to goal distance; writes the same
-    numbers as JSON to RUN_DIR/evaluation.json (or --out).
+    numbers as JSON to RUN_DIR/evaluation.json (or --out). A run directory with policy.pt and
+    no checkpoint.pt (a shipped policy, written by --ship) is evaluated from policy.pt.
+    --policy zero|random --env ENV evaluates the floor (all-zero or random actions) on the
+    same episode seeds, with no run directory.
 
     Examples:
       d2sr evaluate runs/reach
       d2sr evaluate runs/push --episodes 500 --seed 1 --json
       d2sr evaluate runs/push --video push.gif --video-episodes 2
+      d2sr evaluate runs/push --ship
+      d2sr evaluate --policy zero --env FetchPush-v4 --episodes 1000
     """
 
     # The transport settings every service shares mean nothing here: hidden from --help.
@@ -88,17 +111,21 @@ class EvaluateConfig(ServiceConfig):
     section: ClassVar[str] = "common"
 
     run_dir: Path | None = None
-    """Run directory (with checkpoint.pt and config.yaml), given as the first argument."""
+    """Run directory (with checkpoint.pt and config.yaml, or a shipped policy.pt), given as the first argument; none with --policy zero|random."""
+    policy: PolicyChoice = "run"
+    """Who acts. run: RUN_DIR's checkpoint.pt, or its policy.pt where it has no checkpoint; checkpoint or shipped: that file of RUN_DIR; zero: all-zero actions; random: uniform actions in [-1, 1] from a generator seeded by each episode's seed. zero and random need --env and take no RUN_DIR."""
+    ship: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
+    """Also write RUN_DIR/policy.pt from the evaluated checkpoint: the actor and normalisers only (under 1 MB), a file torch.load(weights_only=True) reads and d2sr evaluate evaluates."""
     episodes: int = 100
     """Test episodes to run."""
     seed: int = 0
     """Seed of the episode seeds. They come from their own stream and lie in [2**31, 2**32), while training and the learner's test episodes draw theirs from [0, 2**31): no episode here was ever trained or tested on. The same seed gives the same episodes."""
     env: EnvId | None = None
-    """Expected env id; an error if the checkpoint is of another env."""
+    """The env of --policy zero|random; otherwise the expected env, an error if the run's policy is of another."""
     json: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
     """Print one JSON object (for scripts) instead of the summary line."""
     out: Path | None = None
-    """Where the JSON is always written (default: RUN_DIR/evaluation.json, which report tools read)."""
+    """Where the JSON is written (default: RUN_DIR/evaluation.json, which report tools read). --policy zero|random has no run directory: its JSON is written only here, if given, and printed with --json."""
     video: Path | None = None
     """Render the first episodes into this .gif or .mp4 (MuJoCo offscreen; MUJOCO_GL=egl unless set)."""
     video_episodes: int = 3
@@ -107,16 +134,38 @@ class EvaluateConfig(ServiceConfig):
     """Logging level (info: progress on stderr)."""
 
     @property
-    def result_path(self) -> Path:
-        assert self.run_dir is not None
-        return self.out if self.out is not None else self.run_dir / RESULT_FILE
+    def source(self) -> str:
+        """The policy that acts: checkpoint, shipped, zero or random (run resolved by RUN_DIR's files)."""
+        if self.policy != "run":
+            return self.policy
+        has_checkpoint = self.run_dir is not None and (self.run_dir / CHECKPOINT).is_file()
+        has_policy = self.run_dir is not None and (self.run_dir / POLICY_FILE).is_file()
+        return "shipped" if has_policy and not has_checkpoint else "checkpoint"
+
+    @property
+    def result_path(self) -> Path | None:
+        """Where the JSON goes: --out, else RUN_DIR/evaluation.json; None for a baseline without --out."""
+        if self.out is not None or self.run_dir is None:
+            return self.out
+        return self.run_dir / RESULT_FILE
 
     def validate(self) -> None:
-        if self.run_dir is None:
-            raise ConfigError("give a run directory: d2sr evaluate RUN_DIR")
-        for name in (CHECKPOINT, CONFIG_FILE):
-            if not (self.run_dir / name).is_file():
-                raise ConfigError(f"{self.run_dir}: no {name} (not a d2sr run directory)")
+        if self.policy in BASELINES:
+            if self.run_dir is not None:
+                raise ConfigError(
+                    f"--policy {self.policy} takes no run directory (got {self.run_dir}): "
+                    f"it needs only --env, and writes its JSON to --out, never into a run's evaluation.json"
+                )
+            if self.env is None:
+                raise ConfigError(f"--policy {self.policy} needs --env ENV (one of {', '.join(ENVS)})")
+            if self.ship:
+                raise ConfigError(f"--ship writes a run's checkpoint to policy.pt: not with --policy {self.policy}")
+        elif self.run_dir is None:
+            raise ConfigError(
+                "give a run directory: d2sr evaluate RUN_DIR (or --policy zero|random --env ENV for the floor)"
+            )
+        else:
+            self._validate_run_dir(self.run_dir)
         if self.episodes <= 0:
             raise ConfigError(f"--episodes must be > 0, got {self.episodes}")
         if self.seed < 0:
@@ -132,17 +181,48 @@ class EvaluateConfig(ServiceConfig):
             if path is not None and not path.parent.is_dir():
                 raise ConfigError(f"{flag} {path}: no directory {path.parent}")
 
+    def _validate_run_dir(self, run_dir: Path) -> None:
+        has_checkpoint, has_policy = (run_dir / CHECKPOINT).is_file(), (run_dir / POLICY_FILE).is_file()
+        if self.policy == "run" and not has_checkpoint and not has_policy:
+            raise ConfigError(f"{run_dir}: no {CHECKPOINT} or {POLICY_FILE} (not a d2sr run directory)")
+        if self.source == "checkpoint":
+            for name in (CHECKPOINT, CONFIG_FILE):
+                if not (run_dir / name).is_file():
+                    raise ConfigError(f"{run_dir}: no {name} (not a d2sr run directory)")
+        elif not has_policy:
+            raise ConfigError(f"{run_dir}: no {POLICY_FILE} for --policy shipped (write it with --ship)")
+        if self.ship:
+            if self.source != "checkpoint":
+                why = "--policy shipped" if self.policy == "shipped" else f"{run_dir} has no {CHECKPOINT}"
+                raise ConfigError(f"--ship writes {POLICY_FILE} from {CHECKPOINT}: not possible, {why}")
+            if not os.access(run_dir, os.W_OK):
+                raise ConfigError(f"--ship: cannot write {POLICY_FILE} into {run_dir} (no write permission)")
+
 
 @dataclass(frozen=True)
 class Loaded:
-    """What evaluation needs from a run directory."""
+    """What evaluation needs: the env and who acts in it."""
 
     spec: EnvSpec
-    method: str
-    epoch: int
-    env_steps: int
+    source: str
+    """checkpoint, shipped, zero or random."""
     obs_noise: float
-    policy: Policy
+    policy: Policy | None = None
+    """The worker's policy (None for zero and random)."""
+    shipped: ShippedPolicy | None = None
+    """The policy's contents, as policy.pt holds them (None for zero and random)."""
+
+    @property
+    def method(self) -> str | None:
+        return self.shipped.method if self.shipped is not None else None
+
+    @property
+    def epoch(self) -> int | None:
+        return self.shipped.epoch if self.shipped is not None else None
+
+    @property
+    def env_steps(self) -> int | None:
+        return self.shipped.env_steps if self.shipped is not None else None
 
 
 def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
@@ -173,55 +253,71 @@ def _one_line(err: BaseException, limit: int = 300) -> str:
 
 
 def load_run(cfg: EvaluateConfig) -> Loaded:
-    """The checkpoint's policy, as a worker would hold it; EvaluateError naming the problem."""
-
-    from d2sr.actor.policy import Exploration, Policy, WeightsError
-    from d2sr.core.networks import Actor, actor_to_proto
-    from d2sr.core.normalizer import Normalizer
-    from d2sr.v1.learner_pb2 import PolicyWeights
-
+    """Who acts: the run's policy (checkpoint.pt or policy.pt) as a worker would hold it, or a
+    baseline; EvaluateError naming the problem."""
+    source = cfg.source
+    if source in BASELINES:
+        assert cfg.env is not None  # validate() made sure
+        return Loaded(ENVS[cfg.env], source, obs_noise=0.0)
     assert cfg.run_dir is not None
-    path = checkpoint.path_in(cfg.run_dir)
+    if source == "checkpoint":
+        path, what = checkpoint.path_in(cfg.run_dir), "checkpoint"
+    else:
+        path, what = cfg.run_dir / POLICY_FILE, "policy file"
     try:
-        state = checkpoint.load(path)
-    except checkpoint.CheckpointError as err:
+        shipped = from_run(cfg.run_dir) if source == "checkpoint" else load_policy(path)
+    except ShippedPolicyError as err:
         raise EvaluateError(str(err)) from None
-    env_id = state.get("env_id")
-    if env_id not in ENVS:
-        raise EvaluateError(f"{path}: corrupt checkpoint, unknown env {env_id!r}")
-    if cfg.env is not None and env_id != cfg.env:
-        raise EvaluateError(f"{path}: the checkpoint is of {env_id}, not --env {cfg.env}")
-    spec = ENVS[env_id]
+    if cfg.env is not None and shipped.env_id != cfg.env:
+        raise EvaluateError(f"{path}: the {what} is of {shipped.env_id}, not --env {cfg.env}")
+    policy = worker_policy(shipped, path, what, np.random.default_rng(cfg.seed))
+    return Loaded(ENVS[shipped.env_id], source, shipped.obs_noise, policy, shipped)
+
+
+def worker_policy(shipped: ShippedPolicy, path: Path, what: str, rng: np.random.Generator) -> Policy:
+    """The actor worker's Policy holding `shipped`, fed through the PolicyWeights message the
+    learner broadcasts and checked as broadcast weights are (shapes, NaN/inf, phase)."""
+    from d2sr.actor.policy import Exploration, Policy, WeightsError
+    from d2sr.core import codec
+    from d2sr.core.networks import Actor, actor_to_proto
+    from d2sr.v1.learner_pb2 import NormalizerState, PolicyWeights
+
+    spec = ENVS[shipped.env_id]
     try:
-        run_config = yaml.safe_load((cfg.run_dir / CONFIG_FILE).read_text())
-        obs_noise = float(((run_config or {}).get("actor") or {}).get("obs_noise", 0.0))
-    except (OSError, yaml.YAMLError, AttributeError, TypeError, ValueError) as err:
-        raise EvaluateError(f"{cfg.run_dir / CONFIG_FILE}: cannot read it ({_one_line(err)})") from None
-    try:
-        config, progress = state["config"], state["progress"]
-        actor = Actor(spec.obs_dim, spec.goal_dim, spec.act_dim, [int(w) for w in config["hidden_sizes"]])
-        actor.load_state_dict(state["td3"]["actor"])
-        obs_norm, goal_norm = Normalizer(spec.obs_dim), Normalizer(spec.goal_dim)
-        obs_norm.load_state_dict(state["obs_norm"])
-        goal_norm.load_state_dict(state["goal_norm"])
+        actor = Actor(spec.obs_dim, spec.goal_dim, spec.act_dim, shipped.hidden_sizes)
+        actor.load_state_dict(shipped.actor)
         weights = PolicyWeights(
-            run=str(config["run"]),
-            env_id=env_id,
-            version=max(1, int(progress["weights_version"])),
-            phase=int(progress["phase"]),
+            run=shipped.run, env_id=spec.env_id, version=max(1, shipped.weights_version), phase=shipped.phase
         )
         actor_to_proto(actor, weights)
-        weights.observation_normalizer.CopyFrom(obs_norm.to_proto())
-        weights.goal_normalizer.CopyFrom(goal_norm.to_proto())
-        # The worker's policy, checked as broadcast weights are (shapes, NaN/inf, phase).
-        policy = Policy(spec, weights.run, Exploration(0.0, 0.0), np.random.default_rng(cfg.seed))
+        for field, stats in (
+            (weights.observation_normalizer, shipped.obs_norm),
+            (weights.goal_normalizer, shipped.goal_norm),
+        ):
+            field.CopyFrom(NormalizerState(count=stats.count, clip=stats.clip))
+            codec.encode(stats.mean.numpy(), field.mean)
+            codec.encode(stats.std.numpy(), field.std)
+        policy = Policy(spec, weights.run, Exploration(0.0, 0.0), rng)
         policy.offer(weights.SerializeToString())
         policy.commit()
-        epoch, env_steps = int(progress["epoch"]), int(progress["env_steps"])
-        method = str(state["method"])
     except (KeyError, TypeError, ValueError, RuntimeError, WeightsError) as err:
-        raise EvaluateError(f"{path}: corrupt checkpoint ({_one_line(err)})") from None
-    return Loaded(spec, method, epoch, env_steps, obs_noise, policy)
+        raise EvaluateError(f"{path}: corrupt {what} ({_one_line(err)})") from None
+    return policy
+
+
+def actor_of(loaded: Loaded, episode_seed: int) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """`act(observation, goal)` for one episode: the policy's deterministic action, zeros, or
+    uniform random actions from a generator seeded by the episode's seed."""
+    act_dim = loaded.spec.act_dim
+    if loaded.source == "zero":
+        zeros = np.zeros(act_dim, np.float32)
+        return lambda obs, goal: zeros
+    if loaded.source == "random":
+        rng = np.random.default_rng(np.random.SeedSequence([episode_seed, ACTION_STREAM]))
+        return lambda obs, goal: rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
+    policy = loaded.policy
+    assert policy is not None
+    return lambda obs, goal: policy.act(obs, goal, deterministic=True)
 
 
 class FrameRecorder(gym.Wrapper):
@@ -308,16 +404,12 @@ def evaluate(cfg: EvaluateConfig, loaded: Loaded, env: gym.Env) -> dict[str, Any
     """Run the episodes; the result as the JSON object written to evaluation.json."""
     from d2sr.actor.worker import collect_episode
 
-    policy = loaded.policy
-
-    def act(obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        return policy.act(obs, goal, deterministic=True)
-
     video_episodes = min(cfg.video_episodes, cfg.episodes) if cfg.video is not None else 0
     successes, distances = 0, []
     for i, seed in enumerate(episode_seeds(cfg.seed, cfg.episodes)):
         if isinstance(env, FrameRecorder):
             env.recording = i < video_episodes
+        act = actor_of(loaded, seed)
         arrays = collect_episode(env, loaded.spec, act, seed=seed, obs_noise=loaded.obs_noise)
         assert arrays is not None  # no should_stop: an episode always completes
         successes += arrays.success
@@ -341,6 +433,7 @@ def evaluate(cfg: EvaluateConfig, loaded: Loaded, env: gym.Env) -> dict[str, Any
         "ci95": [low, high],
         "mean_final_distance": float(np.mean(distances)),
         "env_id": loaded.spec.env_id,
+        "policy": loaded.source,
         "method": loaded.method,
         "epoch": loaded.epoch,
         "env_steps": loaded.env_steps,
@@ -358,8 +451,13 @@ def write_json(path: Path, result: dict[str, Any]) -> None:
 
 def summary(result: dict[str, Any]) -> str:
     low, high = result["ci95"]
+    if result["policy"] in BASELINES:
+        who = f"{result['env_id']} {result['policy']} policy"
+    else:
+        who = f"{result['env_id']} {result['method']}, epoch {result['epoch']} ({result['env_steps']:,} env steps)"
+        who += f", {POLICY_FILE}" if result["policy"] == "shipped" else ""
     return (
-        f"{result['env_id']} {result['method']}, epoch {result['epoch']} ({result['env_steps']:,} env steps): "
+        f"{who}: "
         f"success {result['success_rate']:.3f} ({result['successes']}/{result['episodes']}), "
         f"95% CI [{low:.3f}, {high:.3f}]; mean final distance {result['mean_final_distance']:.4f}"
     )
@@ -391,9 +489,16 @@ def cli(argv: list[str] | None = None) -> None:
         raise SystemExit(130) from None
     finally:
         env.close()
-    write_json(cfg.result_path, result)
+    written = [str(p) for p in (cfg.result_path, cfg.video) if p is not None]
+    if cfg.result_path is not None:
+        write_json(cfg.result_path, result)
+    if cfg.ship:
+        assert cfg.run_dir is not None and loaded.shipped is not None
+        write_policy(cfg.run_dir / POLICY_FILE, loaded.shipped)  # the weights just evaluated
+        written.insert(1, str(cfg.run_dir / POLICY_FILE))
     if cfg.json:
         print(json.dumps(result))
     else:
         print(summary(result))
-        print(f"wrote {cfg.result_path}" + (f" and {cfg.video}" if cfg.video is not None else ""))
+        if written:
+            print("wrote " + (", ".join(written[:-1]) + " and " if len(written) > 1 else "") + written[-1])

@@ -95,6 +95,22 @@ def test_each_table_is_the_papers(name: str, methods: set[str]) -> None:
         assert all(Path(r["branch_from"]).name == "prefix-s0" for r in own if r["method"] != "sparse")
 
 
+def test_push_120_runs_seed_after_seed_with_dense_and_d2s_on_three() -> None:
+    runs = dry_run("push-120", "--epochs", "120", "--switch-epoch", "40")
+    names = [Path(r["run"]).name for r in runs]
+    per_seed = ["prefix", "d2sr", "sparse", "dense", "d2s"]
+    expected = [f"{label}-s{s}" for s in range(3) for label in per_seed]
+    expected += [f"{label}-s{s}" for s in (3, 4) for label in per_seed[:3]]
+    assert names == expected  # a seed's runs together: its prefix's checkpoint is needed only for a while
+    for r in runs:
+        name = Path(r["run"]).name
+        prefix = f"prefix-s{r['seed']}"
+        assert r["epochs"] == ("40" if name == prefix else "120")
+        assert (r["branch_from"] and Path(r["branch_from"]).name) == (
+            None if name in (prefix, f"sparse-s{r['seed']}") else prefix
+        )
+
+
 def test_no_branch_trains_every_run_from_scratch() -> None:
     runs = dry_run("baselines", "--seeds", "2", "--no-branch")
     assert len(runs) == 8 and not any(r["branch_from"] for r in runs)
@@ -137,7 +153,7 @@ def tiny_args(tmp_path: Path, *extra: str) -> list[str]:
 
 @pytest.mark.slow
 def test_baselines_two_seeds_in_parallel_branch_from_one_prefix_and_report(tmp_path: Path) -> None:
-    args = ["baselines", "--seeds", "2", "--parallel", "2", *tiny_args(tmp_path)]
+    args = ["baselines", "--seeds", "2", "--parallel", "2", "--evaluate-episodes", "2", *tiny_args(tmp_path)]
     first = d2sr("experiment", *args)
     assert first.returncode == 0, first.stdout + first.stderr
     root = tmp_path / "baselines"
@@ -172,6 +188,13 @@ def test_baselines_two_seeds_in_parallel_branch_from_one_prefix_and_report(tmp_p
     assert (root / "baselines.png").read_bytes()[:4] == b"\x89PNG"
     report = (root / "report.md").read_text()
     assert "D2SR" in report and "Sparse" in report
+
+    # --evaluate-episodes: every finished run but the prefixes is evaluated and ships its policy.
+    for name in (f"{m}-s{seed}" for m in ("dense", "d2s", "d2sr", "sparse") for seed in (0, 1)):
+        evaluation = json.loads((root / name / "evaluation.json").read_text())
+        assert evaluation["episodes"] == 2 and evaluation["policy"] == "checkpoint", evaluation
+        assert (root / name / "policy.pt").is_file()
+    assert not any((root / f"prefix-s{seed}" / "evaluation.json").exists() for seed in (0, 1))
 
     again = d2sr("experiment", *args)
     assert again.returncode == 0, again.stderr

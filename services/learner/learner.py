@@ -247,6 +247,7 @@ class Learner:
         p.epoch += 1
         summary = self.epoch_stats.summary(self.feeder.wait_s, p.episodes)
         self.publish_weights()  # test the policy as it is at the epoch end
+        test_start = time.monotonic()
         outcome = self.evaluator.evaluate(
             p.epoch,
             p.weights_version,
@@ -254,6 +255,7 @@ class Learner:
             idle=lambda: self._serve_control(allow_switch=False),
             stop=self.stop.is_set,
         )
+        test_s = time.monotonic() - test_start  # what the test episodes cost the epoch
         if not math.isnan(outcome.success_rate):
             p.last_test_success = outcome.success_rate
         p.success_history.append(outcome.success_rate)
@@ -275,6 +277,7 @@ class Learner:
                 "resets": resets,
                 "trigger": trigger,
                 "wall_time_s": self.wall_time_s(),
+                "test_s": test_s,
                 "weights_version": p.weights_version,
             },
             phase,

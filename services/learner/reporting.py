@@ -42,6 +42,7 @@ CSV_FIELDS = (
     "updates_per_s",
     "updates_per_episode",
     "wall_time_s",
+    "test_s",
     "weights_version",
 )
 TB_SCALARS = (

@@ -35,12 +35,12 @@ from d2sr.cli.train import CONFIG_FILE, TrainConfig, learner_threads, service_co
 from d2sr.core.config import ConfigError, parse_args, read_file, resolve, to_dict
 from d2sr.core.logs import setup_logging
 from d2sr.core.methods import DENSE, method
-from d2sr.core.run_dir import read_config
+from d2sr.core.run_dir import EVALUATION_FILE, read_config
 from d2sr.core.shutdown import child_env, stop_on_signals
 
 log = logging.getLogger("d2sr.experiment")
 
-ExperimentName = Literal["baselines", "ablation", "dense-rewards", "noise", "adaptive"]
+ExperimentName = Literal["baselines", "ablation", "dense-rewards", "noise", "adaptive", "push-120"]
 Launcher = Literal["local", "slurm", "submitit-local"]
 PAPER_NOISE = 0.01
 PLAN_DIR = ".plan"
@@ -56,6 +56,8 @@ class Variant:
     noise: float = 0.0
     switch_trigger: str = "epoch"
     resets: int = 1
+    seeds: int | None = None
+    """At most this many seeds, the first ones (None: every seed of the experiment)."""
 
 
 @dataclass(frozen=True)
@@ -63,6 +65,12 @@ class Experiment:
     figure: str
     """The paper's figure it reproduces."""
     variants: tuple[Variant, ...]
+    by_seed: bool = False
+    """Plan seed after seed (its prefix, then its runs in variant order) instead of every prefix
+    first: each seed's runs are done, and its prefix's large files needed, within a few hours."""
+    prefix_alone: bool = False
+    """A prefix even where one variant alone would branch from it: two shorter runs survive a
+    stop better than one long one, and the prefix can serve variants added later."""
 
 
 EXPERIMENTS: dict[str, Experiment] = {
@@ -79,6 +87,12 @@ EXPERIMENTS: dict[str, Experiment] = {
         Variant("d2sr", "d2sr"), Variant("d2sr-plateau", "d2sr", switch_trigger="plateau"),
         Variant("d2sr-plateau-resets", "d2sr", switch_trigger="plateau", resets=3), Variant("sparse", "sparse"),
     )),
+    # The comparison that decides (docs/results.md, push-120): D2SR and Sparse on every seed,
+    # Dense and D2S on the first three, seed after seed.
+    "push-120": Experiment("Fig. 2 at the authors' single-process update rate", (
+        Variant("d2sr", "d2sr"), Variant("sparse", "sparse"), Variant("dense", "dense", seeds=3),
+        Variant("d2s", "d2s", seeds=3),
+    ), by_seed=True, prefix_alone=True),
 }  # fmt: skip
 
 
@@ -125,6 +139,8 @@ class ExperimentConfig(TrainConfig):
     """GPUs per job (use with --device cuda)."""
     slurm_mem_gb: int = 16
     """Memory per job."""
+    evaluate_episodes: int = 0
+    """After each run finishes (prefixes aside), `d2sr evaluate RUN --episodes N --ship`: evaluation.json and policy.pt (0: none)."""
 
     def validate(self) -> None:
         if self.resume is not None or self.branch_from is not None:
@@ -136,6 +152,8 @@ class ExperimentConfig(TrainConfig):
             raise ConfigError(f"seeds must be > 0, got {self.seeds}")
         if self.parallel <= 0:
             raise ConfigError(f"parallel must be > 0, got {self.parallel}")
+        if self.evaluate_episodes < 0:
+            raise ConfigError(f"evaluate_episodes must be >= 0, got {self.evaluate_episodes}")
         if self.slurm_time_min <= 0 or self.slurm_cpus <= 0 or self.slurm_gpus < 0 or self.slurm_mem_gb <= 0:
             raise ConfigError("slurm time, cpus and memory must be > 0 and gpus >= 0")
         if not self.no_branch and not 0 < self.switch_epoch < self.epochs:
@@ -173,18 +191,23 @@ class PlannedRun:
 
 
 def plan(cfg: ExperimentConfig) -> list[PlannedRun]:
-    """Every run of the experiment, prefixes first; a prefix only where two or more variants
-    share it (the same dense phase up to a fixed switch epoch: a plateau trigger's switch
-    epoch is not known in advance)."""
-    variants = EXPERIMENTS[cfg.experiment].variants
+    """Every run of the experiment, prefixes first (or seed after seed, `Experiment.by_seed`);
+    a prefix only where two or more variants share it (one, with `prefix_alone`): the same
+    dense phase up to a fixed switch epoch (a plateau trigger's switch epoch is not known in
+    advance)."""
+    experiment = EXPERIMENTS[cfg.experiment]
     prefixes: list[PlannedRun] = []
     runs: list[PlannedRun] = []
-    for seed in range(cfg.seed, cfg.seed + cfg.seeds):
+    by_seed: list[PlannedRun] = []
+    for index, seed in enumerate(range(cfg.seed, cfg.seed + cfg.seeds)):
+        variants = [v for v in experiment.variants if v.seeds is None or index < v.seeds]
+        seed_prefixes, seed_runs = len(prefixes), len(runs)
         shared: dict[tuple[str, float], list[Variant]] = {}
         for v in variants:
             if method(v.method).initial_phase == DENSE and v.switch_trigger == "epoch":
                 shared.setdefault((v.dense_reward, v.noise), []).append(v)
-        branched = {key: members for key, members in shared.items() if len(members) >= 2 and not cfg.no_branch}
+        fewest = 1 if experiment.prefix_alone else 2
+        branched = {key: members for key, members in shared.items() if len(members) >= fewest and not cfg.no_branch}
         names = {key: _prefix_name(key, seed, several=len(branched) > 1) for key in branched}
         for key, name in names.items():
             prefixes.append(PlannedRun(name, "dense", key[0], key[1], seed, cfg.switch_epoch))
@@ -197,7 +220,8 @@ def plan(cfg: ExperimentConfig) -> list[PlannedRun]:
                     v.switch_trigger, v.resets,
                 )
             )  # fmt: skip
-    return prefixes + runs
+        by_seed += prefixes[seed_prefixes:] + runs[seed_runs:]
+    return by_seed if experiment.by_seed else prefixes + runs
 
 
 def _prefix_name(key: tuple[str, float], seed: int, *, several: bool) -> str:
@@ -325,6 +349,49 @@ def train_command(argv: Sequence[str]) -> int:
     return subprocess.run(command, check=False, env=child_env()).returncode
 
 
+# --- evaluation of finished runs ------------------------------------------------------------
+
+
+def needs_evaluation(cfg: ExperimentConfig, run: PlannedRun, runs: Sequence[PlannedRun]) -> bool:
+    """A finished run that is no prefix and has no evaluation.json yet, when --evaluate-episodes asks."""
+    run_dir = cfg.experiment_dir / run.name
+    is_prefix = any(r.branch_from == run.name for r in runs)
+    return (
+        cfg.evaluate_episodes > 0
+        and not is_prefix
+        and not (run_dir / EVALUATION_FILE).is_file()
+        and finished(run_dir, run.epochs)
+    )
+
+
+def start_evaluation(cfg: ExperimentConfig, run: PlannedRun) -> subprocess.Popen:
+    """`d2sr evaluate RUN --episodes N --ship` in the background (every run on the same seeds);
+    its output beside the plan."""
+    out = open(cfg.experiment_dir / PLAN_DIR / f"{run.name}.evaluate.out", "ab")  # noqa: SIM115 - the child's
+    try:
+        command = [sys.executable, "-m", "d2sr.cli.main", "evaluate", str(cfg.experiment_dir / run.name)]
+        return subprocess.Popen(
+            [*command, "--episodes", str(cfg.evaluate_episodes), "--ship"],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            env=child_env(),
+            start_new_session=True,
+        )
+    finally:
+        out.close()
+
+
+def evaluate_finished(cfg: ExperimentConfig, runs: Sequence[PlannedRun]) -> list[str]:
+    """Evaluate every finished run that needs it, one after another; the names that failed."""
+    failed = []
+    for run in runs:
+        if needs_evaluation(cfg, run, runs):
+            (cfg.experiment_dir / PLAN_DIR).mkdir(parents=True, exist_ok=True)
+            if start_evaluation(cfg, run).wait() != 0:
+                failed.append(run.name)
+    return failed
+
+
 # --- launchers ------------------------------------------------------------------------------
 
 
@@ -398,6 +465,11 @@ def run_local(cfg: ExperimentConfig, runs: list[PlannedRun]) -> int:
     pool = LocalPool(cfg)
     pending = [r for r in runs if not _kept(root, r)]
     failed: set[str] = set()
+    evaluations: dict[str, subprocess.Popen] = {}  # light (one core for seconds): beside the runs
+    (root / PLAN_DIR).mkdir(parents=True, exist_ok=True)
+    for run in runs:  # kept runs a stop left unevaluated: now, while their checkpoints are here
+        if needs_evaluation(cfg, run, runs):
+            evaluations[run.name] = start_evaluation(cfg, run)
     stopping = threading.Event()
     restore_signals = stop_on_signals(stopping)
     try:
@@ -417,9 +489,18 @@ def run_local(cfg: ExperimentConfig, runs: list[PlannedRun]) -> int:
                 if code != 0 or not finished(root / run.name, run.epochs):
                     failed.add(run.name)
                     pool.tqdm.write(f"{run.name}: stopped (exit {code}); see {root / PLAN_DIR / f'{run.name}.out'}")
+                elif needs_evaluation(cfg, run, runs):
+                    evaluations[run.name] = start_evaluation(cfg, run)
+            for name, proc in list(evaluations.items()):
+                if proc.poll() is not None:
+                    del evaluations[name]
+                    if proc.returncode != 0:
+                        pool.tqdm.write(f"{name}: evaluation failed; see {root / PLAN_DIR / f'{name}.evaluate.out'}")
             time.sleep(1.0)
     finally:
         pool.stop()
+        for proc in evaluations.values():
+            proc.wait()  # seconds: let them finish
         restore_signals()
     if stopping.is_set():
         print(f"stopped; run the same command again to resume ({root})")
@@ -518,6 +599,9 @@ def run_experiment(cfg: ExperimentConfig) -> int:
     experiment = EXPERIMENTS[cfg.experiment]
     print(f"{cfg.experiment} ({experiment.figure}) on {cfg.env}: {len(runs)} runs in {root}")
     code = run_local(cfg, runs) if cfg.launcher == "local" else run_submitit(cfg, runs)
+    if code == 0 and (unevaluated := evaluate_finished(cfg, runs)):  # kept runs, Slurm's, failed tries
+        print(f"evaluation failed for {', '.join(unevaluated)}; see {root / PLAN_DIR}/<run>.evaluate.out")
+        code = 1
     if code == 0:
         report(root)
         print(f"wrote {root / f'{root.name}.png'} and {root / 'report.md'}")

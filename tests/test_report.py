@@ -275,3 +275,33 @@ def test_switch_and_reset_epochs_are_reported_per_run(exp: Path) -> None:
     # The header names the odd switch epoch beside the common one.
     assert "switch after epoch 4 (most runs; also 3, see Runs)" in text
     assert (exp / "exp.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_commits_are_shown_per_run_and_mixed_code_is_flagged(exp: Path) -> None:
+    def record(run: str, *commits: str | None, dirty: bool = False) -> None:
+        path = exp / run / "config.yaml"
+        data = yaml.safe_load(path.read_text())
+        data["provenance"] = [{"start": i, "git_commit": c, "git_dirty": dirty} for i, c in enumerate(commits)]
+        path.write_text(yaml.safe_dump(data))
+
+    a, b = "a" * 40, "b" * 40
+    for run in ("prefix-s0", "d2sr-s0", "d2s-s0", "sparse-s0", "sparse-s1"):
+        record(run, a)
+    text = report(exp)
+    runs = {r["run"].removesuffix(" (prefix)"): r for r in table(text, "run")}
+    assert runs["d2sr-s0"]["commit"] == f"`{a[:12]}`" and "Mixed code" not in text
+
+    record("sparse-s1", a, b, dirty=True)  # resumed from another commit, with uncommitted changes
+    text = report(exp)
+    runs = {r["run"].removesuffix(" (prefix)"): r for r in table(text, "run")}
+    assert runs["sparse-s1"]["commit"] == f"`{a[:12]}+dirty`, `{b[:12]}+dirty`"
+    assert "**Mixed code:** these runs came from 3 commits" in text
+
+    (exp / "d2s-s0" / "config.yaml").write_text(
+        yaml.safe_dump(
+            {k: v for k, v in yaml.safe_load((exp / "d2s-s0" / "config.yaml").read_text()).items() if k != "provenance"}
+        )
+    )
+    text = report(exp)
+    assert "and 1 from a commit not recorded (d2s-s0)" in text
+    assert {r["run"]: r["commit"] for r in table(text, "run")}["d2s-s0"] == "—"

@@ -305,3 +305,91 @@ def test_commits_are_shown_per_run_and_mixed_code_is_flagged(exp: Path) -> None:
     text = report(exp)
     assert "and 1 from a commit not recorded (d2s-s0)" in text
     assert {r["run"]: r["commit"] for r in table(text, "run")}["d2s-s0"] == "—"
+
+
+COMPARISON = Path(__file__).parent / "fixtures" / "comparison"
+
+
+def _iqm(values: list[float]) -> float:
+    """The mean of the middle half: a quarter of the scores cut from each end (none of three)."""
+    ordered = sorted(values)
+    cut = len(ordered) // 4
+    return statistics.mean(ordered[cut : len(ordered) - cut])
+
+
+def _welch_greater(x: list[float], y: list[float]) -> float:
+    from scipy.stats import t as student_t
+
+    vx, vy = statistics.variance(x) / len(x), statistics.variance(y) / len(y)
+    t = (statistics.mean(x) - statistics.mean(y)) / (vx + vy) ** 0.5
+    df = (vx + vy) ** 2 / (vx**2 / (len(x) - 1) + vy**2 / (len(y) - 1))
+    return float(student_t.sf(t, df))
+
+
+def _exact_permutation_greater(x: list[float], y: list[float]) -> float:
+    from itertools import combinations
+
+    pooled, observed = x + y, statistics.mean(x) - statistics.mean(y)
+    splits = list(combinations(range(len(pooled)), len(x)))
+    as_large = 0
+    for chosen in splits:
+        a = [pooled[i] for i in chosen]
+        b = [pooled[i] for i in range(len(pooled)) if i not in chosen]
+        as_large += statistics.mean(a) - statistics.mean(b) >= observed - 1e-12
+    return as_large / len(splits)
+
+
+def _interval(cell: str) -> tuple[float, float, float]:
+    point, low, high = re.match(r"^([-+\d.]+) \[([-\d.]+), ([-\d.]+)\]$", cell).groups()  # type: ignore[union-attr]
+    return float(point), float(low), float(high)
+
+
+def test_the_comparison_statistics_match_an_independent_computation(tmp_path: Path) -> None:
+    exp = Path(shutil.copytree(COMPARISON, tmp_path / "cmp"))
+    text = report(exp)
+    scores = {
+        name: [json.loads((exp / f"{label}-s{s}" / "evaluation.json").read_text())["success_rate"] for s in seeds]
+        for name, label, seeds in (
+            ("D2SR", "d2sr", range(3)),
+            ("Sparse", "sparse", range(3)),
+            ("Dense", "dense", range(2)),
+        )
+    }
+    methods = {r["method"]: r for r in table(text, "method")}
+    assert set(methods) == set(scores)
+    for name, values in scores.items():
+        mean, low, high = _interval(methods[name]["mean [95 % CI]"])
+        assert mean == pytest.approx(statistics.mean(values), abs=5e-4) and low <= mean <= high
+        assert min(values) - 1e-9 <= low and high <= max(values) + 1e-9  # a bootstrap mean stays within the scores
+        iqm, low, high = _interval(methods[name]["IQM [95 % CI]"])
+        assert iqm == pytest.approx(_iqm(values), abs=5e-4) and low <= iqm <= high
+        assert methods[name]["per seed"] == ", ".join(f"s{i}: {v:.2f}" for i, v in enumerate(values))
+
+    versus = {r["comparison"]: r for r in table(text, "comparison")}
+    assert set(versus) == {"D2SR vs Sparse", "D2SR vs Dense"}
+    for other in ("Sparse", "Dense"):
+        x, y = scores["D2SR"], scores[other]
+        row = versus[f"D2SR vs {other}"]
+        pairs = [(a > b) + 0.5 * (a == b) for a in x for b in y]
+        poi, low, high = _interval(row["P(improvement) [95 % CI]"])
+        assert poi == pytest.approx(statistics.mean(pairs), abs=5e-4) and low <= poi <= high
+        diff, low, high = _interval(row["difference in means [95 % CI]"])
+        assert diff == pytest.approx(statistics.mean(x) - statistics.mean(y), abs=5e-4) and low < diff < high
+        assert float(row["Welch p"]) == pytest.approx(_welch_greater(x, y), abs=5e-4)
+        assert float(row["permutation p"]) == pytest.approx(_exact_permutation_greater(x, y), abs=5e-4)
+    assert float(versus["D2SR vs Sparse"]["permutation p"]) == pytest.approx(1 / 20, abs=5e-4)  # the best of 20 splits
+
+    reached = {r["run directory"]: r for r in table(text, "run directory")}
+    for run_dir in sorted(p for p in exp.iterdir() if p.is_dir()):
+        curve = rows(run_dir)
+        success = [float(r["test_success"]) for r in curve]
+        for threshold, column in ((0.5, "reaches 0.5 at"), (0.9, "reaches 0.9 at")):
+            means = [statistics.mean(success[i - 4 : i + 1]) for i in range(4, len(success))]
+            first = next((i + 4 for i, m in enumerate(means) if m >= threshold - 1e-12), None)
+            want = (
+                f"{int(curve[first]['env_steps']):,}"
+                if first is not None
+                else f"not by {int(curve[-1]['env_steps']):,}"
+            )
+            assert reached[run_dir.name][column] == want, (run_dir.name, column)
+    assert "40 updates of batch 256 per episode" in text

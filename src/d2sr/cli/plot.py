@@ -15,7 +15,7 @@ from collections import defaultdict
 from dataclasses import dataclass
 from functools import reduce
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import matplotlib
 
@@ -263,14 +263,61 @@ def _group_label(run_dir: Path, label_by: LabelBy) -> str:
     return f"{name}{' + noise' if config['noise'] > 0 else ''}"
 
 
+@dataclass(frozen=True)
+class Reference:
+    """A published result to read a figure against: a point (x, success) and what it is."""
+
+    x: float
+    success: float
+    text: str
+
+    @classmethod
+    def parse(cls, spec: str) -> Reference:
+        """`X:SUCCESS:TEXT`, e.g. `540000:0.9:DRLib Sparse`; ValueError naming the problem."""
+        parts = spec.split(":", 2)
+        try:
+            x, success, text = float(parts[0]), float(parts[1]), parts[2].strip()
+        except (ValueError, IndexError):
+            raise ValueError(f"a reference is X:SUCCESS:TEXT, e.g. 540000:0.9:DRLib Sparse, got {spec!r}") from None
+        if not text or not 0.0 <= success <= 1.0 or x < 0:
+            raise ValueError(f"a reference needs X >= 0, SUCCESS in [0, 1] and a text, got {spec!r}")
+        return cls(x, success, text)
+
+
+def _draw_reference(ax: Any, ref: Reference) -> None:
+    """The point where it lies inside the axes; else an arrow at the right edge pointing past it."""
+    left, right = ax.get_xlim()
+    if ref.x <= right:
+        ax.plot(ref.x, ref.success, "*", color="black", markersize=10, label=ref.text)
+        return
+    ax.annotate(
+        f"{ref.text}\n(at {ref.x:,.0f}) →",
+        xy=(right, ref.success),
+        xytext=(right - 0.02 * (right - left), ref.success),
+        ha="right",
+        va="center",
+        fontsize=7,
+        arrowprops={"arrowstyle": "-|>", "color": "black"},
+    )
+
+
 def plot_runs(
-    run_dirs: list[Path], out: Path, title: str = "", label_by: LabelBy = "label", x: XAxis = "epoch"
+    run_dirs: list[Path],
+    out: Path,
+    title: str = "",
+    label_by: LabelBy = "label",
+    x: XAxis = "epoch",
+    *,
+    seed_lines: bool = False,
+    reference: Reference | None = None,
 ) -> dict[str, int]:
     """Mean ± std (over seeds) of test success per group vs epoch or env steps, as the paper's
     figures, the switch marked; written atomically. Branches are joined to their prefix, and
     prefix runs (those another given run branches from) are not drawn on their own. Groups are
     the run-directory label (`<label>-s<seed>`, method names shown as the paper's), or the
-    config's method / dense reward / noise. Returns the number of seeds per group."""
+    config's method / dense reward / noise. `seed_lines`: each seed's own curve too, thin;
+    `reference`: a published result marked (at the right edge when it lies beyond the runs).
+    Returns the number of seeds per group."""
     if label_by not in ("label", "method", "dense_reward", "noise"):
         raise ValueError(f"label_by must be label, method, dense_reward or noise, got {label_by!r}")
     if x not in ("epoch", "env_steps"):
@@ -306,6 +353,10 @@ def plot_runs(
         if shared:
             ax.plot(xs[:shared], mean[:shared], color=line.get_color(), linestyle="--", alpha=0.5, linewidth=1.2)
         ax.fill_between(xs, mean - std, mean + std, alpha=0.2)
+        if seed_lines:
+            for c in curves:
+                ax.plot(c.env_steps if x == "env_steps" else c.epoch, c.test_success, color=line.get_color(),
+                        linewidth=0.5, alpha=0.45)  # fmt: skip
         switches |= {at for c in curves if (at := _switch_at(c, x)) is not None}
         # Each seed's own switch and later resets, on its group's mean line: a plateau trigger
         # switches each seed at a different epoch, so a grey line alone cannot say whose it is.
@@ -330,6 +381,8 @@ def plot_runs(
         if marker in used:
             ax.plot([], [], marker, color="white", markeredgecolor="black", label=text)
     ax.set(xlabel="epoch" if x == "epoch" else "env steps", ylabel="test success rate", ylim=(-0.02, 1.02), title=title)
+    if reference is not None:
+        _draw_reference(ax, reference)
     ax.grid(alpha=0.3)
     if groups:
         ax.legend(loc="best", fontsize=8)

@@ -23,6 +23,7 @@ import numpy as np
 from d2sr.cli.args import positional
 from d2sr.cli.plot import (
     Curve,
+    Reference,
     XAxis,
     display_name,
     group_order,
@@ -302,7 +303,117 @@ def code_note(experiment: Experiment) -> list[str]:
     return [text + ": differences between them may be the code's, not the methods' (see the Runs table).", ""]
 
 
-def render(experiment: Experiment, epochs: list[int], figure: Path) -> str:
+REFERENCE_METHOD = "D2SR"
+"""The method every other is compared against."""
+THRESHOLDS = (0.5, 0.9)
+
+
+def _ci(interval: tuple[float, float]) -> str:
+    return f"[{_num(interval[0])}, {_num(interval[1])}]"
+
+
+def _p(value: float) -> str:
+    return "—" if math.isnan(value) else f"{value:.4f}"
+
+
+def evaluated_scores(experiment: Experiment) -> dict[str, list[tuple[int, float]]]:
+    """(seed, evaluate success) of every evaluated run, by method name, in seed order."""
+    scores: dict[str, list[tuple[int, float]]] = {}
+    for label, runs in experiment.variants.items():
+        found = sorted((int(r.train.get("seed", -1)), r.evaluation.success_rate) for r in runs if r.evaluation)
+        if found:
+            scores[display_name(label)] = found
+    return scores
+
+
+def comparison_section(experiment: Experiment) -> list[str]:
+    """Statistics over seeds of the evaluated runs (d2sr.cli.comparison): [] unless D2SR and at
+    least one other method have evaluations."""
+    from d2sr.cli.comparison import BOOTSTRAP_REPS, first_reaching, method_scores, versus
+
+    scores = evaluated_scores(experiment)
+    if REFERENCE_METHOD not in scores or len(scores) < 2:
+        return []
+    values = {name: [v for _, v in found] for name, found in scores.items()}
+    methods = method_scores(values)
+    method_rows = [
+        [
+            m.name,
+            str(len(m.scores)),
+            ", ".join(f"s{seed}: {v:.2f}" for seed, v in scores[m.name]),
+            f"{m.mean:.3f} {_ci(m.mean_ci)}",
+            f"{m.iqm:.3f} {_ci(m.iqm_ci)}",
+        ]
+        for m in methods
+    ]
+    versus_rows = []
+    for name in values:
+        if name == REFERENCE_METHOD:
+            continue
+        v = versus(REFERENCE_METHOD, values[REFERENCE_METHOD], name, values[name])
+        versus_rows.append(
+            [
+                f"{REFERENCE_METHOD} vs {name}",
+                f"{v.probability_of_improvement:.3f} {_ci(v.poi_ci)}",
+                f"{v.mean_difference:+.3f} {_ci(v.difference_ci)}",
+                _p(v.welch_p),
+                _p(v.permutation_p),
+            ]
+        )
+    seed_rows = []
+    for run in experiment.runs:
+        if run.is_prefix:
+            continue
+        c = run.curve
+        cells = []
+        for threshold in THRESHOLDS:
+            at = first_reaching(c.env_steps, c.test_success, threshold)
+            cells.append(f"{at:,.0f}" if at is not None else f"not by {int(c.env_steps[-1]):,}")
+        seed_rows.append([run.name, display_name(run.label), str(run.train.get("seed", "—")), *cells])
+    return [
+        "## Comparison over seeds",
+        "",
+        "One score per run, its `d2sr evaluate` success rate: the seeds are the samples, so these intervals "
+        "cover the seed-to-seed variance (the per-run Wilson intervals below cover only the episodes). Mean and "
+        f"interquartile mean (IQM) with 95 % stratified bootstrap intervals ({BOOTSTRAP_REPS:,} resamples, "
+        "rliable).",
+        "",
+        *_table(["method", "seeds", "per seed", "mean [95 % CI]", "IQM [95 % CI]"], method_rows),
+        "",
+        f"{REFERENCE_METHOD} against each other method: the probability that a seed of {REFERENCE_METHOD} scores "
+        "above a seed of the other (ties half; bootstrap interval, rliable), the difference in means with its "
+        "95 % Welch interval, a one-sided Welch t-test and an exact one-sided permutation test of the difference "
+        f"(every split of the pooled seeds; scipy.stats). H1: {REFERENCE_METHOD} is better.",
+        "",
+        *_table(
+            ["comparison", "P(improvement) [95 % CI]", "difference in means [95 % CI]", "Welch p", "permutation p"],
+            versus_rows,
+        ),
+        "",
+        "Env steps at which the 5-epoch moving mean of the learner's test success first reaches 0.5 and 0.9.",
+        "",
+        *_table(["run directory", "method", "seed", "reaches 0.5 at", "reaches 0.9 at"], seed_rows),
+        "",
+    ]
+
+
+def caption(experiment: Experiment, x: XAxis, seed_lines: bool) -> str:
+    """What the figure shows, with the update rate the runs trained at (from their configs)."""
+    rates = set()
+    for run in experiment.runs:
+        tables = read_config(run.run_dir)
+        batch = (tables.get("learner") or {}).get("batch_size")
+        rates.add((run.train.get("updates_per_episode"), batch))
+    rate = "; ".join(f"{u:g} updates of batch {b} per episode" for u, b in sorted(rates, key=str) if u and b)
+    seeds = "; thin lines: each seed" if seed_lines else ""
+    return f"Test success, mean ± std over seeds{seeds}, against {x.replace('_', ' ')}" + (
+        f"; {rate}." if rate else "."
+    )
+
+
+def render(
+    experiment: Experiment, epochs: list[int], figure: Path, x: XAxis = "epoch", seed_lines: bool = False
+) -> str:
     """report.md's text."""
     runs = experiment.runs
     envs = sorted({str(r.train.get("env", "?")) for r in runs})
@@ -320,6 +431,9 @@ def render(experiment: Experiment, epochs: list[int], figure: Path) -> str:
         *code_note(experiment),
         f"![{experiment.experiment_dir.name}]({figure.name})",
         "",
+        caption(experiment, x, seed_lines),
+        "",
+        *comparison_section(experiment),
         "## Test success by variant",
         "",
         "The learner's test success (mean ± std over seeds; population std, as the figure's band) at "
@@ -363,15 +477,25 @@ def render(experiment: Experiment, epochs: list[int], figure: Path) -> str:
     return "\n".join(lines) + "\n"
 
 
-def report(experiment_dir: Path, epochs: list[int] | None = None, x: XAxis = "epoch") -> str:
+def report(
+    experiment_dir: Path,
+    epochs: list[int] | None = None,
+    x: XAxis = "epoch",
+    *,
+    seed_lines: bool = False,
+    reference: Reference | None = None,
+) -> str:
     """Regenerate DIR/<DIR name>.png and DIR/report.md; returns the markdown. ValueError on
     unreadable inputs (see collect)."""
     experiment = collect(experiment_dir)
     epochs = sorted(set(epochs)) if epochs else default_epochs(experiment)
     figure = Path(experiment_dir) / f"{Path(experiment_dir).resolve().name}.png"
     envs = sorted({str(r.train.get("env", "?")) for r in experiment.runs})
-    plot_runs([r.run_dir for r in experiment.runs], figure, title=f"{figure.stem} on {', '.join(envs)}", x=x)
-    text = render(experiment, epochs, figure)
+    title = f"{figure.stem} on {', '.join(envs)}"
+    plot_runs(
+        [r.run_dir for r in experiment.runs], figure, title=title, x=x, seed_lines=seed_lines, reference=reference
+    )
+    text = render(experiment, epochs, figure, x, seed_lines)
     out = Path(experiment_dir) / REPORT_FILE
     tmp = out.with_name(f".{REPORT_FILE}.tmp")
     tmp.write_text(text)
@@ -399,8 +523,17 @@ class ReportConfig(ServiceConfig):
     """Comma-separated epochs for the variant table, e.g. 20,25,60 (default: before, soon after the switch, final)."""
     x: XAxis = "epoch"
     """x axis of the figure: epoch or env_steps."""
+    seed_lines: bool = False
+    """Draw each seed's curve too, thin, beside its method's mean ± std."""
+    reference: str = ""
+    """A published result to mark, X:SUCCESS:TEXT (X in the figure's x units), e.g. '540000:0.9:DRLib Sparse'."""
 
     def validate(self) -> None:
+        if self.reference:
+            try:
+                Reference.parse(self.reference)
+            except ValueError as err:
+                raise ConfigError(str(err)) from None
         d = Path(self.experiment_dir)
         if not d.is_dir():
             raise ConfigError(f"{d}: no such directory")
@@ -427,7 +560,8 @@ def cli(argv: list[str] | None = None) -> None:
     )
     setup_logging("warning", "d2sr")
     try:
-        text = report(cfg.experiment_dir, cfg.epoch_list(), cfg.x)
+        reference = Reference.parse(cfg.reference) if cfg.reference else None
+        text = report(cfg.experiment_dir, cfg.epoch_list(), cfg.x, seed_lines=cfg.seed_lines, reference=reference)
     except (OSError, ValueError) as err:
         print(f"d2sr report: error: {err}", file=sys.stderr)
         sys.exit(1)

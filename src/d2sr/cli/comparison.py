@@ -1,0 +1,183 @@
+"""The statistics of a comparison over seeds, for `d2sr report` (docs/results.md, push-120).
+
+One score per run (its `d2sr evaluate` success rate); seeds are the samples, so the intervals
+here cover the seed-to-seed variance, which the per-run Wilson intervals (episodes) do not.
+
+- per method: mean, interquartile mean (IQM) and their 95 % stratified bootstrap intervals,
+  and the probability that D2SR improves on each other method (rliable, Agarwal et al. 2021);
+- D2SR against each other method: a one-sided Welch t-test, an exact permutation test of the
+  difference in means, and that difference with its 95 % Welch interval (scipy.stats);
+- per seed: the env steps at which the 5-epoch moving mean of test success first reaches a
+  threshold.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+BOOTSTRAP_REPS = 2_000
+"""Bootstrap resamples (rliable's default for the probability of improvement): with 3 to 5 seeds
+a method has at most 126 distinct resamples, and arch's bootstrap costs about 3 ms a resample."""
+CONFIDENCE = 0.95
+MOVING_MEAN_EPOCHS = 5
+SEED = 0
+"""The bootstrap's random state: a report regenerated from the same files prints the same intervals."""
+
+
+@dataclass(frozen=True)
+class MethodScores:
+    """One method's scores over seeds and their aggregates."""
+
+    name: str
+    scores: tuple[float, ...]
+    mean: float
+    mean_ci: tuple[float, float]
+    iqm: float
+    iqm_ci: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class Versus:
+    """D2SR (x) against another method (y) over seeds."""
+
+    x: str
+    y: str
+    probability_of_improvement: float
+    """P(a random seed of x scores above a random seed of y), ties counting half."""
+    poi_ci: tuple[float, float]
+    mean_difference: float
+    difference_ci: tuple[float, float]
+    """95 % Welch interval of mean(x) - mean(y)."""
+    welch_p: float
+    """One-sided: H1 mean(x) > mean(y)."""
+    permutation_p: float
+    """Exact, one-sided, over every split of the pooled seeds into the two groups."""
+
+
+@contextlib.contextmanager
+def _quiet_bootstrap() -> Iterator[None]:
+    """rliable hands arch a RandomState, which arch now warns about on every call."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+        yield
+
+
+def _scores(values: Sequence[float]) -> np.ndarray:
+    """rliable's layout: runs x tasks (one task here)."""
+    return np.asarray(values, dtype=float).reshape(-1, 1)
+
+
+def _interval(array: np.ndarray) -> tuple[float, float]:
+    low, high = np.asarray(array, dtype=float).reshape(2, -1)[:, 0]
+    return float(low), float(high)
+
+
+def method_scores(groups: dict[str, Sequence[float]]) -> list[MethodScores]:
+    """Mean and IQM with stratified bootstrap intervals for each method with one seed or more."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    def aggregates(scores: np.ndarray) -> np.ndarray:
+        return np.array([metrics.aggregate_mean(scores), metrics.aggregate_iqm(scores)])
+
+    data = {name: _scores(values) for name, values in groups.items() if len(values) > 0}
+    with _quiet_bootstrap():
+        points, intervals = rly.get_interval_estimates(
+            data,
+            aggregates,
+            reps=BOOTSTRAP_REPS,
+            confidence_interval_size=CONFIDENCE,
+            random_state=np.random.RandomState(SEED),
+        )
+    out = []
+    for name in data:
+        lows, highs = np.asarray(intervals[name], dtype=float)
+        out.append(
+            MethodScores(
+                name=name,
+                scores=tuple(float(v) for v in data[name][:, 0]),
+                mean=float(points[name][0]),
+                mean_ci=(float(lows[0]), float(highs[0])),
+                iqm=float(points[name][1]),
+                iqm_ci=(float(lows[1]), float(highs[1])),
+            )
+        )
+    return out
+
+
+def permutation_p(x: Sequence[float], y: Sequence[float]) -> float:
+    """Exact one-sided p of mean(x) - mean(y) over all relabellings of the pooled scores."""
+    from scipy import stats
+
+    result = stats.permutation_test(
+        (np.asarray(x, float), np.asarray(y, float)),
+        lambda a, b, axis: np.mean(a, axis=axis) - np.mean(b, axis=axis),
+        permutation_type="independent",
+        alternative="greater",
+        n_resamples=np.inf,  # every split: exact
+        vectorized=True,
+    )
+    return float(result.pvalue)
+
+
+def versus(x_name: str, x: Sequence[float], y_name: str, y: Sequence[float]) -> Versus:
+    """x against y; NaN where a statistic is undefined (fewer than two seeds, or no spread)."""
+    from rliable import library as rly
+    from rliable import metrics
+    from scipy import stats
+
+    xs, ys = np.asarray(x, float), np.asarray(y, float)
+    with _quiet_bootstrap():
+        point, interval = rly.get_interval_estimates(
+            {"poi": (_scores(xs), _scores(ys))},
+            metrics.probability_of_improvement,
+            reps=BOOTSTRAP_REPS,
+            confidence_interval_size=CONFIDENCE,
+            random_state=np.random.RandomState(SEED),
+        )
+    nan2 = (math.nan, math.nan)
+    welch_p, difference_ci = math.nan, nan2
+    if len(xs) >= 2 and len(ys) >= 2 and (np.ptp(xs) > 0 or np.ptp(ys) > 0):
+        test = stats.ttest_ind(xs, ys, equal_var=False, alternative="greater")
+        welch_p = float(test.pvalue)
+        two_sided = stats.ttest_ind(xs, ys, equal_var=False)
+        ci = two_sided.confidence_interval(CONFIDENCE)
+        difference_ci = (float(ci.low), float(ci.high))
+    return Versus(
+        x=x_name,
+        y=y_name,
+        probability_of_improvement=float(np.asarray(point["poi"]).reshape(-1)[0]),
+        poi_ci=_interval(interval["poi"]),
+        mean_difference=float(xs.mean() - ys.mean()),
+        difference_ci=difference_ci,
+        welch_p=welch_p,
+        permutation_p=permutation_p(xs, ys) if len(xs) and len(ys) else math.nan,
+    )
+
+
+def moving_mean(values: np.ndarray, window: int = MOVING_MEAN_EPOCHS) -> np.ndarray:
+    """Trailing mean over the last `window` epochs (fewer at the start); NaN epochs skipped."""
+    values = np.asarray(values, dtype=float)
+    out = np.full(len(values), np.nan)
+    for i in range(len(values)):
+        seen = values[max(0, i - window + 1) : i + 1]
+        seen = seen[~np.isnan(seen)]
+        if len(seen):
+            out[i] = seen.mean()
+    return out
+
+
+def first_reaching(env_steps: np.ndarray, success: np.ndarray, threshold: float) -> float | None:
+    """Env steps at the first epoch whose 5-epoch moving mean of test success is >= threshold
+    (None if none), counting only full windows so one lucky first epoch does not count."""
+    smoothed = moving_mean(success)
+    for i in range(MOVING_MEAN_EPOCHS - 1, len(smoothed)):
+        if smoothed[i] >= threshold:
+            return float(env_steps[i])
+    return None

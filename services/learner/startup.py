@@ -8,7 +8,6 @@ replay its phase.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import threading
@@ -19,6 +18,7 @@ from typing import Any
 import zenoh
 
 from d2sr.core import codec
+from d2sr.core import run_dir as run_files
 from d2sr.core.config import LearnerConfig
 from d2sr.core.keys import Keys
 from d2sr.core.methods import SPARSE, Method, method, phase_name
@@ -98,7 +98,7 @@ def record_branch(
         "weights_sha256": checkpoint.fingerprint(td3.state_dict()),
         "normalizer_sha256": checkpoint.fingerprint({"obs": obs_norm.state_dict(), "goal": goal_norm.state_dict()}),
     }
-    (Path(cfg.run_dir) / "branch.json").write_text(json.dumps(record, indent=2) + "\n")
+    run_files.write_json(Path(cfg.run_dir) / run_files.BRANCH_FILE, record)
     log.info(
         "branched from %s at epoch %d: replay %d episodes, networks %s",
         cfg.branch_from,

@@ -35,6 +35,7 @@ import numpy as np
 import tyro
 
 from d2sr.cli.args import positional
+from d2sr.core import run_dir as run_files
 from d2sr.core.config import ConfigError, EnvId, LogLevel, ServiceConfig, parse_args
 from d2sr.core.envs import ENVS, EnvSpec
 from d2sr.core.logs import setup_logging
@@ -442,13 +443,6 @@ def evaluate(cfg: EvaluateConfig, loaded: Loaded, env: gym.Env) -> dict[str, Any
     }
 
 
-def write_json(path: Path, result: dict[str, Any]) -> None:
-    """Atomically: a report command may read the file while a new evaluation writes it."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(result, indent=2) + "\n")
-    os.replace(tmp, path)
-
-
 def summary(result: dict[str, Any]) -> str:
     low, high = result["ci95"]
     if result["policy"] in BASELINES:
@@ -491,7 +485,7 @@ def cli(argv: list[str] | None = None) -> None:
         env.close()
     written = [str(p) for p in (cfg.result_path, cfg.video) if p is not None]
     if cfg.result_path is not None:
-        write_json(cfg.result_path, result)
+        run_files.write_json(cfg.result_path, result)
     if cfg.ship:
         assert cfg.run_dir is not None and loaded.shipped is not None
         write_policy(cfg.run_dir / POLICY_FILE, loaded.shipped)  # the weights just evaluated

@@ -9,7 +9,6 @@ whose prefix run is missing, or a file that cannot be read, is an error (exit 1)
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import sys
@@ -108,7 +107,9 @@ def run_dirs(experiment_dir: Path) -> list[Path]:
 def read_evaluation(path: Path) -> Evaluation:
     """evaluation.json; ValueError naming the file when it is unreadable or has no success_rate."""
     try:
-        data = json.loads(path.read_text())
+        data = run_files.read_json(path)
+        if data is None:
+            raise FileNotFoundError("no such file")
         ci = data.get("ci95")
         return Evaluation(
             success_rate=float(data["success_rate"]),

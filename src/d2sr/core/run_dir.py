@@ -80,10 +80,10 @@ def write_config(run_dir: Path, tables: dict[str, dict[str, Any]], records: list
     return path
 
 
-def read_json(run_dir: Path, name: str) -> dict[str, Any] | None:
+def read_json(path: Path) -> dict[str, Any] | None:
     """branch.json or evaluation.json as a mapping (None when absent); ValueError naming the
     file when it is unreadable."""
-    path = Path(run_dir) / name
+    path = Path(path)
     if not path.is_file():
         return None
     try:
@@ -95,10 +95,10 @@ def read_json(run_dir: Path, name: str) -> dict[str, Any] | None:
     return data
 
 
-def write_json(run_dir: Path, name: str, data: dict[str, Any]) -> Path:
-    path = Path(run_dir) / name
-    _write_atomically(path, json.dumps(data, indent=2) + "\n")
-    return path
+def write_json(path: Path, data: dict[str, Any]) -> Path:
+    """branch.json or evaluation.json, atomically: a report may read it meanwhile."""
+    _write_atomically(Path(path), json.dumps(data, indent=2) + "\n")
+    return Path(path)
 
 
 def _write_atomically(path: Path, text: str) -> None:

@@ -605,3 +605,17 @@ def time_update(
         if i >= warmup:
             times.append(time.perf_counter() - start)
     return float(np.median(times))
+
+
+def wait_for_queryable(session: zenoh.Session, key: str, timeout_s: float = 30.0) -> None:
+    """Wait until `session` routes a query on `key` to some queryable.
+
+    A service declares its queryables and then logs that it is ready, but the declaration reaches
+    another session (the tests' hub) a moment later, under load much later. A query sent before it
+    arrives matches nothing and ends at once without a reply, which `query_one` reports as "no
+    answer within N s" although nobody waited: wait for the route before the first query."""
+    querier = session.declare_querier(key)
+    try:
+        wait_until(lambda: querier.matching_status.matching, timeout_s, f"a queryable on {key}", interval_s=0.01)
+    finally:
+        querier.undeclare()

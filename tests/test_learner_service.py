@@ -15,12 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import ServiceProcess, control, random_episode, replay_stats, wait_until
+from support import ServiceProcess, control, random_episode, replay_stats, wait_for_queryable, wait_until
 
 from d2sr.core import codec
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE, SPARSE
-from d2sr.core.transport import fetch_latest, reliable_publisher, subscribe
+from d2sr.core.transport import fetch_latest, query_one, reliable_publisher, subscribe
 from d2sr.v1.learner_pb2 import LearnerMetrics, PolicyWeights
 
 pytestmark = pytest.mark.slow  # each test trains a learner process against a replay
@@ -29,16 +29,39 @@ ENV = "FetchReach-v4"
 SMALL = ["--hidden-sizes", "32", "32", "--batch-size", "64"]
 
 
+# "ready" in a service's log does not mean the hub can reach it yet: its queryables' declarations
+# arrive a moment later (up to 0.2 s measured on a loaded 2-core machine), and a query sent before
+# matches nothing and ends at once, unanswered. So a start waits until the hub routes to it.
+
+
 def start_replay(
-    service: Callable[..., ServiceProcess], run: str, connect: list[str], method: str = "d2sr", *extra: str
+    service: Callable[..., ServiceProcess],
+    run: str,
+    connect: list[str],
+    method: str = "d2sr",
+    *extra: str,
+    hub: zenoh.Session,
 ) -> ServiceProcess:
     proc = service("d2sr.replay.main", "--run", run, "--env", ENV, "--method", method, *connect, *extra)
     proc.wait_for_log("replay ready", 60)
+    wait_for_queryable(hub, Keys(run).replay_stats)
     return proc
 
 
+def wait_for_learner(proc: ServiceProcess, hub: zenoh.Session, run: str, timeout_s: float = 90.0) -> None:
+    """Until the learner says it is ready and the hub routes control queries to it."""
+    proc.wait_for_log("learner ready", timeout_s)
+    wait_for_queryable(hub, Keys(run).control)
+
+
 def start_learner(
-    service: Callable[..., ServiceProcess], run: str, connect: list[str], out: Path, *extra: str, wait: bool = True
+    service: Callable[..., ServiceProcess],
+    run: str,
+    connect: list[str],
+    out: Path,
+    *extra: str,
+    hub: zenoh.Session,
+    wait: bool = True,
 ) -> ServiceProcess:
     proc = service(
         "d2sr.learner.main",
@@ -55,7 +78,7 @@ def start_learner(
         *extra,
     )
     if wait:
-        proc.wait_for_log("learner ready", 90)
+        wait_for_learner(proc, hub, run)
     return proc
 
 
@@ -64,12 +87,30 @@ def latest_weights(session: zenoh.Session, run: str) -> PolicyWeights:
     return codec.parse(PolicyWeights, payload)  # type: ignore[arg-type]
 
 
+def test_a_service_just_declared_is_queried_only_once_the_hub_routes_to_it(
+    hub: zenoh.Session, peer: Callable[[], zenoh.Session], run_name: str
+) -> None:
+    # What start_learner and start_replay guard against: a service declares its queryable and
+    # says it is ready, but the hub learns of the declaration a moment later. A query sent in
+    # between matches nothing and ends at once with no reply, which query_one reports as "no
+    # answer within 30 s" (how the replay-restart test failed, its learner idle and answering).
+    # Without wait_for_queryable a query right after the declaration went unanswered in about
+    # one round in three on a 2-core machine, so 40 rounds fail.
+    service_session = peer()
+    for i in range(40):
+        key = f"d2sr/{run_name}/probe{i}"
+        queryable = service_session.declare_queryable(key, lambda q: q.reply(q.key_expr, b"ok"), complete=True)
+        wait_for_queryable(hub, key, 10)
+        assert query_one(hub, key, timeout_s=10) == b"ok", i
+        queryable.undeclare()
+
+
 def test_switch_is_acknowledged_changes_the_replay_phase_and_survives_resume(
     service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
 ) -> None:
     out = tmp_path / "run"
-    replay = start_replay(service, run_name, connect_args)
-    learner = start_learner(service, run_name, connect_args, out, "--switch-epoch", "0")
+    replay = start_replay(service, run_name, connect_args, hub=hub)
+    learner = start_learner(service, run_name, connect_args, out, "--switch-epoch", "0", hub=hub)
 
     status = control(hub, run_name, "status")
     assert status.ok and status.phase == DENSE and not status.switched and not status.reset_done
@@ -99,9 +140,9 @@ def test_switch_is_acknowledged_changes_the_replay_phase_and_survives_resume(
     assert (out / "checkpoint.pt").is_file()
     # A fresh replay comes back dense; the resumed learner tells it the run's phase again.
     assert replay.terminate() == 0
-    replay = start_replay(service, run_name, connect_args)
+    replay = start_replay(service, run_name, connect_args, hub=hub)
     assert replay_stats(hub, run_name).phase == DENSE
-    resumed = start_learner(service, run_name, connect_args, out, "--switch-epoch", "0", "--resume")
+    resumed = start_learner(service, run_name, connect_args, out, "--switch-epoch", "0", "--resume", hub=hub)
     assert "(resumed)" in resumed.log()
     assert replay_stats(hub, run_name).phase == SPARSE
     status = control(hub, run_name, "status")
@@ -117,10 +158,10 @@ def test_switch_is_acknowledged_changes_the_replay_phase_and_survives_resume(
 def test_non_switching_method_refuses_and_learner_waits_for_its_replay(
     service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
 ) -> None:
-    learner = start_learner(service, run_name, connect_args, tmp_path / "run", "--method", "dense", wait=False)
+    learner = start_learner(service, run_name, connect_args, tmp_path / "run", "--method", "dense", hub=hub, wait=False)
     learner.wait_for_log("waiting for a replay", 60)
-    start_replay(service, run_name, connect_args, "dense")
-    learner.wait_for_log("learner ready", 60)
+    start_replay(service, run_name, connect_args, "dense", hub=hub)
+    wait_for_learner(learner, hub, run_name, 60)
     reply = control(hub, run_name, "switch")
     assert not reply.ok and "never switches" in reply.message and reply.phase == DENSE and not reply.switched
     assert replay_stats(hub, run_name).phase == DENSE and replay_stats(hub, run_name).phase_epoch == 0
@@ -128,16 +169,18 @@ def test_non_switching_method_refuses_and_learner_waits_for_its_replay(
 
 
 def test_mismatched_method_or_reward_and_missing_checkpoint_are_refused(
-    service: Callable[..., ServiceProcess], connect_args: list[str], run_name: str, tmp_path: Path
+    service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
 ) -> None:
-    missing = start_learner(service, run_name, connect_args, tmp_path / "none", "--resume", wait=False)
+    missing = start_learner(service, run_name, connect_args, tmp_path / "none", "--resume", hub=hub, wait=False)
     assert missing.proc.wait(60) == 2
     assert "no checkpoint" in missing.log()
 
-    start_replay(service, run_name, connect_args, "d2s")
-    wrong_method = start_learner(service, run_name, connect_args, tmp_path / "a", "--method", "d2sr", wait=False)
+    start_replay(service, run_name, connect_args, "d2s", hub=hub)
+    wrong_method = start_learner(
+        service, run_name, connect_args, tmp_path / "a", "--method", "d2sr", hub=hub, wait=False
+    )
     wrong_reward = start_learner(
-        service, run_name, connect_args, tmp_path / "b", "--method", "d2s", "--dense-reward", "r1", wait=False
+        service, run_name, connect_args, tmp_path / "b", "--method", "d2s", "--dense-reward", "r1", hub=hub, wait=False
     )
     assert wrong_method.proc.wait(60) == 2
     assert "method='d2s'" in wrong_method.log() and "refusing to start" in wrong_method.log()
@@ -158,8 +201,8 @@ def test_learner_survives_a_replay_restart_and_restores_its_phase(
 ) -> None:
     rng = np.random.default_rng(0)
     replay_args = ("--no-rate-limit", "--min-size-to-sample", "100")
-    replay = start_replay(service, run_name, connect_args, "d2sr", *replay_args)
-    learner = start_learner(service, run_name, connect_args, tmp_path / "run", "--switch-epoch", "0")
+    replay = start_replay(service, run_name, connect_args, "d2sr", *replay_args, hub=hub)
+    learner = start_learner(service, run_name, connect_args, tmp_path / "run", "--switch-epoch", "0", hub=hub)
     publish_episodes(hub, run_name, 4, rng)
     wait_until(lambda: control(hub, run_name, "status").updates > 0, 30, "updates on the replay's batches")
     assert control(hub, run_name, "switch").ok
@@ -169,7 +212,9 @@ def test_learner_survives_a_replay_restart_and_restores_its_phase(
     assert learner.alive() and status.ok and status.switched
     updates_before = status.updates
 
-    replay = start_replay(service, run_name, connect_args, "d2sr", *replay_args)  # back in its initial phase: dense
+    replay = start_replay(
+        service, run_name, connect_args, "d2sr", *replay_args, hub=hub
+    )  # back in its initial phase: dense
     publish_episodes(hub, run_name, 4, rng)
     wait_until(lambda: replay_stats(hub, run_name).phase == SPARSE, 30, "the learner re-asserting the sparse phase")
     wait_until(
@@ -184,7 +229,7 @@ def test_automatic_switch_then_finish_after_the_epochs_with_logs_and_no_actor(
 ) -> None:
     got: queue.Queue[LearnerMetrics] = queue.Queue()
     sub = subscribe(hub, Keys(run_name).metrics, lambda s: got.put(codec.parse(LearnerMetrics, s.payload.to_bytes())))
-    start_replay(service, run_name, connect_args, "d2sr", "--no-rate-limit", "--min-size-to-sample", "100")
+    start_replay(service, run_name, connect_args, "d2sr", "--no-rate-limit", "--min-size-to-sample", "100", hub=hub)
     out = tmp_path / "run"
     learner = start_learner(
         service,
@@ -192,6 +237,7 @@ def test_automatic_switch_then_finish_after_the_epochs_with_logs_and_no_actor(
         connect_args,
         out,
         *("--epochs", "2", "--episodes-per-epoch", "3", "--eval-timeout-s", "2", "--switch-epoch", "1"),
+        hub=hub,
     )
     publish_episodes(hub, run_name, 3, np.random.default_rng(0))
     first = got.get(timeout=30)
@@ -220,13 +266,14 @@ def test_the_broadcasts_around_the_reset_keep_the_normaliser_and_change_the_acto
     # normaliser statistics across them is the switch's doing.
     got: queue.Queue[PolicyWeights] = queue.Queue()
     sub = subscribe(hub, Keys(run_name).weights, lambda s: got.put(codec.parse(PolicyWeights, s.payload.to_bytes())))
-    start_replay(service, run_name, connect_args, "d2sr", "--no-rate-limit", "--min-size-to-sample", "100")
+    start_replay(service, run_name, connect_args, "d2sr", "--no-rate-limit", "--min-size-to-sample", "100", hub=hub)
     learner = start_learner(
         service,
         run_name,
         connect_args,
         tmp_path / "run",
         *("--episodes-per-epoch", "4", "--eval-episodes", "1", "--eval-timeout-s", "10", "--switch-epoch", "2"),
+        hub=hub,
     )
     actor = service("d2sr.actor.main", "--run", run_name, "--env", ENV, *connect_args, "--n", "1", "--id-prefix", "sw")
     actor.wait_for_log("actor ready", 60)

@@ -109,3 +109,12 @@ def test_lossless_settings_apply_where_the_file_keeps_zenoh_defaults(tmp_path: P
     assert json.loads(own.get_json("transport/shared_memory/enabled")) is False
     key = "transport/link/tx/queue/congestion_control/block/wait_before_close"
     assert json.loads(own.get_json(key)) == json.loads(LOSSLESS[key])
+
+
+def test_a_query_nobody_can_answer_says_so_at_once(hub: zenoh.Session, peer) -> None:
+    import time
+
+    start = time.monotonic()
+    with pytest.raises(TransportError, match=r"no answer on t/none: the query ended after 0\.\d s without a reply"):
+        query_one(peer(), "t/none", timeout_s=10.0)
+    assert time.monotonic() - start < 5.0  # it did not wait the 10 s it says it did not wait

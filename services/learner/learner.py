@@ -140,10 +140,12 @@ class Learner:
             self.progress.phase,
             min_epoch,
         )
-        token = self.session.liveliness().declare_token(self.keys.alive("learner", process_ident()))
         self.weights = LatestValue(self.session, self.keys.weights)
         self.evaluator = Evaluator(self.session, self.keys, cfg.eval_timeout_s)
         queryable = self.session.declare_queryable(self.keys.control, self.control.on_query, complete=True)
+        # The token last: whoever sees the learner alive (`d2sr switch`, `d2sr status`) finds its
+        # control queryable declared before it.
+        token = self.session.liveliness().declare_token(self.keys.alive("learner", process_ident()))
         try:
             self.feeder.start()
             self.publish_weights()

@@ -131,12 +131,20 @@ def query_one(session: zenoh.Session, key: str, payload: bytes | None = None, ti
     Raises TransportError with the error reply's text, or when nobody answers in time.
     """
     errors: list[str] = []
+    start = time.monotonic()
     for reply in session.get(key, payload=payload, timeout=timeout_s):
         if reply.ok is not None:
             return reply.ok.payload.to_bytes()
         errors.append(reply.err.payload.to_string())
     if errors:
         raise TransportError(f"{key}: {errors[0]}")
+    waited = time.monotonic() - start
+    if waited < timeout_s - 0.5:
+        # A query that no queryable matches ends at once, without a reply: not a slow service.
+        raise TransportError(
+            f"no answer on {key}: the query ended after {waited:.1f} s without a reply, so no service "
+            "answering it is reachable (yet), or none runs on this run"
+        )
     raise TransportError(f"no answer on {key} within {timeout_s:g} s (is the service running on this run?)")
 
 

@@ -619,3 +619,33 @@ def wait_for_queryable(session: zenoh.Session, key: str, timeout_s: float = 30.0
         wait_until(lambda: querier.matching_status.matching, timeout_s, f"a queryable on {key}", interval_s=0.01)
     finally:
         querier.undeclare()
+
+
+# -- d2sr commands as a user types them ------------------------------------------------------
+
+BIN = Path(sys.executable).parent
+TINY = """
+[learner]
+episodes_per_epoch = 2
+eval_episodes = 1
+batch_size = 32
+hidden_sizes = [32]
+[train]
+updates_per_episode = 6.25  # 4 sampled transitions per inserted one at batch 32
+[replay]
+min_size_to_sample = 100
+"""
+"""Settings of an experiment's runs that train in seconds (FetchReach, batch 32, 2-episode epochs)."""
+
+
+def run_d2sr(*args: str, timeout: float = 600, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """`d2sr ARGS` in a subprocess, output captured."""
+    return subprocess.run([str(BIN / "d2sr"), *args], capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def tiny_experiment_args(tmp_path: Path, *extra: str) -> list[str]:
+    """`d2sr experiment` options for a tiny FetchReach experiment in `tmp_path` (TINY settings)."""
+    settings = tmp_path / "tiny.toml"
+    settings.write_text(TINY)
+    return ["--env", "FetchReach-v4", "--epochs", "2", "--switch-epoch", "1", "--actors", "1",
+            "--runs-dir", str(tmp_path), "--config", str(settings), "--no-multicast", *extra]  # fmt: skip

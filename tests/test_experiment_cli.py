@@ -5,14 +5,17 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import re
 import subprocess
-import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 import yaml
+from support import run_d2sr as d2sr
+from support import tiny_experiment_args as tiny_args
 
 from d2sr.cli.experiment import EXPERIMENTS, ExperimentConfig, plan
 from d2sr.core.codec import parse
@@ -21,26 +24,10 @@ from d2sr.core.episode_log import read_episodes
 from d2sr.core.run_dir import episode_logs
 from d2sr.v1.episode_pb2 import Episode
 
-BIN = Path(sys.executable).parent
-TINY = """
-[learner]
-episodes_per_epoch = 2
-eval_episodes = 1
-batch_size = 32
-hidden_sizes = [32]
-[train]
-updates_per_episode = 6.25  # 4 sampled transitions per inserted one at batch 32
-[replay]
-min_size_to_sample = 100
-"""
 LINE = re.compile(
     r"^run=(?P<run>\S+) method=(?P<method>\S+) dense_reward=(?P<dense_reward>r[1-4]) noise=(?P<noise>\S+) "
     r"seed=(?P<seed>\d+) epochs=(?P<epochs>\d+)( branch_from=(?P<branch_from>\S+))?$"
 )
-
-
-def d2sr(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run([str(BIN / "d2sr"), *args], capture_output=True, text=True, timeout=timeout)
 
 
 def dry_run(*args: str) -> list[dict[str, str]]:
@@ -131,6 +118,7 @@ def test_plan_covers_every_variant_of_every_table() -> None:
         (["--resume", "runs/x"], "resumes and branches its runs itself"),
         (["--switch-epoch", "300"], "branching needs 0 < switch_epoch < epochs"),
         (["--seeds", "0"], "seeds must be > 0"),
+        (["--status", "--dry-run"], "--dry-run and --status: give one of them"),
     ],
 )
 def test_bad_arguments_fail_before_anything_starts(tmp_path: Path, args: list[str], message: str) -> None:
@@ -142,13 +130,6 @@ def test_bad_arguments_fail_before_anything_starts(tmp_path: Path, args: list[st
 def first_row(run_dir: Path) -> dict[str, str]:
     with open(run_dir / "metrics.csv", newline="") as f:
         return next(csv.DictReader(f))
-
-
-def tiny_args(tmp_path: Path, *extra: str) -> list[str]:
-    settings = tmp_path / "tiny.toml"
-    settings.write_text(TINY)
-    return ["--env", "FetchReach-v4", "--epochs", "2", "--switch-epoch", "1", "--actors", "1",
-            "--runs-dir", str(tmp_path), "--config", str(settings), "--no-multicast", *extra]  # fmt: skip
 
 
 @pytest.mark.slow
@@ -212,6 +193,90 @@ def test_submitit_local_executor_runs_the_slurm_path(tmp_path: Path) -> None:
         assert (root / f"{label}-s0" / "branch.json").is_file()
         assert first_row(root / f"{label}-s0")["epoch"] == "2"
     assert (root / "report.md").is_file() and (root / "submitit").is_dir()
+
+
+FAKE_SBATCH = """#!/bin/sh
+# sbatch as a cluster's would answer: keeps each submission script, prints increasing job ids.
+n=$(( $(cat "$FAKE_SLURM/next" 2>/dev/null || echo 100) + 1 ))
+echo "$n" > "$FAKE_SLURM/next"
+cp "$1" "$FAKE_SLURM/$n.sh"
+echo "Submitted batch job $n"
+"""
+
+
+def fake_slurm(tmp_path: Path) -> tuple[dict[str, str], Path]:
+    """A PATH with a fake sbatch, squeue (the jobs listed in <dir>/queue) and srun (never run:
+    submitit only looks for it), and the folder the submissions land in."""
+    bin_dir, jobs = tmp_path / "fake-bin", tmp_path / "fake-slurm"
+    bin_dir.mkdir()
+    jobs.mkdir()
+    scripts = {
+        "sbatch": FAKE_SBATCH,
+        "squeue": '#!/bin/sh\ncat "$FAKE_SLURM/queue" 2>/dev/null\n',
+        "srun": "#!/bin/sh\nexit 1\n",
+    }
+    for name, text in scripts.items():
+        (bin_dir / name).write_text(text)
+        (bin_dir / name).chmod(0o755)
+    env = {**os.environ, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}", "FAKE_SLURM": str(jobs)}
+    return env, jobs
+
+
+def dependencies(script: Path) -> list[str]:
+    return re.findall(r"^#SBATCH --dependency=(\S+)$", script.read_text(), re.MULTILINE)
+
+
+def test_slurm_submits_branches_after_their_prefix_and_returns_without_waiting(tmp_path: Path) -> None:
+    env, jobs = fake_slurm(tmp_path)
+    args = ["ablation", "--seeds", "1", "--launcher", "slurm", *tiny_args(tmp_path)]
+    started = time.monotonic()
+    out = d2sr("experiment", *args, env=env, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert time.monotonic() - started < 60  # nothing trained: the jobs are Slurm's now
+    root = tmp_path / "ablation"
+    submitted = dict(re.findall(r"^(\S+): submitted as job (\d+)", out.stdout, re.MULTILINE))
+    assert list(submitted) == ["prefix-s0", "d2s-s0", "d2s-recompute-s0", "d2s-reset-s0", "d2sr-s0"]
+    prefix = submitted["prefix-s0"]
+    assert sorted(p.name for p in jobs.glob("*.sh")) == sorted(f"{job}.sh" for job in submitted.values())
+    assert dependencies(jobs / f"{prefix}.sh") == []  # the prefix starts at once
+    for name, job in submitted.items():
+        script = (jobs / f"{job}.sh").read_text()
+        assert "d2sr-ablation" in script and "#SBATCH --cpus-per-task=8" in script
+        if name != "prefix-s0":  # each branch once the prefix's job has succeeded, cancelled if it fails
+            assert dependencies(jobs / f"{job}.sh") == [f"afterok:{prefix}"]
+            assert "#SBATCH --kill-on-invalid-dep=yes" in script
+        assert (root / ".plan" / f"{name}.job").read_text().strip() == job
+    assert not any((root / name).exists() for name in submitted)  # no run trained here
+    assert not (root / "report.md").exists() and "d2sr report" in out.stdout
+
+    # Again while Slurm still lists them: nothing is submitted twice.
+    (jobs / "queue").write_text("\n".join(submitted.values()) + "\n")
+    again = d2sr("experiment", *args, env=env, timeout=120)
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "submitted as job" not in again.stdout and again.stdout.count("still queued as job") == 5
+    # Only the prefix still queued (its branches cancelled): they go again, after the same prefix job.
+    (jobs / "queue").write_text(f"{prefix}\n")
+    third = d2sr("experiment", *args, env=env, timeout=120)
+    assert third.returncode == 0, third.stdout + third.stderr
+    resubmitted = dict(re.findall(r"^(\S+): submitted as job (\d+)", third.stdout, re.MULTILINE))
+    assert sorted(resubmitted) == sorted(set(submitted) - {"prefix-s0"})
+    assert all(dependencies(jobs / f"{job}.sh") == [f"afterok:{prefix}"] for job in resubmitted.values())
+
+    # What --status shows on the login node meanwhile: every run pending, with its job.
+    status = d2sr("experiment", *args, "--status", env=env, timeout=120)
+    assert status.returncode == 0, status.stderr
+    for name, job in {**submitted, **resubmitted}.items():
+        line = next(line for line in status.stdout.splitlines() if line.startswith(f"{name} "))
+        assert line.split()[1] == "pending" and line.endswith(f"slurm job {job}"), line
+
+
+def test_slurm_without_srun_is_refused_before_anything_is_submitted(tmp_path: Path) -> None:
+    env, jobs = fake_slurm(tmp_path)
+    (tmp_path / "fake-bin" / "srun").unlink()
+    env["PATH"] = str(tmp_path / "fake-bin")  # sbatch and squeue, no srun: not a Slurm node
+    out = d2sr("experiment", "ablation", "--seeds", "1", "--launcher", "slurm", *tiny_args(tmp_path), env=env)
+    assert out.returncode == 2 and 'error: --launcher slurm: Could not detect "srun"' in out.stderr, out.stderr
+    assert not list(jobs.iterdir()) and not (tmp_path / "ablation").exists()
 
 
 def test_an_existing_run_with_other_settings_is_refused_before_anything_starts(tmp_path: Path) -> None:

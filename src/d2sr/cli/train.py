@@ -360,7 +360,7 @@ def train(cfg: TrainConfig) -> int:
 def _lock(run_dir: Path) -> Any:
     """An exclusive lock on the run directory for this process's life (None if another holds
     it), so two commands never train into one run."""
-    handle = open(run_dir / ".lock", "a")  # noqa: SIM115 - held until the process exits
+    handle = open(run_dir / run_files.LOCK_FILE, "a")  # noqa: SIM115 - held until the process exits
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:

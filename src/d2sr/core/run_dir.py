@@ -28,6 +28,8 @@ BRANCH_FILE = "branch.json"
 EVALUATION_FILE = "evaluation.json"
 CHECKPOINT_FILE = "checkpoint.pt"
 EPISODE_LOG = "episodes.mcap"
+LOCK_FILE = ".lock"
+"""Held (flock) by the `d2sr train` that trains the run, for its life."""
 PROVENANCE = "provenance"
 """The config.yaml table of start records: a list, oldest first."""
 

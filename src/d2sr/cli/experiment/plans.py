@@ -1,0 +1,128 @@
+"""The experiments' tables (the paper's section VI) and the plan of one: its runs, the dense
+prefixes they branch from, in the order they start."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Literal
+
+from d2sr.core.methods import DENSE, method
+
+if TYPE_CHECKING:
+    from d2sr.cli.experiment.config import ExperimentConfig
+
+ExperimentName = Literal["baselines", "ablation", "dense-rewards", "noise", "adaptive", "push-120"]
+PAPER_NOISE = 0.01
+
+
+@dataclass(frozen=True)
+class Variant:
+    label: str
+    """Run directories are <label>-s<seed>; the figure groups by it."""
+    method: str
+    dense_reward: str = "r3"
+    noise: float = 0.0
+    switch_trigger: str = "epoch"
+    resets: int = 1
+    seeds: int | None = None
+    """At most this many seeds, the first ones (None: every seed of the experiment)."""
+
+
+@dataclass(frozen=True)
+class Experiment:
+    figure: str
+    """The paper's figure it reproduces."""
+    variants: tuple[Variant, ...]
+    by_seed: bool = False
+    """Plan seed after seed (its prefix, then its runs in variant order) instead of every prefix
+    first: each seed's runs are done, and its prefix's large files needed, within a few hours."""
+    prefix_alone: bool = False
+    """A prefix even where one variant alone would branch from it: two shorter runs survive a
+    stop better than one long one, and the prefix can serve variants added later."""
+
+
+EXPERIMENTS: dict[str, Experiment] = {
+    "baselines": Experiment("Fig. 2", (Variant("dense", "dense"), Variant("sparse", "sparse"), Variant("d2s", "d2s"), Variant("d2sr", "d2sr"))),
+    "ablation": Experiment("Fig. 3", (Variant("d2s", "d2s"), Variant("d2s-recompute", "d2s-recompute"), Variant("d2s-reset", "d2s-reset"), Variant("d2sr", "d2sr"))),
+    "dense-rewards": Experiment("Fig. 4", (*(Variant(f"d2sr-{r}", "d2sr", dense_reward=r) for r in ("r1", "r2", "r3", "r4")), Variant("sparse", "sparse"))),
+    # R_d^2, the paper's pick of the dense rewards; noise on states and rewards, and Dense without it.
+    "noise": Experiment("Fig. 5", (
+        Variant("dense", "dense", "r2", PAPER_NOISE), Variant("d2s", "d2s", "r2", PAPER_NOISE),
+        Variant("d2sr", "d2sr", "r2", PAPER_NOISE), Variant("no-noise", "dense", "r2", 0.0),
+    )),
+    # Beyond the paper: switch when the dense phase plateaus, and reset again when the sparse one does.
+    "adaptive": Experiment("beyond the paper", (
+        Variant("d2sr", "d2sr"), Variant("d2sr-plateau", "d2sr", switch_trigger="plateau"),
+        Variant("d2sr-plateau-resets", "d2sr", switch_trigger="plateau", resets=3), Variant("sparse", "sparse"),
+    )),
+    # The comparison that decides (docs/results.md, push-120): D2SR and Sparse on every seed,
+    # Dense and D2S on the first three, seed after seed.
+    "push-120": Experiment("Fig. 2 at the authors' single-process update rate", (
+        Variant("d2sr", "d2sr"), Variant("sparse", "sparse"), Variant("dense", "dense", seeds=3),
+        Variant("d2s", "d2s", seeds=3),
+    ), by_seed=True, prefix_alone=True),
+}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    name: str
+    method: str
+    dense_reward: str
+    noise: float
+    seed: int
+    epochs: int
+    branch_from: str | None = None
+    """Name of the prefix run (in the same folder) this run continues."""
+    switch_trigger: str = "epoch"
+    resets: int = 1
+
+    def line(self, root: Path) -> str:
+        text = (
+            f"run={root / self.name} method={self.method} dense_reward={self.dense_reward} noise={self.noise:g} "
+            f"seed={self.seed} epochs={self.epochs}"
+        )
+        if (self.switch_trigger, self.resets) != ("epoch", 1):
+            text += f" switch_trigger={self.switch_trigger} resets={self.resets}"
+        return text + (f" branch_from={root / self.branch_from}" if self.branch_from else "")
+
+
+def plan(cfg: ExperimentConfig) -> list[PlannedRun]:
+    """Every run of the experiment, prefixes first (or seed after seed, `Experiment.by_seed`);
+    a prefix only where two or more variants share it (one, with `prefix_alone`): the same
+    dense phase up to a fixed switch epoch (a plateau trigger's switch epoch is not known in
+    advance)."""
+    experiment = EXPERIMENTS[cfg.experiment]
+    prefixes: list[PlannedRun] = []
+    runs: list[PlannedRun] = []
+    by_seed: list[PlannedRun] = []
+    for index, seed in enumerate(range(cfg.seed, cfg.seed + cfg.seeds)):
+        variants = [v for v in experiment.variants if v.seeds is None or index < v.seeds]
+        seed_prefixes, seed_runs = len(prefixes), len(runs)
+        shared: dict[tuple[str, float], list[Variant]] = {}
+        for v in variants:
+            if method(v.method).initial_phase == DENSE and v.switch_trigger == "epoch":
+                shared.setdefault((v.dense_reward, v.noise), []).append(v)
+        fewest = 1 if experiment.prefix_alone else 2
+        branched = {key: members for key, members in shared.items() if len(members) >= fewest and not cfg.no_branch}
+        names = {key: _prefix_name(key, seed, several=len(branched) > 1) for key in branched}
+        for key, name in names.items():
+            prefixes.append(PlannedRun(name, "dense", key[0], key[1], seed, cfg.switch_epoch))
+        for v in variants:
+            shares = method(v.method).initial_phase == DENSE and v.switch_trigger == "epoch"
+            prefix = names.get((v.dense_reward, v.noise)) if shares else None
+            runs.append(
+                PlannedRun(
+                    f"{v.label}-s{seed}", v.method, v.dense_reward, v.noise, seed, cfg.epochs, prefix,
+                    v.switch_trigger, v.resets,
+                )
+            )  # fmt: skip
+        by_seed += prefixes[seed_prefixes:] + runs[seed_runs:]
+    return by_seed if experiment.by_seed else prefixes + runs
+
+
+def _prefix_name(key: tuple[str, float], seed: int, *, several: bool) -> str:
+    dense_reward, noise = key
+    detail = f"-{dense_reward}{f'-noise{noise:g}' if noise else ''}" if several else ""
+    return f"prefix{detail}-s{seed}"

@@ -1,0 +1,98 @@
+"""A planned run's settings, and how an existing run directory of its name differs from them.
+
+Finished runs are kept and stopped ones resumed by name, so a run made with other settings
+(another experiment's, an older protocol's) would otherwise slip into the comparison unnoticed:
+`reuse_conflicts` names each difference before anything starts."""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from d2sr.cli.experiment.config import ExperimentConfig
+from d2sr.cli.experiment.plans import PlannedRun
+from d2sr.cli.train import TrainConfig, service_configs
+from d2sr.core.config import ConfigError, read_file, resolve, to_dict
+from d2sr.core.run_dir import CONFIG_FILE, read_config
+
+EXPERIMENT_ONLY = {f.name for f in dataclasses.fields(ExperimentConfig)} - {
+    f.name for f in dataclasses.fields(TrainConfig)
+}
+"""Settings of the experiment itself, not of its runs."""
+NOT_IN_FILE = {"config", "profile", "resume", "hub", "branch_from", "run", "runs_dir"}
+
+
+def planned_settings(cfg: ExperimentConfig, run: PlannedRun, threads: int | None = None) -> dict[str, Any]:
+    """The run's settings file: the user's --config tables with this run's `train` table."""
+    data: dict[str, Any] = read_file(cfg.config) if cfg.config is not None else {}
+    if data and not any(isinstance(v, dict) for v in data.values()):
+        data = {"train": data}  # a flat file holds train settings
+    own = {k: v for k, v in to_dict(cfg).items() if k not in EXPERIMENT_ONLY | NOT_IN_FILE}
+    own.update(method=run.method, dense_reward=run.dense_reward, noise=run.noise, seed=run.seed, epochs=run.epochs)
+    own.update(switch_trigger=run.switch_trigger, resets=run.resets)
+    own["torch_threads"] = cfg.torch_threads or threads
+    data["train"] = {**(data.get("train") or {}), **own}
+    return data
+
+
+REUSE_IGNORES = NOT_IN_FILE - {"profile"} | {
+    "epochs", "torch_threads", "device", "log_level", "actors", "zenoh_config", "mode", "connect", "listen",
+    "no_multicast",
+}  # fmt: skip
+"""Settings a kept or resumed run may differ in from the plan: where, how long and on what it
+runs, not what it computes (a branch computes what its prefix would have)."""
+_TRAIN_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
+
+
+def resolved_settings(cfg: ExperimentConfig, run: PlannedRun) -> dict[str, dict[str, Any]]:
+    """The run's tables as `d2sr train` will resolve them (the command's settings over the
+    --config file's, over the profile's). ConfigError, naming the file, for a setting no
+    service has: found here, before any run starts, not when that run does."""
+    with tempfile.TemporaryDirectory() as tmp:
+        plan_file = Path(tmp) / f"{run.name}.yaml"
+        plan_file.write_text(yaml.safe_dump(planned_settings(cfg, run)))
+        try:
+            train = dataclasses.replace(
+                resolve(TrainConfig, profile=cfg.profile, config_file=plan_file),
+                run=run.name,
+                runs_dir=cfg.experiment_dir,
+            )
+            services = service_configs(train, resuming=False)
+        except ConfigError as err:
+            raise ConfigError(str(err).replace(str(plan_file), f"--config {cfg.config}")) from None
+    return {
+        "train": to_dict(train),
+        **{name: to_dict(getattr(services, name)) for name in ("replay", "learner", "actor")},
+    }
+
+
+def reuse_conflicts(cfg: ExperimentConfig, run: PlannedRun, resolved: dict[str, dict[str, Any]]) -> list[str]:
+    """How an existing run directory of this name differs from the run the experiment plans
+    ('table.setting: has X, planned Y'; none for a new run).
+
+    Compared: every `train` setting but REUSE_IGNORES, and each service setting the --config
+    file sets, as `d2sr train` resolves it (`resolved`: the run's resolved_settings)."""
+    run_dir = cfg.experiment_dir / run.name
+    if not (run_dir / CONFIG_FILE).is_file():
+        return []
+    stored = read_config(run_dir)
+    conflicts = []
+    for table, settings in planned_settings(cfg, run).items():
+        if table == "train":
+            wanted = {k: v for k, v in resolved["train"].items() if k not in REUSE_IGNORES}
+            have = {**_TRAIN_DEFAULTS, **(stored.get("train") or {})}  # a setting added later ran at its default
+        elif table in resolved and isinstance(settings, dict):
+            wanted = {k: resolved[table][k] for k in settings if k in resolved[table]}
+            have = stored.get(table) or {}
+        else:
+            continue  # e.g. a `common` table: spread over the services' tables when the run started
+        conflicts += [
+            f"{table}.{key}: has {have[key]!r}, planned {want!r}"
+            for key, want in wanted.items()
+            if key in have and have[key] != want
+        ]
+    return conflicts

@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 import yaml
 
-from d2sr.cli.plot import plot_curve, plot_run, plot_runs, read_run_curve
+from d2sr.cli.plot import plot_curve, plot_run, plot_runs
 from d2sr.cli.report import report
+from d2sr.core.run_dir import read_run_curve
 
 BIN = Path(sys.executable).parent
 FIXTURE = Path(__file__).parent / "fixtures" / "report" / "exp"

@@ -1,13 +1,12 @@
 """Learning curves: one run's curve.png, and the paper-style mean ± std over seeds per variant.
 
 A run may be a branch: its config.yaml's `train.branch_from` names the prefix run that trained
-the dense phase up to the switch, and its metrics.csv starts after it. `read_run_curve` joins
+the dense phase up to the switch, and its metrics.csv starts after it. `run_dir.read_run_curve` joins
 the two, so every figure and table sees a branch's whole curve from epoch 1.
 """
 
 from __future__ import annotations
 
-import csv
 import logging
 import re
 import warnings
@@ -27,64 +26,23 @@ from matplotlib.figure import Figure
 from d2sr.cli.args import positional
 from d2sr.core.config import ConfigError, ServiceConfig, parse_args
 from d2sr.core.methods import METHODS
-from d2sr.core.run_dir import CONFIG_FILE, METRICS_FILE, read_config
+from d2sr.core.run_dir import (
+    CONFIG_FILE,
+    METRICS_FILE,
+    Curve,
+    branch_source,
+    read_config,
+    read_curve,
+    read_run_curve,
+)
 
 log = logging.getLogger("d2sr.plot")
 
-REQUIRED_COLUMNS = ("epoch", "env_steps", "test_success", "switched")
 
 XAxis = Literal["epoch", "env_steps"]
 LabelBy = Literal["label", "method", "dense_reward", "noise"]
 
 _RUN_NAME = re.compile(r"^(?P<label>.+)-s(?P<seed>\d+)$")
-
-
-@dataclass
-class Curve:
-    epoch: np.ndarray
-    env_steps: np.ndarray
-    test_success: np.ndarray
-    switch_epoch: int | None
-    """First epoch trained in the sparse phase after a switch, if any."""
-    wall_time_s: np.ndarray | None = None
-    """Cumulative wall time per row (NaN where the CSV has none); None if built without it."""
-    prefix_rows: int = 0
-    """Leading rows that come from the prefix run a branch continues (0: not branched)."""
-    prefix: Path | None = None
-    """The prefix run directory those rows came from."""
-    trigger: tuple[str, ...] = ()
-    """Per row: why the run switched or reset at that epoch's end ('' if it did not; empty if the CSV has no column)."""
-
-    def resets_after(self) -> list[int]:
-        """Row indices at whose end a repeated reset (not the switch) happened."""
-        return [i for i, text in enumerate(self.trigger) if text.startswith("reset")]
-
-
-def _float(text: str | None) -> float:
-    """A CSV cell as a float; blank or missing cells are NaN (an epoch without a test)."""
-    return float(text) if text not in (None, "") else float("nan")
-
-
-def read_curve(metrics_csv: Path) -> Curve:
-    """The learner's metrics.csv as arrays; ValueError naming what is missing. Columns are read
-    by name, so columns added later are ignored and optional ones (wall_time_s) may be absent."""
-    with open(metrics_csv, newline="") as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        raise ValueError(f"{metrics_csv}: no epochs yet")
-    for column in REQUIRED_COLUMNS:
-        if column not in rows[0]:
-            raise ValueError(f"{metrics_csv}: no {column!r} column")
-    switched = [r["switched"].strip().lower() in ("1", "true") for r in rows]
-    first = next((int(r["epoch"]) for r, s in zip(rows, switched, strict=True) if s), None)
-    return Curve(
-        epoch=np.array([int(r["epoch"]) for r in rows]),
-        env_steps=np.array([float(r["env_steps"]) for r in rows]),
-        test_success=np.array([_float(r["test_success"]) for r in rows]),
-        switch_epoch=first,
-        wall_time_s=np.array([_float(r.get("wall_time_s")) for r in rows]),
-        trigger=tuple(r.get("trigger") or "" for r in rows),
-    )
 
 
 def run_label(run_dir: Path) -> str:
@@ -102,63 +60,6 @@ def group_order(name: str) -> tuple[int, str]:
     """Sort key of a group: the paper's methods in the method table's order, then the rest by name."""
     order = [m.paper_name for m in METHODS.values()]
     return (order.index(name), "") if name in order else (len(order), name)
-
-
-def branch_source(run_dir: Path) -> Path | None:
-    """The prefix run directory a branch continues (config.yaml's `train.branch_from`), or None.
-
-    The sibling of `run_dir` with the prefix's name comes first (experiments keep prefix and
-    branches side by side, and a copy of the folder, e.g. docs/results/<exp>/, must read its
-    own files), then the path as written. ValueError, naming the prefix, when neither exists.
-    """
-    train = read_config(run_dir).get("train") or {}
-    branch_from = train.get("branch_from")
-    if not branch_from:
-        return None
-    given = Path(branch_from)
-    sibling = Path(run_dir).parent / given.name
-    if sibling.is_dir():
-        return sibling
-    if given.is_dir():
-        return given
-    raise ValueError(f"{run_dir}: its prefix run {branch_from} (train.branch_from) is missing, nor is there {sibling}")
-
-
-def read_run_curve(run_dir: Path, _seen: frozenset[Path] = frozenset()) -> Curve:
-    """A run's metrics joined to its prefix's: for a branch, the prefix's rows with an epoch
-    before the branch's first, then the branch's own. ValueError naming a missing prefix."""
-    run_dir = Path(run_dir)
-    own = read_curve(run_dir / METRICS_FILE)
-    prefix_dir = branch_source(run_dir)
-    if prefix_dir is None:
-        return own
-    if prefix_dir.resolve() in _seen | {run_dir.resolve()}:
-        raise ValueError(f"{run_dir}: train.branch_from forms a cycle through {prefix_dir}")
-    if not (prefix_dir / METRICS_FILE).is_file():
-        raise ValueError(f"{run_dir}: its prefix run {prefix_dir} has no {METRICS_FILE}")
-    # A prefix may itself be a branch; its joined curve is what this branch continues.
-    prefix = read_run_curve(prefix_dir, _seen | {run_dir.resolve()})
-    keep = prefix.epoch < own.epoch[0]
-    n = int(keep.sum())
-    switch = prefix.switch_epoch if prefix.switch_epoch is not None and prefix.switch_epoch < own.epoch[0] else None
-    return Curve(
-        epoch=np.concatenate([prefix.epoch[keep], own.epoch]),
-        env_steps=np.concatenate([prefix.env_steps[keep], own.env_steps]),
-        test_success=np.concatenate([prefix.test_success[keep], own.test_success]),
-        switch_epoch=switch if switch is not None else own.switch_epoch,
-        wall_time_s=np.concatenate([_walls(prefix)[keep], _walls(own)]),
-        prefix_rows=n,
-        prefix=prefix_dir,
-        trigger=(*_triggers(prefix)[:n], *_triggers(own)),
-    )
-
-
-def _triggers(curve: Curve) -> tuple[str, ...]:
-    return curve.trigger if curve.trigger else ("",) * len(curve.epoch)
-
-
-def _walls(curve: Curve) -> np.ndarray:
-    return curve.wall_time_s if curve.wall_time_s is not None else np.full(len(curve.epoch), np.nan)
 
 
 def _save(fig: Figure, out: Path) -> None:

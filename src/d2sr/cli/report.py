@@ -21,20 +21,18 @@ import numpy as np
 
 from d2sr.cli.args import positional
 from d2sr.cli.plot import (
-    Curve,
     Reference,
     XAxis,
     display_name,
     group_order,
     plot_runs,
-    read_run_curve,
     run_label,
 )
 from d2sr.core import provenance
 from d2sr.core import run_dir as run_files
 from d2sr.core.config import ConfigError, ServiceConfig, parse_args
 from d2sr.core.logs import setup_logging
-from d2sr.core.run_dir import CONFIG_FILE, EVALUATION_FILE, METRICS_FILE, read_config
+from d2sr.core.run_dir import CONFIG_FILE, EVALUATION_FILE, METRICS_FILE, Curve, read_config, read_run_curve
 
 log = logging.getLogger("d2sr.report")
 

@@ -20,7 +20,7 @@ from typing import Any
 
 import zenoh
 
-from d2sr.cli.plot import plot_run, read_curve
+from d2sr.cli.plot import plot_run
 from d2sr.core import provenance
 from d2sr.core import run_dir as run_files
 from d2sr.core.codec import CodecError, parse
@@ -43,7 +43,7 @@ from d2sr.core.config import (
 from d2sr.core.keys import Keys
 from d2sr.core.logs import setup_logging
 from d2sr.core.methods import DENSE, method, phase_name
-from d2sr.core.run_dir import CONFIG_FILE, EPISODE_LOG, read_config
+from d2sr.core.run_dir import CONFIG_FILE, EPISODE_LOG, read_config, read_curve
 from d2sr.core.shutdown import child_env, stop_on_signals, stop_with_parent
 from d2sr.core.transport import LOCAL_HUB, TransportError, open_session, subscribe
 from d2sr.v1.learner_pb2 import LearnerMetrics

@@ -14,8 +14,7 @@ import yaml
 from d2sr.cli.experiment.config import ExperimentConfig
 from d2sr.cli.experiment.plans import PlannedRun
 from d2sr.cli.experiment.reuse import planned_settings
-from d2sr.cli.plot import Curve, read_run_curve
-from d2sr.core.run_dir import CONFIG_FILE, EVALUATION_FILE
+from d2sr.core.run_dir import CONFIG_FILE, EVALUATION_FILE, Curve, read_run_curve
 from d2sr.core.shutdown import child_env
 
 PLAN_DIR = ".plan"
@@ -30,7 +29,7 @@ def plan_file(root: Path, run: PlannedRun, suffix: str) -> Path:
 
 
 def run_curve(run_dir: Path) -> Curve | None:
-    """The run's metrics joined to its prefix's (plot.read_run_curve); None while it has no
+    """The run's metrics joined to its prefix's (run_dir.read_run_curve); None while it has no
     epoch, or when its files cannot be read."""
     try:
         return read_run_curve(run_dir)

@@ -44,11 +44,10 @@ from d2sr.cli.experiment.config import ExperimentConfig
 from d2sr.cli.experiment.plans import EXPERIMENTS, PlannedRun
 from d2sr.cli.experiment.runs import plan_file, run_curve
 from d2sr.cli.experiment.slurm import recorded_job
-from d2sr.cli.plot import Curve
 from d2sr.cli.report import read_evaluation
 from d2sr.core import provenance
 from d2sr.core import run_dir as run_files
-from d2sr.core.run_dir import LOCK_FILE
+from d2sr.core.run_dir import LOCK_FILE, Curve
 
 State = Literal["done", "running", "stopped", "failed", "pending"]
 STATES: tuple[State, ...] = ("done", "running", "stopped", "failed", "pending")

@@ -9,6 +9,7 @@ import threading
 
 import torch
 
+from d2sr.core import devices
 from d2sr.core.config import LearnerConfig, parse_args
 from d2sr.core.logs import setup_logging
 from d2sr.core.shutdown import stop_on_signals, stop_with_parent
@@ -24,8 +25,10 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
         stop = threading.Event()
         stop_on_signals(stop)
         stop_with_parent(stop, log)
-    if cfg.device == "cuda" and not torch.cuda.is_available():
-        log.error("--device cuda: no CUDA device is available")
+    try:
+        devices.resolve(cfg.device)
+    except devices.DeviceError as err:  # a config built in code, not through validate()
+        log.error("%s", err)
         return 2
     if cfg.torch_threads is not None:
         torch.set_num_threads(cfg.torch_threads)

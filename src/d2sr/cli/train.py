@@ -21,7 +21,7 @@ from typing import Any
 import zenoh
 
 from d2sr.cli.plot import plot_run
-from d2sr.core import provenance
+from d2sr.core import devices, provenance
 from d2sr.core import run_dir as run_files
 from d2sr.core.codec import CodecError, parse
 from d2sr.core.config import (
@@ -77,7 +77,7 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
     actors: int = 2
     """Env worker processes."""
     device: str = "cpu"
-    """Torch device of the learner: cpu or cuda."""
+    """Torch device of the learner: cpu, cuda, cuda:N or auto (a GPU if there is one)."""
     torch_threads: int | None = None
     """Learner torch threads (default: the cores less one for the actors and the replay, shared among parallel runs)."""
     branch_from: Path | None = None
@@ -95,14 +95,20 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
         self.validate_rate()
         if self.actors <= 0 or self.noise < 0:
             raise ConfigError("actors must be > 0 and noise >= 0")
-        if self.device not in ("cpu", "cuda"):
-            raise ConfigError(f"device must be cpu or cuda, got {self.device!r}")
+        try:  # here, not ten seconds later in the learner's log
+            self.device = self.check_device(self.device)
+        except devices.DeviceError as err:
+            raise ConfigError(str(err)) from None
         if self.resume is not None:
             self._keep_the_runs_prefix()
         if self.torch_threads is not None and self.torch_threads <= 0:
             raise ConfigError(f"torch_threads must be > 0, got {self.torch_threads}")
         if self.branch_from is not None:
             check_prefix(Path(self.branch_from), self)
+
+    def check_device(self, name: str) -> str:
+        """The device the learner will use, checked to exist on this machine (DeviceError)."""
+        return devices.resolve(name)
 
     @property
     def run_dir(self) -> Path:

@@ -21,6 +21,7 @@ from typing import Annotated, Any, ClassVar, Literal, TypeVar, get_type_hints
 import tyro
 import yaml
 
+from d2sr.core import devices
 from d2sr.core.envs import ENVS, UnknownEnvError, env_spec
 from d2sr.core.keys import KeyNameError, check_chunk
 from d2sr.core.methods import METHODS
@@ -52,8 +53,11 @@ PROFILES: dict[str, dict[str, dict[str, Any]]] = {
 
 
 def auto_profile(device: str) -> str:
-    """The profile `auto` stands for: the paper's batch 2048 on a GPU, the cpu profile otherwise."""
-    return "paper" if device == "cuda" else "cpu"
+    """The profile `auto` stands for: the paper's batch 2048 on a GPU (a `cuda` device, or
+    `auto` where there is one), the cpu profile otherwise."""
+    if device == "auto":
+        device = devices.resolve(device)
+    return "paper" if devices.is_cuda(device) else "cpu"
 
 
 SECTIONS = ("common", "replay", "actor", "learner", "train")
@@ -316,8 +320,8 @@ class LearnerConfig(ServiceConfig, MethodSettings, SwitchSettings):
 
     env: EnvId = "FetchPush-v4"
     """Gymnasium-Robotics Fetch env id (for shapes and evaluation)."""
-    device: Literal["cpu", "cuda"] = "cpu"
-    """Torch device of the networks."""
+    device: str = "cpu"
+    """Torch device of the networks: cpu, cuda, cuda:N or auto (a GPU if there is one)."""
     torch_threads: int | None = None
     """Torch CPU threads (default: OMP_NUM_THREADS, else a quarter of the cores, leaving the rest to actors and replay)."""
     seed: int = 0
@@ -380,11 +384,10 @@ class LearnerConfig(ServiceConfig, MethodSettings, SwitchSettings):
             raise ConfigError(f"torch_threads must be > 0, got {self.torch_threads}")
         if not self.hidden_sizes or min(self.hidden_sizes) <= 0:
             raise ConfigError(f"hidden_sizes must be positive widths, got {list(self.hidden_sizes)}")
-        if self.device == "cuda":
-            import torch
-
-            if not torch.cuda.is_available():
-                raise ConfigError("--device cuda: no CUDA device is available (torch.cuda.is_available() is False)")
+        try:
+            self.device = devices.resolve(self.device)
+        except devices.DeviceError as err:
+            raise ConfigError(str(err)) from None
 
     @property
     def run_dir(self) -> Path:

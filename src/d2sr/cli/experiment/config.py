@@ -9,6 +9,7 @@ from typing import Literal
 
 from d2sr.cli.experiment.plans import ExperimentName
 from d2sr.cli.train import TrainConfig
+from d2sr.core import devices
 from d2sr.core.config import ConfigError
 
 Launcher = Literal["local", "slurm", "submitit-local"]
@@ -62,6 +63,12 @@ class ExperimentConfig(TrainConfig):
     """Memory per job."""
     evaluate_episodes: int = 0
     """After each run finishes (prefixes aside), `d2sr evaluate RUN --episodes N --ship`: evaluation.json and policy.pt (0: none)."""
+    devices: tuple[str, ...] = ()
+    """Spread the runs' learners over these devices, round robin in launch order (e.g. cuda:0 cuda:1); default: --device for all."""
+
+    def check_device(self, name: str) -> str:
+        """Checked on this machine, unless the runs go to Slurm nodes (there: its syntax only)."""
+        return devices.check_name(name) if self.launcher == "slurm" else devices.resolve(name)
 
     def validate(self) -> None:
         if self.resume is not None or self.branch_from is not None:
@@ -77,6 +84,12 @@ class ExperimentConfig(TrainConfig):
             raise ConfigError(f"parallel must be > 0, got {self.parallel}")
         if self.evaluate_episodes < 0:
             raise ConfigError(f"evaluate_episodes must be >= 0, got {self.evaluate_episodes}")
+        if self.devices and self.launcher == "slurm":
+            raise ConfigError("--devices spreads runs over this machine's GPUs; a Slurm job has its own (--slurm-gpus)")
+        try:
+            self.devices = tuple(self.check_device(d) for d in self.devices)
+        except devices.DeviceError as err:
+            raise ConfigError(f"--devices: {err}") from None
         if self.slurm_time_min <= 0 or self.slurm_cpus <= 0 or self.slurm_gpus < 0 or self.slurm_mem_gb <= 0:
             raise ConfigError("slurm time, cpus and memory must be > 0 and gpus >= 0")
         if not self.no_branch and not 0 < self.switch_epoch < self.epochs:

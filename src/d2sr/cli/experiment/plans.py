@@ -3,10 +3,12 @@ prefixes they branch from, in the order they start."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
+from d2sr.core import devices
 from d2sr.core.methods import DENSE, method
 
 if TYPE_CHECKING:
@@ -77,6 +79,8 @@ class PlannedRun:
     """Name of the prefix run (in the same folder) this run continues."""
     switch_trigger: str = "epoch"
     resets: int = 1
+    device: str | None = None
+    """The learner's device when the experiment spreads its runs over --devices (None: --device)."""
 
     def line(self, root: Path) -> str:
         text = (
@@ -85,7 +89,8 @@ class PlannedRun:
         )
         if (self.switch_trigger, self.resets) != ("epoch", 1):
             text += f" switch_trigger={self.switch_trigger} resets={self.resets}"
-        return text + (f" branch_from={root / self.branch_from}" if self.branch_from else "")
+        text += f" branch_from={root / self.branch_from}" if self.branch_from else ""
+        return text + (f" device={self.device}" if self.device else "")
 
 
 def plan(cfg: ExperimentConfig) -> list[PlannedRun]:
@@ -119,7 +124,9 @@ def plan(cfg: ExperimentConfig) -> list[PlannedRun]:
                 )
             )  # fmt: skip
         by_seed += prefixes[seed_prefixes:] + runs[seed_runs:]
-    return by_seed if experiment.by_seed else prefixes + runs
+    ordered = by_seed if experiment.by_seed else prefixes + runs
+    # Round robin over --devices in launch order, so runs side by side land on different GPUs.
+    return [dataclasses.replace(r, device=devices.round_robin(cfg.devices, i)) for i, r in enumerate(ordered)]
 
 
 def _prefix_name(key: tuple[str, float], seed: int, *, several: bool) -> str:

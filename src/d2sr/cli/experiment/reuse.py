@@ -35,6 +35,8 @@ def planned_settings(cfg: ExperimentConfig, run: PlannedRun, threads: int | None
     own.update(method=run.method, dense_reward=run.dense_reward, noise=run.noise, seed=run.seed, epochs=run.epochs)
     own.update(switch_trigger=run.switch_trigger, resets=run.resets)
     own["torch_threads"] = cfg.torch_threads or threads
+    if run.device is not None:
+        own["device"] = run.device
     data["train"] = {**(data.get("train") or {}), **own}
     return data
 

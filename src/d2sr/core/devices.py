@@ -1,0 +1,54 @@
+"""Torch devices by name: `cpu`, `cuda` (the first GPU), `cuda:N`, and `auto` (a GPU if there is
+one, else the CPU), checked before anything starts so a missing GPU is said at once, not ten
+seconds later in a service's log."""
+
+from __future__ import annotations
+
+import re
+
+_CUDA = re.compile(r"^cuda(:(?P<index>\d+))?$")
+
+
+class DeviceError(ValueError):
+    pass
+
+
+def check_name(name: str) -> str:
+    """`name` if it is a device name d2sr takes (its syntax only); DeviceError otherwise."""
+    if name in ("cpu", "auto") or _CUDA.match(name):
+        return name
+    raise DeviceError(f"device must be cpu, cuda, cuda:N or auto, got {name!r}")
+
+
+def is_cuda(name: str) -> bool:
+    return _CUDA.match(name) is not None
+
+
+def _cuda_count() -> int:
+    import torch
+
+    return torch.cuda.device_count() if torch.cuda.is_available() else 0
+
+
+def resolve(name: str) -> str:
+    """The device to use: `auto` resolved, and a CUDA device checked to exist on this machine
+    (DeviceError naming what is missing)."""
+    check_name(name)
+    if name == "cpu":
+        return name
+    count = _cuda_count()
+    if name == "auto":
+        return "cuda" if count else "cpu"
+    match = _CUDA.match(name)
+    assert match is not None  # check_name accepted it
+    index = int(match["index"] or 0)
+    if count == 0:
+        raise DeviceError(f"--device {name}: no CUDA device is available here (torch.cuda.is_available() is False)")
+    if index >= count:
+        raise DeviceError(f"--device {name}: this machine has {count} CUDA device(s), cuda:0 to cuda:{count - 1}")
+    return name
+
+
+def round_robin(devices: tuple[str, ...], index: int) -> str | None:
+    """The device of the `index`-th run when runs are spread over `devices` (None: no list)."""
+    return devices[index % len(devices)] if devices else None

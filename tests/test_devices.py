@@ -1,0 +1,82 @@
+"""Devices by name (cpu, cuda, cuda:N, auto), checked before anything starts, and an experiment's
+runs spread over several GPUs: the assignment is tested without a GPU."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from support import run_d2sr
+
+from d2sr.cli.experiment import ExperimentConfig, plan
+from d2sr.core import devices
+from d2sr.core.config import parse_args
+
+
+@pytest.fixture
+def two_gpus(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(devices, "_cuda_count", lambda: 2)
+
+
+@pytest.mark.parametrize("name", ["cpu", "cuda", "cuda:0", "cuda:12", "auto"])
+def test_device_names_d2sr_takes(name: str) -> None:
+    assert devices.check_name(name) == name
+
+
+@pytest.mark.parametrize("name", ["gpu", "cuda:", "cuda:-1", "cuda:x", "CPU", "mps", ""])
+def test_other_names_are_refused_by_name(name: str) -> None:
+    with pytest.raises(devices.DeviceError, match="cpu, cuda, cuda:N or auto"):
+        devices.check_name(name)
+
+
+def test_resolving_on_this_machine() -> None:
+    assert devices.resolve("cpu") == "cpu"
+    if torch.cuda.is_available():
+        assert devices.resolve("auto") == "cuda"
+        return
+    assert devices.resolve("auto") == "cpu"
+    with pytest.raises(devices.DeviceError, match=r"--device cuda:1: no CUDA device is available here"):
+        devices.resolve("cuda:1")
+
+
+def test_resolving_with_two_gpus(two_gpus: None) -> None:
+    assert devices.resolve("auto") == "cuda" and devices.resolve("cuda:1") == "cuda:1"
+    with pytest.raises(devices.DeviceError, match=r"has 2 CUDA device\(s\), cuda:0 to cuda:1"):
+        devices.resolve("cuda:2")
+    from d2sr.core.config import auto_profile
+
+    assert auto_profile("cuda:1") == auto_profile("auto") == "paper" and auto_profile("cpu") == "cpu"
+
+
+def test_an_experiment_spreads_its_runs_round_robin_in_launch_order(two_gpus: None) -> None:
+    args = ["--experiment", "baselines", "--seeds", "2", "--profile", "cpu", "--devices", "cuda:0", "cuda:1"]
+    cfg = parse_args(ExperimentConfig, args, prog="t")
+    runs = plan(cfg)
+    assert [r.device for r in runs] == ["cuda:0", "cuda:1"] * (len(runs) // 2)
+    assert all(r.line(Path("root")).endswith(f" device={r.device}") for r in runs)
+    without = plan(parse_args(ExperimentConfig, args[:6], prog="t"))
+    assert all(r.device is None and "device=" not in r.line(Path("root")) for r in without)
+
+
+def test_the_planned_settings_carry_each_runs_device(two_gpus: None) -> None:
+    from d2sr.cli.experiment.reuse import planned_settings
+
+    cfg = parse_args(ExperimentConfig, ["--experiment", "ablation", "--seeds", "1", "--devices", "cuda:1"], prog="t")
+    assert {planned_settings(cfg, r)["train"]["device"] for r in plan(cfg)} == {"cuda:1"}
+
+
+def test_train_without_cuda_says_so_before_anything_starts(tmp_path: Path) -> None:
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    out = run_d2sr("train", "--device", "cuda", "--env", "FetchReach-v4", "--runs-dir", str(tmp_path), "--run", "r")
+    assert out.returncode == 2 and "--device cuda: no CUDA device is available here" in out.stderr, out.stderr
+    assert not (tmp_path / "r").exists()  # no run directory, no services
+
+
+def test_experiment_devices_are_checked_and_refused_with_slurm(tmp_path: Path) -> None:
+    if not torch.cuda.is_available():
+        out = run_d2sr("experiment", "baselines", "--devices", "cuda:0", "--runs-dir", str(tmp_path), "--dry-run")
+        assert out.returncode == 2 and "--devices: --device cuda:0: no CUDA device" in out.stderr, out.stderr
+    out = run_d2sr("experiment", "baselines", "--launcher", "slurm", "--devices", "cuda:0", "--dry-run")
+    assert out.returncode == 2 and "a Slurm job has its own (--slurm-gpus)" in out.stderr, out.stderr

@@ -638,6 +638,21 @@ min_size_to_sample = 100
 """Settings of an experiment's runs that train in seconds (FetchReach, batch 32, 2-episode epochs)."""
 
 
+SMALL_RUN = """
+[learner]
+episodes_per_epoch = 4
+eval_episodes = 2
+batch_size = 64
+hidden_sizes = [64, 64]
+weights_every = 10
+[train]
+updates_per_episode = 15.625  # 20 sampled transitions per inserted one at batch 64
+[replay]
+min_size_to_sample = 200
+"""
+"""Settings of a `d2sr train` run whose FetchReach epochs (4 episodes) take seconds."""
+
+
 def run_d2sr(*args: str, timeout: float = 600, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     """`d2sr ARGS` in a subprocess, output captured."""
     return subprocess.run([str(BIN / "d2sr"), *args], capture_output=True, text=True, timeout=timeout, env=env)

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import yaml
 import zenoh
-from support import REPO, ServiceProcess, control, proc_stats, replay_stats, wait_until
+from support import REPO, SMALL_RUN, ServiceProcess, control, proc_stats, replay_stats, wait_until
 
 from d2sr.actor.worker import worker_streams
 from d2sr.core import run_dir as run_files
@@ -30,18 +30,6 @@ from d2sr.core.seeding import Purpose, stream
 from d2sr.v1.episode_pb2 import Episode
 
 BIN = Path(sys.executable).parent
-SMALL = """
-[learner]
-episodes_per_epoch = 4
-eval_episodes = 2
-batch_size = 64
-hidden_sizes = [32, 32]
-weights_every = 10
-[train]
-updates_per_episode = 15.625
-[replay]
-min_size_to_sample = 200
-"""
 PREFIX_S0 = REPO / "docs" / "results" / "baselines" / "prefix-s0"
 
 
@@ -74,7 +62,7 @@ def episode_seeds(run_dir: Path) -> list[int]:
 @pytest.mark.slow
 def test_a_killed_train_takes_its_services_and_a_resume_trains_alone(tmp_path: Path) -> None:
     settings = tmp_path / "small.toml"
-    settings.write_text(SMALL)
+    settings.write_text(SMALL_RUN)
     run_dir = tmp_path / "reach"
     first = ["--env", "FetchReach-v4", "--profile", "cpu", "--actors", "2", "--no-multicast", "--epochs", "6",
              "--switch-epoch", "3", "--config", str(settings), "--run", "reach", "--runs-dir", str(tmp_path)]  # fmt: skip

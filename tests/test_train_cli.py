@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import yaml
 import zenoh
+from support import SMALL_RUN as SMALL
 from support import ServiceProcess, free_port, wait_until
 
 from d2sr.core import codec
@@ -21,18 +22,6 @@ from d2sr.core.transport import TransportError, query_one
 from d2sr.v1.replay_pb2 import ReplayStats
 
 BIN = Path(sys.executable).parent
-SMALL = """
-[learner]
-episodes_per_epoch = 4
-eval_episodes = 2
-batch_size = 64
-hidden_sizes = [64, 64]
-weights_every = 10
-[train]
-updates_per_episode = 15.625  # 20 sampled transitions per inserted one at batch 64
-[replay]
-min_size_to_sample = 200
-"""
 
 
 def train(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:

@@ -55,3 +55,13 @@ def test_switch_with_no_learner_gives_up_with_a_clear_message(connect_args: list
 def test_status_with_nothing_running_says_so(connect_args: list[str], run_name: str) -> None:
     result = run(str(BIN / "d2sr"), "status", "--run", run_name, "--timeout", "1", *connect_args)
     assert result.returncode == 1 and "no service alive" in result.stdout
+
+
+def test_version_is_the_one_version() -> None:
+    from importlib import metadata
+
+    import d2sr
+
+    out = subprocess.run([str(BIN / "d2sr"), "--version"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == f"d2sr {d2sr.__version__}"
+    assert metadata.version("d2sr") == d2sr.__version__  # the installed distribution's, from the same line

@@ -27,7 +27,7 @@ reset, run as Zenoh services (d2sr-replay, d2sr-learner, d2sr-actor).
 commands:
 {commands}
 
-`d2sr COMMAND --help` shows a command's options and examples.
+`d2sr COMMAND --help` shows a command's options and examples; `d2sr --version` the version.
 """
 
 
@@ -42,6 +42,11 @@ def cli(argv: list[str] | None = None) -> None:
     if not argv or argv[0] in ("-h", "--help"):
         print(USAGE.format(commands=listing))
         sys.exit(0 if argv else 2)
+    if argv[0] in ("-V", "--version"):
+        from d2sr import __version__
+
+        print(f"d2sr {__version__}")  # the one version: pyproject's, as the runs' provenance records it
+        sys.exit(0)
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
         print(f"d2sr: error: unknown command {name!r}; one of: {', '.join(COMMANDS)}", file=sys.stderr)

@@ -157,7 +157,7 @@ def versus(x_name: str, x: Sequence[float], y_name: str, y: Sequence[float]) -> 
         mean_difference=float(xs.mean() - ys.mean()),
         difference_ci=difference_ci,
         welch_p=welch_p,
-        permutation_p=permutation_p(xs, ys) if len(xs) and len(ys) else math.nan,
+        permutation_p=permutation_p(xs, ys) if len(xs) >= 2 and len(ys) >= 2 else math.nan,  # scipy's minimum
     )
 
 

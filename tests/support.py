@@ -14,7 +14,7 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -160,6 +160,38 @@ def proc_stats() -> dict[int, list[str]]:
 def group_members(pgid: int) -> list[int]:
     """Live (non-zombie) processes of a process group, from /proc."""
     return [pid for pid, fields in proc_stats().items() if int(fields[2]) == pgid]
+
+
+def descendants(pid: int) -> list[int]:
+    """Live processes started by `pid`, at any depth (in any session or group), from /proc."""
+    children: dict[int, list[int]] = {}
+    for child, fields in proc_stats().items():
+        children.setdefault(int(fields[1]), []).append(child)
+    found, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            found.append(child)
+            todo.append(child)
+    return found
+
+
+@contextlib.contextmanager
+def frozen(pid: int) -> Iterator[None]:
+    """`pid` and everything it started stopped (SIGSTOP) for the block, then continued: a still
+    picture of a live run for a check that would otherwise race it. Keep the block short (well
+    under Zenoh's 10 s lease)."""
+    stopped: list[int] = []
+    try:
+        while new := [p for p in [pid, *descendants(pid)] if p not in stopped]:  # until none spawns
+            for member in new:
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(member, signal.SIGSTOP)
+                stopped.append(member)
+        yield
+    finally:
+        for member in stopped:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(member, signal.SIGCONT)
 
 
 # -- queries to running services -----------------------------------------------------------

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from support import TINY, wait_until
+from support import TINY, frozen, wait_until
 from support import run_d2sr as d2sr
 from support import tiny_experiment_args as tiny_args
 
@@ -185,15 +185,24 @@ def status_of(args: list[str]) -> tuple[dict[str, dict[str, str]], str]:
     return table(out.stdout)
 
 
+def status_now(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[dict[str, dict[str, str]], str]:
+    """`status_of` in this process: a fraction of a second instead of a command's start."""
+    cfg = parse_args(ExperimentConfig, ["--experiment", *args], prog="t")
+    capsys.readouterr()
+    assert print_status(cfg, plan(cfg)) == 0
+    return table(capsys.readouterr().out)
+
+
 def commits_of(run_dir: Path) -> str:
     return ",".join(provenance.commits(run_files.starts(run_dir)))
 
 
 @pytest.mark.slow
-def test_status_of_a_real_experiment_while_it_runs_and_after_it_is_stopped(tmp_path: Path) -> None:
+def test_status_of_a_real_experiment_while_it_runs_and_after_it_is_stopped(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     args = ["ablation", "--seeds", "1", *tiny_args(tmp_path)]
-    # Epochs of 6 episodes, 4 of them the prefix's: long enough to be seen running by a status
-    # that takes seconds to start.
+    # Epochs of 6 episodes, 4 of them the prefix's: branches long enough to be caught mid-way by the stop.
     slower = tmp_path / "slower.toml"
     slower.write_text(TINY.replace("episodes_per_epoch = 2", "episodes_per_epoch = 6"))
     for flag, value in (("--epochs", "6"), ("--switch-epoch", "4"), ("--config", str(slower))):
@@ -215,9 +224,13 @@ def test_status_of_a_real_experiment_while_it_runs_and_after_it_is_stopped(tmp_p
         wait_until(
             lambda: metrics.is_file() and len(metrics.read_text().splitlines()) == 2, 240, "the prefix's epoch 1"
         )
-        rows, summary = status_of(args)
+        # The run stands still while status reads it: on a fast machine the prefix's other three
+        # epochs take less time than a status command's start.
+        with frozen(experiment.pid):
+            epochs = len(metrics.read_text().splitlines()) - 1
+            rows, summary = status_now(args, capsys)
         prefix = rows["prefix-s0"]
-        assert (prefix["state"], prefix["epoch"]) in (("running", "1/4"), ("running", "2/4")), prefix
+        assert epochs < 4 and (prefix["state"], prefix["epoch"]) == ("running", f"{epochs}/4"), prefix
         assert int(prefix["steps"].replace(",", "")) >= 300
         assert prefix["commit"] == commits_of(root / "prefix-s0") and prefix["eta"].startswith("0:")
         assert float(prefix["test"]) >= 0.0

@@ -314,5 +314,5 @@ def test_a_config_file_setting_no_service_has_fails_before_anything_starts(tmp_p
     bad = tmp_path / "bad.toml"
     bad.write_text("[replay]\nsample_ratio = 100.0\n")
     out = d2sr("experiment", "baselines", "--runs-dir", str(tmp_path), "--config", str(bad))
-    assert out.returncode == 2 and f"--config {bad}: unknown replay setting 'sample_ratio'" in out.stderr
+    assert out.returncode == 2 and f"error: {bad}: unknown replay setting 'sample_ratio'" in out.stderr, out.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.toml"]

@@ -35,14 +35,14 @@ def rows(run_dir: Path) -> list[dict[str, str]]:
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One short run: 3 epochs, switching at epoch 2, then resumed to 5 epochs."""
+    """One short run: 3 epochs, switching at epoch 2, two settings --set, then resumed to 5 epochs."""
     root = tmp_path_factory.mktemp("train")
     settings = root / "small.toml"
     settings.write_text(SMALL)
     hub = f"tcp/127.0.0.1:{free_port()}"
     common = ["--env", "FetchReach-v4", "--profile", "cpu", "--actors", "1", "--no-multicast", "--hub", hub]
     first = train(*common, "--config", str(settings), "--run", "reach", "--runs-dir", str(root), "--epochs", "3",
-                  "--switch-epoch", "2")  # fmt: skip
+                  "--switch-epoch", "2", "--set", "replay.her_k=2", "learner.hidden_sizes=[48,48]")  # fmt: skip
     run_dir = root / "reach"
     assert first.returncode == 0, first.stdout + first.stderr + _logs(run_dir)
     assert "done: 3 epochs" in first.stdout
@@ -66,6 +66,9 @@ def test_run_directory_holds_everything(trained: Path) -> None:
     config = yaml.safe_load((trained / "config.yaml").read_text())
     assert config["train"]["env"] == "FetchReach-v4" and config["learner"]["batch_size"] == 64
     assert config["replay"]["method"] == config["learner"]["method"] == "d2sr"
+    # --set values over the file's (hidden_sizes [64, 64]), resolved and kept by the resume
+    assert (config["replay"]["her_k"], config["learner"]["hidden_sizes"]) == (2, [48, 48])
+    assert config["train"]["overrides"] == ["replay.her_k=2", "learner.hidden_sizes=[48,48]"]
     assert (trained / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (trained / "checkpoint.pt").stat().st_size > 0
     assert any((trained / "tb").iterdir())

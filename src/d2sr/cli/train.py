@@ -16,8 +16,9 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
+import tyro
 import zenoh
 
 from d2sr.cli.plot import plot_run
@@ -36,6 +37,7 @@ from d2sr.core.config import (
     ServiceConfig,
     SwitchSettings,
     parse_args,
+    parse_overrides,
     resolve,
     settings_of,
     to_dict,
@@ -88,6 +90,11 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
     """Run directory to continue (its config is reused; flags given here override it)."""
     hub: str = LOCAL_HUB
     """Loopback endpoint of this process's hub session, which the services and `d2sr switch` connect to."""
+    overrides: Annotated[tuple[str, ...], tyro.conf.arg(name="set", metavar="TABLE.KEY=VALUE")] = ()
+    """Any service setting, e.g. --set learner.batch_size=512 replay.her_k=8: over the --config file, under this command's flags."""
+
+    def override_tables(self) -> dict[str, dict[str, Any]]:
+        return parse_overrides(self.overrides, {"train": type(self), **SERVICE_CLASSES})
 
     def validate(self) -> None:
         super().validate()
@@ -105,10 +112,16 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
             raise ConfigError(f"torch_threads must be > 0, got {self.torch_threads}")
         if self.branch_from is not None:
             check_prefix(Path(self.branch_from), self)
+        # The services' settings, overrides included, checked now rather than in their logs.
+        service_configs(self, resuming=self.resume is not None)
 
     def check_device(self, name: str) -> str:
         """The device the learner will use, checked to exist on this machine (DeviceError)."""
         return devices.resolve(name)
+
+    def check_service(self, service: ServiceConfig) -> None:
+        """Validate one service's resolved config here (ConfigError): the services run on this machine."""
+        service.validate()
 
     @property
     def run_dir(self) -> Path:
@@ -160,10 +173,28 @@ class Services:
     actor: ActorConfig
 
 
+SERVICE_CLASSES: dict[str, type[ServiceConfig]] = {
+    "replay": ReplayConfig,
+    "actor": ActorConfig,
+    "learner": LearnerConfig,
+}
+
+TRAIN_FLAGS = {
+    "updates_per_episode": "--updates-per-episode",
+    "n": "--actors",
+    "obs_noise": "--noise",
+    "reward_noise": "--noise",
+}
+"""Service settings that `d2sr train` gives from a flag of another name."""
+
+
 def service_configs(cfg: TrainConfig, *, resuming: bool, start: int = 0) -> Services:
-    """The three services' configs: profile and config file, then this command's settings.
-    `start`: how many times the run was started before (the streams of d2sr.core.seeding)."""
+    """The three services' configs: profile, config file and --set overrides, then this
+    command's settings, validated. `start`: how many times the run was started before (the
+    streams of d2sr.core.seeding). ConfigError for an override of a setting this command gives
+    (it would be lost) and for any bad setting, naming it."""
     run_dir = cfg.run_dir
+    overrides = cfg.override_tables()
     common: dict[str, Any] = {
         "run": cfg.run,
         "connect": (cfg.hub,),
@@ -176,9 +207,18 @@ def service_configs(cfg: TrainConfig, *, resuming: bool, start: int = 0) -> Serv
         "seed": cfg.seed,
     }
 
-    def build(cls: type, **own: Any) -> Any:
-        base = resolve(cls, profile=cfg.profile, config_file=cfg.config)
-        return dataclasses.replace(base, **common, **own, config=None)
+    def build(cls: type[ServiceConfig], **own: Any) -> Any:
+        section = cls.section
+        for name in sorted(overrides.get(section, {}).keys() & (common.keys() | own.keys())):
+            raise ConfigError(f"--set {section}.{name}: d2sr train gives it; {_given_by_train(cfg, section, name)}")
+        built = dataclasses.replace(
+            resolve(cls, profile=cfg.profile, config_file=cfg.config, overrides=overrides), **common, **own, config=None
+        )
+        try:
+            cfg.check_service(built)
+        except ConfigError as err:
+            raise ConfigError(f"{section}: {err}") from None
+        return built
 
     # A branch's replay starts with its prefix's episodes (each keeps its recorded phase).
     prefix_logs = sorted(Path(cfg.branch_from).glob("episodes*.mcap")) if cfg.branch_from else []
@@ -209,6 +249,14 @@ def service_configs(cfg: TrainConfig, *, resuming: bool, start: int = 0) -> Serv
         learner=learner,
         actor=build(ActorConfig, **streams, n=cfg.actors, obs_noise=cfg.noise),
     )
+
+
+def _given_by_train(cfg: TrainConfig, section: str, name: str) -> str:
+    """What to give instead of an override of a service setting `d2sr train` sets itself."""
+    if section == "replay" and name == "batch_size":
+        return "it is learner.batch_size's"
+    flag = TRAIN_FLAGS.get(name) or (f"--{name.replace('_', '-')}" if hasattr(cfg, name) else None)
+    return f"use {flag}" if flag else "it comes from the run (its directory, hub and start)"
 
 
 def write_run_config(cfg: TrainConfig, services: Services, start: int) -> Path:

@@ -1,8 +1,10 @@
 """One typed config per service, with the paper's defaults (docs/design.md §4) and a `cpu` profile.
 
 Precedence, lowest first: the dataclass defaults (the paper), the profile, the config file
-(TOML or YAML), the command line. A config file may be flat (keys of one service) or hold
-tables `common`, `replay`, `actor`, `learner`, `train`; unknown tables and keys are errors.
+(TOML or YAML), `--set TABLE.KEY=VALUE` overrides (`d2sr train`, `d2sr experiment`), the
+command's own flags. A config file may be flat (keys of one service) or hold tables `common`,
+`replay`, `actor`, `learner`, `train`; unknown tables and keys are errors, in a file and in
+`--set` alike.
 """
 
 from __future__ import annotations
@@ -93,6 +95,10 @@ class ServiceConfig:
     """Turn Zenoh multicast scouting off (tests, routed deployments); peers then need --connect."""
     log_level: LogLevel = "info"
     """Logging level."""
+
+    def override_tables(self) -> dict[str, dict[str, Any]]:
+        """Settings given as `--set` overrides, by table (a command that takes them says so)."""
+        return {}
 
     def validate(self) -> None:
         """Raise ConfigError naming the first bad setting."""
@@ -519,8 +525,16 @@ def _convert(value: Any, hint: Any, where: str) -> Any:
     raise ConfigError(f"{where}: unsupported setting type {hint}")
 
 
-def resolve(cls: type[C], *, profile: str = "paper", config_file: Path | None = None, section: str | None = None) -> C:
-    """Defaults, then the profile, then the config file, for one service config class."""
+def resolve(
+    cls: type[C],
+    *,
+    profile: str = "paper",
+    config_file: Path | None = None,
+    section: str | None = None,
+    overrides: Mapping[str, Mapping[str, Any]] | None = None,
+) -> C:
+    """Defaults, then the profile, then the config file, then `overrides` (parse_overrides'
+    tables), for one service config class."""
     section = section or cls.section
     cfg = cls(profile=profile)  # type: ignore[arg-type]
     cfg = apply(cfg, PROFILES[profile].get(section, {}), f"profile {profile!r}")
@@ -529,7 +543,64 @@ def resolve(cls: type[C], *, profile: str = "paper", config_file: Path | None = 
         values = section_of(read_file(config_file), section, fields, str(config_file))
         values = {k: v for k, v in values.items() if k.replace("-", "_") not in ("profile", "config")}
         cfg = apply(cfg, values, str(config_file))
+    if overrides and overrides.get(section):
+        cfg = apply(cfg, overrides[section], "--set")
     return dataclasses.replace(cfg, config=config_file)
+
+
+OVERRIDE_TABLES = ("train", "replay", "actor", "learner")
+NOT_OVERRIDABLE = ("config", "profile", "overrides")
+"""Settings a `--set` cannot give: the file and profile are read before the overrides, and an
+override does not override overrides."""
+
+
+def parse_overrides(items: Sequence[str], classes: Mapping[str, type]) -> dict[str, dict[str, Any]]:
+    """`TABLE.KEY=VALUE` items as typed tables, each value read as its setting's type (a list
+    as `[a, b]` or `a,b`; `null` for none). `classes`: each table's config class. ConfigError
+    naming the item for a malformed one, an unknown table or key, or a bad value."""
+    tables: dict[str, dict[str, Any]] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        table, dot, name = key.strip().partition(".")
+        name = name.replace("-", "_")
+        if not sep or not dot or not table or not name:
+            raise ConfigError(f"--set {item!r}: expected TABLE.KEY=VALUE, e.g. learner.batch_size=512")
+        if table not in classes:
+            raise ConfigError(f"--set {item!r}: unknown table {table!r}; expected one of {list(classes)}")
+        hints = get_type_hints(classes[table])
+        known = sorted(f.name for f in dataclasses.fields(classes[table]) if f.name not in NOT_OVERRIDABLE)
+        if name not in known:
+            raise ConfigError(f"--set {item!r}: unknown {table} setting {name!r}; known: {', '.join(known)}")
+        if name in tables.get(table, {}):
+            raise ConfigError(f"--set {item!r}: {table}.{name} is given twice")
+        where = f"--set {table}.{name}"
+        tables.setdefault(table, {})[name] = _convert(_from_text(text.strip(), hints[name], where), hints[name], where)
+    return tables
+
+
+def _from_text(text: str, hint: Any, where: str) -> Any:
+    """A command-line value as the plain data a config file would hold for a setting of type `hint`."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if text.lower() in ("null", "none", "~") and type(None) in args:
+            return None
+        return _from_text(text, next(a for a in args if a is not type(None)), where)
+    if origin is tuple:
+        inner = text[1:-1] if text.startswith("[") and text.endswith("]") else text
+        return [_from_text(part.strip(), args[0], where) for part in inner.split(",") if part.strip()]
+    if hint is bool:
+        words = {"true": True, "yes": True, "1": True, "false": False, "no": False, "0": False}
+        if text.lower() not in words:
+            raise ConfigError(f"{where}: expected true or false, got {text!r}")
+        return words[text.lower()]
+    for number in (int, float):
+        if hint is number:
+            try:
+                return number(text)
+            except ValueError:
+                kind = "an integer" if number is int else "a number"
+                raise ConfigError(f"{where}: expected {kind}, got {text!r}") from None
+    return text  # str, Path, a Literal's choices: _convert checks them
 
 
 def parse_args(cls: type[C], argv: Sequence[str] | None = None, *, prog: str, description: str | None = None) -> C:
@@ -543,7 +614,7 @@ def parse_args(cls: type[C], argv: Sequence[str] | None = None, *, prog: str, de
     if profile == "auto":
         profile = auto_profile(str(getattr(first, "device", "cpu")))
     try:
-        defaults = resolve(cls, profile=profile, config_file=first.config)
+        defaults = resolve(cls, profile=profile, config_file=first.config, overrides=first.override_tables())
         cfg = tyro.cli(cls, default=defaults, args=argv, prog=prog, description=description)
         cfg = dataclasses.replace(cfg, profile=profile)  # an explicit `--profile auto` too: the one it stands for
         cfg.validate()
@@ -553,17 +624,18 @@ def parse_args(cls: type[C], argv: Sequence[str] | None = None, *, prog: str, de
     return cfg
 
 
+def plain(value: Any) -> Any:
+    """A setting's value as a config file holds it (paths as strings, tuples as lists)."""
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, tuple | list):
+        return [plain(v) for v in value]
+    return value
+
+
 def to_dict(cfg: ServiceConfig) -> dict[str, Any]:
     """Plain data (for the resolved config file of a run)."""
-    out: dict[str, Any] = {}
-    for f in dataclasses.fields(cfg):
-        value = getattr(cfg, f.name)
-        if isinstance(value, Path):
-            value = str(value)
-        elif isinstance(value, tuple):
-            value = [str(v) if isinstance(v, Path) else v for v in value]
-        out[f.name] = value
-    return out
+    return {f.name: plain(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
 
 
 __all__ = [
@@ -579,6 +651,7 @@ __all__ = [
     "ServiceConfig",
     "apply",
     "parse_args",
+    "parse_overrides",
     "read_file",
     "resolve",
     "to_dict",

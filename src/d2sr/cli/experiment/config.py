@@ -3,16 +3,40 @@ every other `d2sr train` setting passes through to each run."""
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Any, Literal
+
+import tyro
 
 from d2sr.cli.experiment.plans import ExperimentName
-from d2sr.cli.train import TrainConfig
+from d2sr.cli.train import SERVICE_CLASSES, TrainConfig, service_configs
 from d2sr.core import devices
-from d2sr.core.config import ConfigError
+from d2sr.core.config import ConfigError, LearnerConfig, ServiceConfig, parse_overrides
 
 Launcher = Literal["local", "slurm", "submitit-local"]
+
+PLANNED_PER_RUN = ("run", "method", "dense_reward", "noise", "switch_trigger", "resets")
+"""`d2sr train` settings the plan gives each run: refused as the experiment's own."""
+PLANNED = (*PLANNED_PER_RUN, "seed", "epochs", "switch_epoch")
+"""Settings the plan is made from: not for --sweep (a prefix is as long as the switch epoch)."""
+_TRAIN_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+
+
+def split_values(text: str) -> list[str]:
+    """`a,b,[c,d]` as ['a', 'b', '[c,d]']: commas inside brackets belong to a list value."""
+    values, depth, current = [], 0, ""
+    for char in text:
+        depth += {"[": 1, "]": -1}.get(char, 0)
+        if char == "," and depth == 0:
+            values.append(current.strip())
+            current = ""
+        else:
+            current += char
+    values.append(current.strip())
+    return [v for v in values if v]
 
 
 @dataclass
@@ -65,17 +89,67 @@ class ExperimentConfig(TrainConfig):
     """After each run finishes (prefixes aside), `d2sr evaluate RUN --episodes N --ship`: evaluation.json and policy.pt (0: none)."""
     devices: tuple[str, ...] = ()
     """Spread the runs' learners over these devices, round robin in launch order (e.g. cuda:0 cuda:1); default: --device for all."""
+    sweep: Annotated[tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="TABLE.KEY=V1,V2")] = ()
+    """Cross the plan with a grid, one --sweep per setting, e.g. --sweep learner.polyak=0.95,0.99 --sweep learner.batch_size=256,512; run names carry the values."""
+
+    def sweep_axes(self) -> list[list[str]]:
+        """Each --sweep as its `TABLE.KEY=VALUE` settings, in order. ConfigError naming a bad one."""
+        axes: list[list[str]] = []
+        swept: set[str] = set()
+        given = {item.partition("=")[0].strip() for item in self.overrides}
+        for item in self.sweep:
+            key, sep, text = (part.strip() for part in item.partition("="))
+            values = split_values(text)
+            if not sep or not values:
+                raise ConfigError(f"--sweep {item!r}: expected TABLE.KEY=V1,V2,..., e.g. learner.polyak=0.95,0.99")
+            if key in swept or key in given:
+                raise ConfigError(f"--sweep {item!r}: {key} is " + ("swept twice" if key in swept else "also --set"))
+            table, _, name = key.partition(".")
+            if table == "train" and name.replace("-", "_") in PLANNED:
+                raise ConfigError(f"--sweep {item!r}: the plan itself sets {name} (its variants, seeds and switch)")
+            settings = [f"{key}={value}" for value in values]
+            typed = [next(iter(t.values())) for s in settings for t in self.parse(s).values()]
+            if len({repr(v) for v in typed}) < len(typed):
+                raise ConfigError(f"--sweep {item!r}: a value is given twice")
+            swept.add(key)
+            axes.append(settings)
+        return axes
+
+    def grid(self) -> list[tuple[str, ...]]:
+        """Every combination of the swept values (one empty point without --sweep)."""
+        return list(itertools.product(*self.sweep_axes()))
+
+    def parse(self, *items: str) -> dict[str, dict[str, Any]]:
+        """`TABLE.KEY=VALUE` items as typed tables, checked as --set's are."""
+        return parse_overrides(items, {"train": type(self), **SERVICE_CLASSES})
 
     def check_device(self, name: str) -> str:
         """Checked on this machine, unless the runs go to Slurm nodes (there: its syntax only)."""
         return devices.check_name(name) if self.launcher == "slurm" else devices.resolve(name)
+
+    def check_service(self, service: ServiceConfig) -> None:
+        """As d2sr train, but a Slurm node's learner device is checked there, not on this login node."""
+        if self.launcher == "slurm" and isinstance(service, LearnerConfig):
+            service = dataclasses.replace(service, device="cpu")
+        service.validate()
 
     def validate(self) -> None:
         if self.resume is not None or self.branch_from is not None:
             raise ConfigError(
                 "an experiment resumes and branches its runs itself: --resume and --branch-from are d2sr train's"
             )
+        for name in PLANNED_PER_RUN:  # from a flag, the --config file or --set: each would be lost
+            if getattr(self, name) != _TRAIN_DEFAULTS[name]:
+                flag = f"--{name.replace('_', '-')} {getattr(self, name)}"
+                what = "names each run (place them with --root)" if name == "run" else f"gives each run its {name}"
+                raise ConfigError(f"{flag}: the experiment {what} from its plan (see --dry-run); leave it out")
         super().validate()
+        for point in self.grid():  # every grid point's services, checked as d2sr train will
+            try:
+                service_configs(dataclasses.replace(self, overrides=(*self.overrides, *point)), resuming=False)
+            except ConfigError as err:
+                swept = next((i.partition("=")[0] for i in point if f"--set {i.partition('=')[0]}" in str(err)), None)
+                raise (ConfigError(str(err).replace("--set", "--sweep", 1)) if swept else err) from None
         if self.dry_run and self.status:
             raise ConfigError("--dry-run and --status: give one of them")
         if self.seeds <= 0:

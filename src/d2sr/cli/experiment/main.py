@@ -27,6 +27,11 @@ def run_experiment(cfg: ExperimentConfig) -> int:
     if cfg.status:
         return print_status(cfg, runs)
     if cfg.dry_run:
+        if cfg.sweep:
+            axes = " x ".join(
+                f"{a[0].partition('=')[0]}={','.join(s.partition('=')[2] for s in a)}" for a in cfg.sweep_axes()
+            )
+            print(f"grid: {axes}: {len(cfg.grid())} points")
         for run in runs:
             print(run.line(root))
     try:

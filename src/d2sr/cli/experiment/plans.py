@@ -4,6 +4,7 @@ prefixes they branch from, in the order they start."""
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
@@ -81,6 +82,8 @@ class PlannedRun:
     resets: int = 1
     device: str | None = None
     """The learner's device when the experiment spreads its runs over --devices (None: --device)."""
+    settings: tuple[str, ...] = ()
+    """Its grid point of the experiment's --sweep: `TABLE.KEY=VALUE` settings over --set's."""
 
     def line(self, root: Path) -> str:
         text = (
@@ -90,6 +93,7 @@ class PlannedRun:
         if (self.switch_trigger, self.resets) != ("epoch", 1):
             text += f" switch_trigger={self.switch_trigger} resets={self.resets}"
         text += f" branch_from={root / self.branch_from}" if self.branch_from else ""
+        text += f" set={','.join(self.settings)}" if self.settings else ""
         return text + (f" device={self.device}" if self.device else "")
 
 
@@ -98,6 +102,26 @@ def plan(cfg: ExperimentConfig) -> list[PlannedRun]:
     a prefix only where two or more variants share it (one, with `prefix_alone`): the same
     dense phase up to a fixed switch epoch (a plateau trigger's switch epoch is not known in
     advance)."""
+    grid = cfg.grid()
+    ordered = [run for point in grid for run in _plan_point(cfg, point, grid_name(point))]
+    # Round robin over --devices in launch order, so runs side by side land on different GPUs.
+    return [dataclasses.replace(r, device=devices.round_robin(cfg.devices, i)) for i, r in enumerate(ordered)]
+
+
+def grid_name(point: tuple[str, ...]) -> str:
+    """The name part of a grid point, `-polyak0.95-hidden_sizes64x64` ('' without a sweep): run
+    names carry their swept values. (No two tables share a setting --sweep may take: the ones
+    they share are d2sr train's.)"""
+    parts = []
+    for item in point:
+        key, _, value = item.partition("=")
+        value = value.strip().strip("[]").replace(",", "x").replace(" ", "")
+        parts.append(f"-{key.partition('.')[2]}{re.sub(r'[^A-Za-z0-9._+-]', '_', value)}")
+    return "".join(parts)
+
+
+def _plan_point(cfg: ExperimentConfig, point: tuple[str, ...], suffix: str) -> list[PlannedRun]:
+    """The plan at one grid point: its runs named <label><suffix>-s<seed>, prefixes its own."""
     experiment = EXPERIMENTS[cfg.experiment]
     prefixes: list[PlannedRun] = []
     runs: list[PlannedRun] = []
@@ -111,25 +135,23 @@ def plan(cfg: ExperimentConfig) -> list[PlannedRun]:
                 shared.setdefault((v.dense_reward, v.noise), []).append(v)
         fewest = 1 if experiment.prefix_alone else 2
         branched = {key: members for key, members in shared.items() if len(members) >= fewest and not cfg.no_branch}
-        names = {key: _prefix_name(key, seed, several=len(branched) > 1) for key in branched}
+        names = {key: _prefix_name(key, seed, suffix, several=len(branched) > 1) for key in branched}
         for key, name in names.items():
-            prefixes.append(PlannedRun(name, "dense", key[0], key[1], seed, cfg.switch_epoch))
+            prefixes.append(PlannedRun(name, "dense", key[0], key[1], seed, cfg.switch_epoch, settings=point))
         for v in variants:
             shares = method(v.method).initial_phase == DENSE and v.switch_trigger == "epoch"
             prefix = names.get((v.dense_reward, v.noise)) if shares else None
             runs.append(
                 PlannedRun(
-                    f"{v.label}-s{seed}", v.method, v.dense_reward, v.noise, seed, cfg.epochs, prefix,
-                    v.switch_trigger, v.resets,
+                    f"{v.label}{suffix}-s{seed}", v.method, v.dense_reward, v.noise, seed, cfg.epochs, prefix,
+                    v.switch_trigger, v.resets, settings=point,
                 )
             )  # fmt: skip
         by_seed += prefixes[seed_prefixes:] + runs[seed_runs:]
-    ordered = by_seed if experiment.by_seed else prefixes + runs
-    # Round robin over --devices in launch order, so runs side by side land on different GPUs.
-    return [dataclasses.replace(r, device=devices.round_robin(cfg.devices, i)) for i, r in enumerate(ordered)]
+    return by_seed if experiment.by_seed else prefixes + runs
 
 
-def _prefix_name(key: tuple[str, float], seed: int, *, several: bool) -> str:
+def _prefix_name(key: tuple[str, float], seed: int, suffix: str, *, several: bool) -> str:
     dense_reward, noise = key
     detail = f"-{dense_reward}{f'-noise{noise:g}' if noise else ''}" if several else ""
-    return f"prefix{detail}-s{seed}"
+    return f"prefix{detail}{suffix}-s{seed}"

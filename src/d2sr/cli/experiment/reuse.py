@@ -16,24 +16,30 @@ import yaml
 from d2sr.cli.experiment.config import ExperimentConfig
 from d2sr.cli.experiment.plans import PlannedRun
 from d2sr.cli.train import TrainConfig, service_configs
-from d2sr.core.config import ConfigError, read_file, resolve, to_dict
+from d2sr.core.config import ConfigError, plain, read_file, resolve, to_dict
 from d2sr.core.run_dir import CONFIG_FILE, read_config
 
 EXPERIMENT_ONLY = {f.name for f in dataclasses.fields(ExperimentConfig)} - {
     f.name for f in dataclasses.fields(TrainConfig)
 }
 """Settings of the experiment itself, not of its runs."""
-NOT_IN_FILE = {"config", "profile", "resume", "hub", "branch_from", "run", "runs_dir"}
+NOT_IN_FILE = {"config", "profile", "resume", "hub", "branch_from", "run", "runs_dir", "overrides"}
 
 
 def planned_settings(cfg: ExperimentConfig, run: PlannedRun, threads: int | None = None) -> dict[str, Any]:
-    """The run's settings file: the user's --config tables with this run's `train` table."""
+    """The run's settings file: the user's --config tables, the --set overrides and the run's
+    --sweep values over them, and this run's `train` table (the experiment's own settings)."""
     data: dict[str, Any] = read_file(cfg.config) if cfg.config is not None else {}
     if data and not any(isinstance(v, dict) for v in data.values()):
         data = {"train": data}  # a flat file holds train settings
+    overrides = cfg.parse(*cfg.overrides, *run.settings)  # the run's grid point over --set
+    for table, values in overrides.items():
+        if table != "train":
+            data[table] = {**(data.get(table) or {}), **{k: plain(v) for k, v in values.items()}}
     own = {k: v for k, v in to_dict(cfg).items() if k not in EXPERIMENT_ONLY | NOT_IN_FILE}
     own.update(method=run.method, dense_reward=run.dense_reward, noise=run.noise, seed=run.seed, epochs=run.epochs)
     own.update(switch_trigger=run.switch_trigger, resets=run.resets)
+    own.update({k: plain(v) for k, v in overrides.get("train", {}).items()})  # swept train settings
     own["torch_threads"] = cfg.torch_threads or threads
     if run.device is not None:
         own["device"] = run.device

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import ServiceProcess, actor_status, control, replay_stats, wait_until
+from support import ServiceProcess, actor_status, control, replay_stats, wait_for_queryable, wait_until
 
 from d2sr.core import codec
 from d2sr.core.episode_log import read_episodes
@@ -118,6 +118,7 @@ def test_actor_kill9_then_replay_kill9_and_reload_during_a_run(
     learner.wait_for_log("learner ready", 90)
     actor.wait_for_log("actor ready", 60)
     pids = [int(p) for p in re.search(r"pids=([\d,]+)", actor.log()).group(1).split(",")]  # type: ignore[union-attr]
+    wait_for_queryable(hub, Keys(run_name).control)  # "ready" is logged before the hub can route to it
     wait_until(lambda: updates(hub, run_name) > 20, 90, "training on the actors' episodes")
 
     # 1. kill -9 of a worker mid-episode.
@@ -142,7 +143,8 @@ def test_actor_kill9_then_replay_kill9_and_reload_during_a_run(
 
     # 2. kill -9 of the recording replay; restart it with --load.
     safe, t_safe = replay_stats(hub, run_name).inserted_episodes, time.time()
-    time.sleep(1.2)
+    # Flushed within 0.5 s on the replay's tick, later on a loaded machine: wait for them on disk.
+    wait_until(lambda: len(logged(log_path)) >= safe, 30, f"{safe} episodes in {log_path.name}", interval_s=0.2)
     at_kill, t_kill = replay_stats(hub, run_name).inserted_episodes, time.time()
     replay.kill()
     time.sleep(2.0)
@@ -194,6 +196,7 @@ def test_learner_kill9_then_resume_stays_switched_without_a_second_reset(
         "d2sr.actor.main", *("--run", run_name, "--env", ENV, "--n", "1", "--id-prefix", "g"), *connect_args
     )
     learner.wait_for_log("learner ready", 90)
+    wait_for_queryable(hub, Keys(run_name).control)  # "ready" is logged before the hub can route to it
     wait_until(lambda: control(hub, run_name, "status").epoch >= 1, 120, "a first epoch (and its checkpoint)")
     reply = control(hub, run_name, "switch")
     assert reply.ok and reply.reset_done and reply.phase == SPARSE
@@ -208,6 +211,7 @@ def test_learner_kill9_then_resume_stays_switched_without_a_second_reset(
         "d2sr.learner.main", "--run", run_name, *LEARNER_ARGS, "--out-dir", str(out), "--resume", *connect_args
     )
     resumed.wait_for_log("learner ready", 90)
+    wait_for_queryable(hub, Keys(run_name).control)  # the new learner's queryable, once the hub knows it
     assert "(resumed)" in resumed.log()
     status = control(hub, run_name, "status")
     assert status.ok and status.switched and status.phase == SPARSE and status.reset_done

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import REPO, ServiceProcess, free_port, replay_stats, wait_until
+from support import REPO, ServiceProcess, free_port, replay_stats, wait_for_queryable, wait_until
 
 from d2sr.core.keys import Keys
 from d2sr.core.transport import query_one
@@ -101,6 +101,7 @@ def test_eight_publishers_at_full_rate_lose_nothing_in_bounded_memory(
     )
     replay.wait_for_log("replay ready", 60)
     rss_ready = rss_bytes(replay.pid)
+    wait_for_queryable(hub, Keys(run_name).replay_stats)  # "ready" is logged before the hub can route to it
     empty = replay_stats(hub, run_name, timeout_s=30)
     storage_bytes = int(empty.capacity_transitions * empty.bytes_per_transition)
 

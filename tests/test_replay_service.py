@@ -23,6 +23,7 @@ from support import (
     publish_from_process,
     random_arrays,
     replay_stats,
+    wait_for_queryable,
     wait_until,
 )
 
@@ -295,6 +296,8 @@ def test_rate_limiter_holds_samples_and_pauses_actors(
 
     wait_until(lambda: flow.paused() is False, 5, "a first FlowControl")
     held = HeldQuery(hub, run_name, 100)
+    # Held once the replay counts it (the query's arrival is not timed), then long enough for sample_wait_s.
+    wait_until(lambda: replay_stats(hub, run_name).sample_waits == 1, 10, "the sample request held")
     time.sleep(1.0)
     assert not held.done()  # below min size: the learner waits
     put(2)  # 100 stored, diff 400: released
@@ -310,7 +313,7 @@ def test_rate_limiter_holds_samples_and_pauses_actors(
     for _ in range(4):
         sample(hub, run_name, 100)  # diff 100: the next sample would go below min_diff
     held = HeldQuery(hub, run_name, 100)
-    time.sleep(1.0)
+    wait_until(lambda: replay_stats(hub, run_name).sample_waits == 2, 10, "the sample request held")
     assert not held.done()  # the learner is ahead: it waits
     put(1)
     wait_until(held.done, 10, "the held sample after an insert")
@@ -363,6 +366,7 @@ def test_mcap_record_kill9_then_load(
 
     second = start_replay(service, connect_args, run_name, *common, "--load", str(recorded))
     second.wait_for_log("replay ready")
+    wait_for_queryable(hub, keys.replay_stats)  # "ready" is logged before the hub can route to it
     assert "stopped early" in second.log()  # no footer after kill -9
     stats = replay_stats(hub, run_name)
     assert stats.episodes == 20 and stats.inserted_episodes == 20
@@ -385,6 +389,7 @@ def test_real_actor_episodes_rewarded_and_paused(
         "--max-batch-size", "256",
     )  # fmt: skip
     replay.wait_for_log("replay ready")
+    wait_for_queryable(hub, Keys(run_name).replay_stats)  # "ready" is logged before the hub can route to it
     service("d2sr.actor.main", "--run", run_name, *connect_args, "--n", "1", "--env", "FetchReach-v4")
     stats = wait_until(lambda: (s := replay_stats(hub, run_name)).inserts_paused and s, 60, "the pause")
     assert stats.env_id == "FetchReach-v4" and sum(stats.rejected.values()) == 0

@@ -85,7 +85,8 @@ def test_a_killed_train_takes_its_services_and_a_resume_trains_alone(tmp_path: P
         assert len(tree) >= 5, f"replay, learner, actor, its forkserver and workers: {tree}"
         os.killpg(train.pid, signal.SIGKILL)  # the whole `d2sr train` group: its services have their own
         train.wait()
-        wait_until(lambda: not (tree & set(proc_stats())), 10, "every process of the run to stop")  # noqa: B023
+        # Orphans stop within PARENT_POLL_S + ORPHAN_GRACE_S (~5.5 s) by design, later when loaded: 30 s.
+        wait_until(lambda: not (tree & set(proc_stats())), 30, "every process of the run to stop")  # noqa: B023
 
     train = start(resume)
     assert train.wait(240) == 0, (tmp_path / "train.out").read_text()[-3000:]

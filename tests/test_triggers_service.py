@@ -89,6 +89,13 @@ def test_plateau_switch_then_a_second_reset_survives_kill_and_resume(tmp_path: P
         wait_until(
             lambda: any(r["trigger"].startswith("reset 2") for r in rows(run_dir)), 400, "a second reset in metrics.csv"
         )
+
+        def reset_2_on_bus() -> bool:
+            with lock:
+                return any(m.trigger.startswith("reset 2") for m in seen)
+
+        # The learner writes the row before it publishes it: a kill in between would lose the message.
+        wait_until(reset_2_on_bus, 30, "the second reset's LearnerMetrics on the bus")
         pid = learner_pid(run_dir)
         assert pid is not None
         os.kill(pid, signal.SIGKILL)
@@ -111,8 +118,12 @@ def test_plateau_switch_then_a_second_reset_survives_kill_and_resume(tmp_path: P
     assert "in the last 3 epochs" in resets[0]["trigger"] and "in the last 2 epochs" in switch[0]["trigger"]
     with lock:
         bus = {(m.epoch, m.resets, m.trigger) for m in seen}
+        first_seen = min(m.epoch for m in seen)
     assert (int(resets[0]["epoch"]), 1, resets[0]["trigger"]) in bus
-    assert any(t.startswith("switch") and r == 0 for _, r, t in bus)
+    # The subscriber joins a few seconds in, on a fast machine after the switch (epoch 2 at the
+    # earliest): the switch must be on the bus only if it came after the first message seen.
+    if int(switch[0]["epoch"]) >= first_seen:
+        assert (int(switch[0]["epoch"]), 0, switch[0]["trigger"]) in bus
 
     # Resume: the counters and the last reset come back from the checkpoint; no third reset.
     second = subprocess.run(

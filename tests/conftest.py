@@ -40,7 +40,7 @@ def endpoint() -> str:
 @pytest.fixture
 def hub(endpoint: str) -> Iterator[zenoh.Session]:
     """The test's own Zenoh session, listening on `endpoint`."""
-    session = open_session(ServiceConfig(listen=(endpoint,), no_multicast=True))
+    session = open_session(ServiceConfig(listen=(endpoint,), multicast=False))
     yield session
     session.close()
 
@@ -57,7 +57,7 @@ def peer(endpoint: str, hub: zenoh.Session) -> Callable[[], zenoh.Session]:
     sessions: list[zenoh.Session] = []
 
     def make() -> zenoh.Session:
-        session = open_session(ServiceConfig(connect=(endpoint,), no_multicast=True))
+        session = open_session(ServiceConfig(connect=(endpoint,), multicast=False))
         sessions.append(session)
         return session
 

@@ -218,7 +218,7 @@ from d2sr.core.config import ServiceConfig
 from d2sr.core.transport import open_session, reliable_publisher
 
 job = pickle.loads(open(sys.argv[1], "rb").read())
-session = open_session(ServiceConfig(connect=(job["endpoint"],), no_multicast=True))
+session = open_session(ServiceConfig(connect=(job["endpoint"],), multicast=False))
 publishers = {}
 for key, _ in job["items"]:
     if key not in publishers:

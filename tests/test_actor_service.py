@@ -268,7 +268,7 @@ def test_main_in_process_stops_on_event(hub: zenoh.Session, run_name: str, endpo
     keys = Keys(run_name)
     token = hub.liveliness().declare_token(keys.alive("replay", "test"))
     episodes = Inbox(hub, keys.all_episodes, parse_episode)
-    cfg = ActorConfig(run=run_name, env=ENV, n=1, id_prefix="m", connect=(endpoint,), no_multicast=True)
+    cfg = ActorConfig(run=run_name, env=ENV, n=1, id_prefix="m", connect=(endpoint,), multicast=False)
     stop = threading.Event()
     codes: list[int] = []
     thread = threading.Thread(target=lambda: codes.append(actor_main(cfg, stop)))

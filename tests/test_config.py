@@ -128,3 +128,26 @@ def test_actor_ids_are_stable_per_slot() -> None:
     assert [cfg.actor_id(i) for i in range(2)] == ["hostc-0", "hostc-1"]
     with pytest.raises(ConfigError, match="random_eps"):
         ActorConfig(random_eps=1.5).validate()
+
+
+def test_booleans_read_as_one_flag_each_whatever_a_file_set(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """A setting's flag pair does not depend on its default: a file that turned multicast off
+    (a resumed run's config.yaml) still takes --no-multicast, and --multicast turns it back on."""
+    off = tmp_path / "off.toml"
+    off.write_text("[learner]\nmulticast = false\n")
+    assert parse_args(LearnerConfig, ["--config", str(off), "--no-multicast"], prog="t").multicast is False
+    assert parse_args(LearnerConfig, ["--config", str(off), "--multicast"], prog="t").multicast is True
+    assert parse_args(LearnerConfig, ["--no-multicast"], prog="t").multicast is False
+    with pytest.raises(SystemExit):
+        parse_args(LearnerConfig, ["--no-no-multicast"], prog="t")
+    assert "Unrecognized options: --no-no-multicast" in capsys.readouterr().err
+
+
+def test_an_earlier_no_multicast_setting_is_read_as_multicast(tmp_path: Path) -> None:
+    old = tmp_path / "config.yaml"
+    old.write_text("common:\n  no_multicast: true\nlearner:\n  no_multicast: false\nactor:\n  n: 1\n")
+    assert resolve(LearnerConfig, config_file=old).multicast is True  # its own table over common
+    assert resolve(ActorConfig, config_file=old).multicast is False
+    flat = tmp_path / "flat.yaml"
+    flat.write_text("no_multicast: true\n")
+    assert resolve(ActorConfig, config_file=flat).multicast is False

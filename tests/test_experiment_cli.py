@@ -102,6 +102,10 @@ def test_no_branch_trains_every_run_from_scratch() -> None:
     runs = dry_run("baselines", "--seeds", "2", "--no-branch")
     assert len(runs) == 8 and not any(r["branch_from"] for r in runs)
     assert not any(Path(r["run"]).name.startswith("prefix") for r in runs)
+    assert dry_run("baselines", "--seeds", "2", "--no-branch", "--branch") == dry_run("baselines", "--seeds", "2")
+    for pair in ("--no-dry-run", "--no-status", "--no-no-branch"):  # one flag where one is meant
+        out = d2sr("experiment", "baselines", pair)
+        assert out.returncode == 2 and f"Unrecognized options: {pair}" in out.stderr, out.stderr
 
 
 def test_plan_covers_every_variant_of_every_table() -> None:

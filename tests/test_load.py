@@ -62,7 +62,7 @@ for _ in range(8):
     codec.encode(rng.uniform(-1, 1, size=(t, spec.act_dim)).astype(np.float32), ep.action)
     codec.encode(rng.integers(0, 2, t).astype(np.float32), ep.is_success)
     templates.append(ep)
-session = zenoh.open(zenoh_config(ServiceConfig(connect=(endpoint,), no_multicast=True)))
+session = zenoh.open(zenoh_config(ServiceConfig(connect=(endpoint,), multicast=False)))
 pub = reliable_publisher(session, f"d2sr/{run}/episodes/{actor}")
 while not pub.matching_status.matching:
     time.sleep(0.05)

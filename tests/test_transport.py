@@ -25,7 +25,7 @@ from d2sr.core.transport import (
 def test_config_file_and_overrides(tmp_path: Path) -> None:
     path = tmp_path / "client.json5"
     path.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:1"] } }')
-    conf = zenoh_config(ServiceConfig(zenoh_config=path, connect=("tcp/127.0.0.1:2",), no_multicast=True))
+    conf = zenoh_config(ServiceConfig(zenoh_config=path, connect=("tcp/127.0.0.1:2",), multicast=False))
     assert json.loads(conf.get_json("mode")) == "client"
     assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:2"]
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
@@ -37,7 +37,7 @@ def test_config_file_and_overrides(tmp_path: Path) -> None:
 
 def test_taken_listen_endpoint_is_a_clear_error(hub: zenoh.Session, endpoint: str) -> None:
     with pytest.raises(TransportError, match=r"cannot open the Zenoh session \(listen \['tcp/127.0.0.1"):
-        open_session(ServiceConfig(listen=(endpoint,), no_multicast=True))
+        open_session(ServiceConfig(listen=(endpoint,), multicast=False))
 
 
 def test_reliable_put_and_latest_value_for_late_joiners(hub: zenoh.Session, peer) -> None:
@@ -80,8 +80,8 @@ def test_query_one_reports_errors_and_silence(hub: zenoh.Session, peer) -> None:
 
 def test_two_peers_by_multicast_free_connect() -> None:
     port = free_port()
-    a = open_session(ServiceConfig(listen=(f"tcp/127.0.0.1:{port}",), no_multicast=True))
-    b = open_session(ServiceConfig(connect=(f"tcp/127.0.0.1:{port}",), no_multicast=True))
+    a = open_session(ServiceConfig(listen=(f"tcp/127.0.0.1:{port}",), multicast=False))
+    b = open_session(ServiceConfig(connect=(f"tcp/127.0.0.1:{port}",), multicast=False))
     try:
         q = a.declare_queryable("t/echo", lambda query: query.reply("t/echo", query.payload.to_bytes()))
         assert wait_until(lambda: _try(lambda: query_one(b, "t/echo", b"hi", 0.5)), 5, "echo") == b"hi"

@@ -83,7 +83,7 @@ def test_plateau_switch_then_a_second_reset_survives_kill_and_resume(tmp_path: P
             seen.append(codec.parse(LearnerMetrics, sample.payload.to_bytes()))
 
     time.sleep(3)  # the hub listens once `d2sr train` is up
-    session = open_session(ServiceConfig(connect=(hub,), no_multicast=True))
+    session = open_session(ServiceConfig(connect=(hub,), multicast=False))
     subscriber = session.declare_subscriber(Keys("plateau").metrics, on_metrics)
     try:
         wait_until(

@@ -189,7 +189,7 @@ def on_weights(sample):
         return
     latencies.append(time.time() - PolicyWeights.FromString(payload).published_unix_s)
 
-session = open_session(ServiceConfig(connect=(endpoint,), no_multicast=True))
+session = open_session(ServiceConfig(connect=(endpoint,), multicast=False))
 sub = subscribe(session, Keys(run).weights, on_weights)
 print("ready", flush=True)
 sys.stdin.readline()

@@ -57,7 +57,7 @@ for i in range(n):
     ep = templates[i % 64]
     ep.episode_index = i
     payloads.append(ep.SerializeToString())
-session = open_session(ServiceConfig(connect=(endpoint,), no_multicast=True))
+session = open_session(ServiceConfig(connect=(endpoint,), multicast=False))
 pub = reliable_publisher(session, Keys(run).episodes(actor))
 while not pub.matching_status.matching:
     time.sleep(0.05)

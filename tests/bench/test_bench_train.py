@@ -266,7 +266,7 @@ def train_once(label: str, flags: list[str], root: Path, config: Path, index: in
             n = len(read_rows(run_dir / "metrics.csv"))
             if n and n not in marks:
                 if session is None:
-                    session = open_session(ServiceConfig(connect=(hub,), no_multicast=True))
+                    session = open_session(ServiceConfig(connect=(hub,), multicast=False))
                 marks[n] = tracker.snapshot()
                 marks[n].replay = replay_counts(session, run)
             else:

@@ -36,6 +36,7 @@ import tyro
 
 from d2sr.cli.args import positional
 from d2sr.core import run_dir as run_files
+from d2sr.core import tracking
 from d2sr.core.config import ConfigError, EnvId, LogLevel, ServiceConfig, parse_args
 from d2sr.core.envs import ENVS, EnvSpec
 from d2sr.core.logs import setup_logging
@@ -108,7 +109,7 @@ class EvaluateConfig(ServiceConfig):
     mode: tyro.conf.Suppress[str | None] = None  # type: ignore[assignment]
     connect: tyro.conf.Suppress[tuple[str, ...]] = ()
     listen: tyro.conf.Suppress[tuple[str, ...]] = ()
-    no_multicast: tyro.conf.Suppress[bool] = False
+    multicast: tyro.conf.Suppress[bool] = True
     section: ClassVar[str] = "common"
 
     run_dir: Path | None = None
@@ -486,6 +487,8 @@ def cli(argv: list[str] | None = None) -> None:
     written = [str(p) for p in (cfg.result_path, cfg.video) if p is not None]
     if cfg.result_path is not None:
         run_files.write_json(cfg.result_path, result)
+        if cfg.run_dir is not None and cfg.result_path == cfg.run_dir / EVALUATION_FILE:
+            tracking.track_evaluation(cfg.run_dir)  # a run trained with --track gets it too
     if cfg.ship:
         assert cfg.run_dir is not None and loaded.shipped is not None
         write_policy(cfg.run_dir / POLICY_FILE, loaded.shipped)  # the weights just evaluated

@@ -7,8 +7,10 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
+import tyro
 
 from d2sr.cli.args import positional
 from d2sr.core.codec import CodecError, decode, parse
@@ -109,7 +111,7 @@ class ReplayLogConfig(ServiceConfig):
     """MCAP files written by d2sr-replay --record."""
     rate: float | None = None
     """Episodes per second (default: the recorded pace)."""
-    fast: bool = False
+    fast: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
     """As fast as the bus takes them."""
     timeout: float = 30.0
     """Seconds to wait for a replay of the run to be alive."""

@@ -22,7 +22,7 @@ import tyro
 import zenoh
 
 from d2sr.cli.plot import plot_run
-from d2sr.core import devices, provenance
+from d2sr.core import devices, provenance, tracking
 from d2sr.core import run_dir as run_files
 from d2sr.core.codec import CodecError, parse
 from d2sr.core.config import (
@@ -47,6 +47,7 @@ from d2sr.core.logs import setup_logging
 from d2sr.core.methods import DENSE, method, phase_name
 from d2sr.core.run_dir import CONFIG_FILE, EPISODE_LOG, read_config, read_curve
 from d2sr.core.shutdown import child_env, stop_on_signals, stop_with_parent
+from d2sr.core.tracking import TrackerName
 from d2sr.core.transport import LOCAL_HUB, TransportError, open_session, subscribe
 from d2sr.v1.learner_pb2 import LearnerMetrics
 
@@ -90,6 +91,8 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
     """Run directory to continue (its config is reused; flags given here override it)."""
     hub: str = LOCAL_HUB
     """Loopback endpoint of this process's hub session, which the services and `d2sr switch` connect to."""
+    track: TrackerName | None = None
+    """Track the run in TensorBoard (hparams beside tb/'s scalars), W&B or MLflow: config, commit, scalars each epoch, curve and evaluation."""
     overrides: Annotated[tuple[str, ...], tyro.conf.arg(name="set", metavar="TABLE.KEY=VALUE")] = ()
     """Any service setting, e.g. --set learner.batch_size=512 replay.her_k=8: over the --config file, under this command's flags."""
 
@@ -110,6 +113,11 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
             self._keep_the_runs_prefix()
         if self.torch_threads is not None and self.torch_threads <= 0:
             raise ConfigError(f"torch_threads must be > 0, got {self.torch_threads}")
+        if self.track is not None:
+            try:
+                tracking.check_installed(self.track)
+            except tracking.TrackingError as err:
+                raise ConfigError(str(err)) from None
         if self.branch_from is not None:
             check_prefix(Path(self.branch_from), self)
         # The services' settings, overrides included, checked now rather than in their logs.
@@ -199,7 +207,7 @@ def service_configs(cfg: TrainConfig, *, resuming: bool, start: int = 0) -> Serv
         "run": cfg.run,
         "connect": (cfg.hub,),
         "listen": (),
-        "no_multicast": cfg.no_multicast,
+        "multicast": cfg.multicast,
         "zenoh_config": None,
         "mode": None,
         "log_level": cfg.log_level,
@@ -353,10 +361,11 @@ def train(cfg: TrainConfig) -> int:
     config_path = write_run_config(cfg, services, start)
 
     try:
-        hub = open_session(ServiceConfig(listen=(cfg.hub,), no_multicast=cfg.no_multicast))
+        hub = open_session(ServiceConfig(listen=(cfg.hub,), multicast=cfg.multicast))
     except TransportError as err:
         print(f"d2sr train: {err}; is another `d2sr train` running? pick another --hub endpoint", file=sys.stderr)
         return 1
+    tracker = _start_tracking(cfg)
 
     start_epoch, start_steps = _done_so_far(run_dir / "metrics.csv") if resuming else (0, 0)
     progress = Progress(cfg, start_epoch, start_steps)
@@ -374,6 +383,7 @@ def train(cfg: TrainConfig) -> int:
     restore_signals = stop_on_signals(stopping)
     stop_with_parent(stopping, log)  # started by `d2sr experiment`: go when it goes
     code = 0
+    next_track = 0.0
     try:
         while not stopping.is_set():
             learner_code = procs["learner"].poll()
@@ -387,6 +397,9 @@ def train(cfg: TrainConfig) -> int:
                 log.error("%s exited early; see %s", ", ".join(dead), run_dir / "logs")
                 code = 1
                 break
+            if tracker is not None and time.monotonic() >= next_track:  # here: trackers like one thread
+                _track(tracker.epochs)
+                next_track = time.monotonic() + 2.0
             time.sleep(0.2)
     finally:
         restore_signals()
@@ -400,6 +413,8 @@ def train(cfg: TrainConfig) -> int:
         plot_run(run_dir, run_dir / "curve.png", title=f"{cfg.run}: {cfg.method}")
     except (OSError, ValueError) as err:
         log.warning("could not draw curve.png: %s", err)
+    if tracker is not None:
+        _track(tracker.finish)
     last = progress.last
     if stopping.is_set():
         print(f"stopped; continue with: d2sr train --resume {run_dir}")
@@ -409,6 +424,26 @@ def train(cfg: TrainConfig) -> int:
             f"results in {run_dir}"
         )
     return 0 if stopping.is_set() else code
+
+
+def _start_tracking(cfg: TrainConfig) -> tracking.Tracker | None:
+    """The run's tracker, started (None without --track, or when it fails: training goes on)."""
+    if cfg.track is None:
+        return None
+    try:
+        tracker = tracking.open_tracker(cfg.track, cfg.run_dir)
+        tracker.start()
+    except Exception as err:  # a tracker's own failure (network, store) must not stop a run
+        log.error("--track %s could not start, training untracked: %s", cfg.track, err)
+        return None
+    return tracker
+
+
+def _track(step: Any) -> None:
+    try:
+        step()
+    except Exception as err:  # as above
+        log.error("tracking failed: %s", err)
 
 
 def _lock(run_dir: Path) -> Any:

@@ -18,7 +18,7 @@ import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, ClassVar, Literal, TypeVar, get_type_hints
+from typing import Any, ClassVar, Literal, TypeVar, get_type_hints
 
 import tyro
 import yaml
@@ -91,8 +91,8 @@ class ServiceConfig:
     """Zenoh endpoints to connect to, e.g. tcp/10.0.0.1:7447 (a router)."""
     listen: tuple[str, ...] = ()
     """Zenoh endpoints to listen on, e.g. tcp/127.0.0.1:7447."""
-    no_multicast: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
-    """Turn Zenoh multicast scouting off (tests, routed deployments); peers then need --connect."""
+    multicast: bool = True
+    """Zenoh multicast scouting; --no-multicast turns it off (tests, routed deployments), and peers then need --connect."""
     log_level: LogLevel = "info"
     """Logging level."""
 
@@ -425,11 +425,13 @@ def read_file(path: Path) -> dict[str, Any]:
 def migrate(data: dict[str, Any], source: str) -> dict[str, Any]:
     """Settings written by an earlier d2sr, as today's (a run's config.yaml, so old runs resume).
 
-    The one migration so far: the replay's `samples_per_insert` (sampled transitions per
-    inserted transition) became `updates_per_episode`, the same rate counted in the learner's
-    batches: updates_per_episode = samples_per_insert * episode_steps / batch_size. The train
-    table, which had no rate, gets it too. ConfigError naming the setting where it cannot be
-    worked out."""
+    - `no_multicast` (a flag that read `--no-no-multicast` when a file set it) became
+      `multicast`, its opposite, in every table.
+    - The replay's `samples_per_insert` (sampled transitions per inserted transition) became
+      `updates_per_episode`, the same rate counted in the learner's batches: updates_per_episode
+      = samples_per_insert * episode_steps / batch_size. The train table, which had no rate,
+      gets it too. ConfigError naming the setting where it cannot be worked out."""
+    data = _renamed_multicast(data)
     replay = data.get("replay")
     if not isinstance(replay, dict) or "samples_per_insert" not in replay:
         return data
@@ -451,6 +453,17 @@ def migrate(data: dict[str, Any], source: str) -> dict[str, Any]:
     if isinstance(data.get("train"), dict):
         migrated["train"] = {**train, "updates_per_episode": train.get("updates_per_episode", rate)}
     return migrated
+
+
+def _renamed_multicast(data: dict[str, Any]) -> dict[str, Any]:
+    def table(values: dict[str, Any]) -> dict[str, Any]:
+        if "no_multicast" not in values:
+            return values
+        values = dict(values)
+        values.setdefault("multicast", not values.pop("no_multicast"))
+        return values
+
+    return {k: table(v) if isinstance(v, dict) else v for k, v in table(data).items()}
 
 
 def section_of(data: Mapping[str, Any], section: str, fields: set[str], source: str) -> dict[str, Any]:

@@ -59,7 +59,7 @@ def zenoh_config(cfg: ServiceConfig) -> zenoh.Config:
             conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
         if cfg.listen:
             conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
-        if cfg.no_multicast:
+        if not cfg.multicast:
             conf.insert_json5("scouting/multicast/enabled", "false")
     except zenoh.ZError as err:
         raise TransportError(f"bad Zenoh configuration: {err}") from None

@@ -65,12 +65,12 @@ class ExperimentConfig(TrainConfig):
     """Seeds per variant: --seed, --seed + 1, ... (the paper: 5)."""
     root: Path | None = None
     """Folder of the experiment's runs (default: <runs-dir>/<experiment>)."""
-    dry_run: bool = False
+    dry_run: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
     """Print the plan, one line per run, and start nothing."""
-    status: bool = False
+    status: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
     """Print each planned run's state, progress and ETA, read from its run directory (no Zenoh), and start nothing."""
-    no_branch: bool = False
-    """Train every run from scratch, as the paper did, instead of branching at the switch."""
+    branch: bool = True
+    """Branch the switching methods from one dense prefix per seed; --no-branch trains every run from scratch, as the paper did."""
     parallel: int = 1
     """Runs at the same time on this machine (each its own hub port, logs and torch threads)."""
     launcher: Launcher = "local"
@@ -166,7 +166,7 @@ class ExperimentConfig(TrainConfig):
             raise ConfigError(f"--devices: {err}") from None
         if self.slurm_time_min <= 0 or self.slurm_cpus <= 0 or self.slurm_gpus < 0 or self.slurm_mem_gb <= 0:
             raise ConfigError("slurm time, cpus and memory must be > 0 and gpus >= 0")
-        if not self.no_branch and not 0 < self.switch_epoch < self.epochs:
+        if self.branch and not 0 < self.switch_epoch < self.epochs:
             raise ConfigError(
                 f"branching needs 0 < switch_epoch < epochs (got {self.switch_epoch} and {self.epochs}); "
                 "or give --no-branch"

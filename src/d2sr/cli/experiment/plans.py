@@ -134,7 +134,7 @@ def _plan_point(cfg: ExperimentConfig, point: tuple[str, ...], suffix: str) -> l
             if method(v.method).initial_phase == DENSE and v.switch_trigger == "epoch":
                 shared.setdefault((v.dense_reward, v.noise), []).append(v)
         fewest = 1 if experiment.prefix_alone else 2
-        branched = {key: members for key, members in shared.items() if len(members) >= fewest and not cfg.no_branch}
+        branched = {key: members for key, members in shared.items() if len(members) >= fewest and cfg.branch}
         names = {key: _prefix_name(key, seed, suffix, several=len(branched) > 1) for key in branched}
         for key, name in names.items():
             prefixes.append(PlannedRun(name, "dense", key[0], key[1], seed, cfg.switch_epoch, settings=point))

@@ -65,3 +65,72 @@ def test_version_is_the_one_version() -> None:
     out = subprocess.run([str(BIN / "d2sr"), "--version"], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and out.stdout.strip() == f"d2sr {d2sr.__version__}"
     assert metadata.version("d2sr") == d2sr.__version__  # the installed distribution's, from the same line
+
+
+FIXTURES = Path(__file__).parent / "fixtures" / "comparison"
+
+
+@pytest.mark.parametrize(
+    ("command", "usage"),
+    [
+        ("report", "usage: d2sr report [-h] [OPTIONS] EXPERIMENT_DIR"),
+        ("plot", "usage: d2sr plot [-h] [OPTIONS] RUN_DIR..."),
+        ("inspect", "usage: d2sr inspect [-h] MCAP..."),
+        ("replay-log", "usage: d2sr replay-log [-h] [OPTIONS] MCAP..."),
+        ("evaluate", "usage: d2sr evaluate [-h] [OPTIONS] [RUN_DIR]"),
+        ("experiment", "usage: d2sr experiment [-h] [OPTIONS] [{baselines,ablation,"),
+    ],
+)
+def test_positional_arguments_show_in_usage(command: str, usage: str) -> None:
+    result = run(str(BIN / "d2sr"), command, "--help")
+    assert result.returncode == 0 and result.stdout.startswith(usage), result.stdout[:200]
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["report", str(FIXTURES), "--connect", "tcp/1.2.3.4:1"],
+        ["report", str(FIXTURES), "--profile", "cpu"],
+        ["plot", str(FIXTURES / "d2sr-s0"), "--run", "zzz"],
+        ["inspect", "x.mcap", "--no-multicast"],
+        ["evaluate", str(FIXTURES / "d2sr-s0"), "--connect", "tcp/1.2.3.4:1"],
+        ["router", "--listen", "tcp/127.0.0.1:0", "--run", "zzz"],
+        ["router", "--listen", "tcp/127.0.0.1:0", "--profile", "cpu"],
+    ],
+)
+def test_each_command_takes_only_its_own_options(args: list[str], tmp_path: Path) -> None:
+    result = run(str(BIN / "d2sr"), *args, cwd=tmp_path)
+    assert result.returncode == 2 and "Unrecognized options" in result.stderr, result.stderr
+    assert not any(tmp_path.iterdir())  # nothing written, nothing started
+
+
+def test_inspect_refuses_a_file_that_is_not_mcap(tmp_path: Path) -> None:
+    metrics = tmp_path / "metrics.csv"
+    metrics.write_text("epoch,env_steps\n1,100\n")
+    result = run(str(BIN / "d2sr"), "inspect", str(metrics))
+    assert result.returncode == 2 and f"{metrics}: not an MCAP file" in result.stderr, result.stderr
+
+
+def test_report_out_leaves_the_experiment_folder_as_it_was(tmp_path: Path) -> None:
+    import shutil
+
+    experiment = tmp_path / "exp"
+    shutil.copytree(FIXTURES, experiment)
+    before = {p: p.stat().st_mtime_ns for p in experiment.rglob("*")}
+    result = run(str(BIN / "d2sr"), "report", str(experiment), "--out", str(tmp_path / "out"), timeout=180)
+    assert result.returncode == 0, result.stderr
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["exp.png", "report.md"]
+    assert "exp.png" in (tmp_path / "out" / "report.md").read_text()
+    assert {p: p.stat().st_mtime_ns for p in experiment.rglob("*")} == before
+
+
+def test_plot_by_method_counts_seeds_not_runs(tmp_path: Path) -> None:
+    import shutil
+
+    for name in ("d2sr-s0", "d2sr-s1", "sparse-s0"):
+        shutil.copytree(FIXTURES / name, tmp_path / name)
+    shutil.copytree(FIXTURES / "d2sr-s0", tmp_path / "d2sr-r1-s0")  # another variant of D2SR, seed 0 again
+    dirs = [str(tmp_path / n) for n in ("d2sr-s0", "d2sr-s1", "d2sr-r1-s0", "sparse-s0")]
+    result = run(str(BIN / "d2sr"), "plot", *dirs, "--label-by", "method", "--out", str(tmp_path / "m.png"))
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == f"wrote {tmp_path / 'm.png'}: D2SR (2 seeds), Sparse (1 seed)"

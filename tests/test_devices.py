@@ -50,7 +50,7 @@ def test_resolving_with_two_gpus(two_gpus: None) -> None:
 
 
 def test_an_experiment_spreads_its_runs_round_robin_in_launch_order(two_gpus: None) -> None:
-    args = ["--experiment", "baselines", "--seeds", "2", "--profile", "cpu", "--devices", "cuda:0", "cuda:1"]
+    args = ["baselines", "--seeds", "2", "--profile", "cpu", "--devices", "cuda:0", "cuda:1"]
     cfg = parse_args(ExperimentConfig, args, prog="t")
     runs = plan(cfg)
     assert [r.device for r in runs] == ["cuda:0", "cuda:1"] * (len(runs) // 2)
@@ -62,7 +62,7 @@ def test_an_experiment_spreads_its_runs_round_robin_in_launch_order(two_gpus: No
 def test_the_planned_settings_carry_each_runs_device(two_gpus: None) -> None:
     from d2sr.cli.experiment.reuse import planned_settings
 
-    cfg = parse_args(ExperimentConfig, ["--experiment", "ablation", "--seeds", "1", "--devices", "cuda:1"], prog="t")
+    cfg = parse_args(ExperimentConfig, ["ablation", "--seeds", "1", "--devices", "cuda:1"], prog="t")
     assert {planned_settings(cfg, r)["train"]["device"] for r in plan(cfg)} == {"cuda:1"}
 
 

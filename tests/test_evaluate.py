@@ -51,7 +51,8 @@ KEYS = {
     "method",
     "epoch",
     "env_steps",
-    "seed",
+    "evaluation_seed",
+    "run_seed",
     "obs_noise",
 }
 
@@ -123,8 +124,8 @@ def test_agrees_with_the_learners_last_test(run_dir: Path, tmp_path: Path) -> No
     assert json.loads((run_dir / "evaluation.json").read_text()) == data
     assert set(data) == KEYS
     success, test_episodes, env_steps = learner_last_test(run_dir)
-    assert data["env_id"] == "FetchReach-v4" and data["method"] == "sparse" and data["seed"] == 0
-    assert data["policy"] == "checkpoint"
+    assert data["env_id"] == "FetchReach-v4" and data["method"] == "sparse" and data["evaluation_seed"] == 0
+    assert data["policy"] == "checkpoint" and data["run_seed"] == 0  # the run's own, apart from the episodes'
     assert data["epoch"] == 3 and data["env_steps"] == env_steps and data["episodes"] == 40
     assert data["success_rate"] == data["successes"] / 40
     low, high = data["ci95"]
@@ -388,7 +389,7 @@ def test_zero_policy_succeeds_where_the_object_starts_at_the_goal(
 def test_random_policy_is_reproducible_for_a_seed(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     argv = ["--policy", "random", "--env", "FetchReach-v4", "--episodes", "6"]
     first = _json([*argv, "--seed", "3"], capsys)
-    assert first["policy"] == "random" and first["seed"] == 3
+    assert first["policy"] == "random" and first["evaluation_seed"] == 3 and first["run_seed"] is None
     assert _json([*argv, "--seed", "3"], capsys) == first
     assert _json([*argv, "--seed", "4"], capsys)["mean_final_distance"] != first["mean_final_distance"]
     zero = _json(["--policy", "zero", "--env", "FetchReach-v4", "--episodes", "6", "--seed", "3"], capsys)

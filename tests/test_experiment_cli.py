@@ -110,7 +110,7 @@ def test_no_branch_trains_every_run_from_scratch() -> None:
 
 def test_plan_covers_every_variant_of_every_table() -> None:
     for name, experiment in EXPERIMENTS.items():
-        cfg = parse_args(ExperimentConfig, ["--experiment", name, "--seeds", "2", "--seed", "3"], prog="t")
+        cfg = parse_args(ExperimentConfig, [name, "--seeds", "2", "--seed", "3"], prog="t")
         names = {r.name for r in plan(cfg)}
         assert {f"{v.label}-s{s}" for v in experiment.variants for s in (3, 4)} <= names
 
@@ -287,7 +287,7 @@ def test_an_existing_run_with_other_settings_is_refused_before_anything_starts(t
     from d2sr.cli.experiment import resolved_settings
 
     args = ["adaptive", "--seeds", "1", *tiny_args(tmp_path)]
-    cfg = parse_args(ExperimentConfig, ["--experiment", *args], prog="t")
+    cfg = parse_args(ExperimentConfig, [*args], prog="t")
     run = next(r for r in plan(cfg) if r.name == "sparse-s0")
     run_dir = tmp_path / "adaptive" / "sparse-s0"
     run_dir.mkdir(parents=True)

@@ -89,7 +89,7 @@ def every_file(root: Path) -> dict[str, float]:
 def test_status_reads_every_state_from_hand_made_run_directories(
     tmp_path: Path, lock_holder: list[subprocess.Popen], capsys: pytest.CaptureFixture[str], parallel: int, eta: str
 ) -> None:
-    argv = ["--experiment", "baselines", "--seeds", "2", "--epochs", "4", "--switch-epoch", "2"]
+    argv = ["baselines", "--seeds", "2", "--epochs", "4", "--switch-epoch", "2"]
     cfg = parse_args(ExperimentConfig, [*argv, "--runs-dir", str(tmp_path), "--parallel", str(parallel)], prog="t")
     root = tmp_path / "baselines"
     plan_dir = root / ".plan"
@@ -187,7 +187,7 @@ def status_of(args: list[str]) -> tuple[dict[str, dict[str, str]], str]:
 
 def status_now(args: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[dict[str, dict[str, str]], str]:
     """`status_of` in this process: a fraction of a second instead of a command's start."""
-    cfg = parse_args(ExperimentConfig, ["--experiment", *args], prog="t")
+    cfg = parse_args(ExperimentConfig, [*args], prog="t")
     capsys.readouterr()
     assert print_status(cfg, plan(cfg)) == 0
     return table(capsys.readouterr().out)

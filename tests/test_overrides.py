@@ -113,7 +113,7 @@ def experiment(argv: list[str]) -> ExperimentConfig:
 
 
 def test_a_sweep_crosses_the_plan_and_names_its_runs(tmp_path: Path) -> None:
-    argv = ["--experiment", "baselines", "--seeds", "2", "--runs-dir", str(tmp_path), "--set", "replay.her_k=8"]
+    argv = ["baselines", "--seeds", "2", "--runs-dir", str(tmp_path), "--set", "replay.her_k=8"]
     cfg = experiment([*argv, "--sweep", "learner.polyak=0.95,0.99", "--sweep", "learner.hidden_sizes=[64,64],[128]"])
     runs = plan(cfg)
     assert len(runs) == 4 * len(plan(experiment(argv)))  # 2 x 2 grid points, each the whole plan

@@ -353,6 +353,17 @@ def test_every_bad_input_is_rejected_by_reason_and_touches_nothing() -> None:
     assert core.rejected["sample_bad_batch_size"] == 2 and core.rejected["sample_unparsable"] == 1
 
 
+def test_a_learner_asking_for_other_batches_than_paced_for_is_warned_of_once(caplog: pytest.LogCaptureFixture) -> None:
+    """Services started with different profiles: served, but the pace is off by the ratio, said once."""
+    core = ReplayCore(replay_cfg(batch_size=256))
+    with caplog.at_level("WARNING", logger="d2sr.replay"):
+        for size in (256, 2048, 2048, 256):
+            assert core.parse_sample_request(SampleRequest(batch_size=size).SerializeToString()) == size
+    (warning,) = [r.getMessage() for r in caplog.records]
+    assert "requests of 2048 transitions, but this replay paces for batches of 256" in warning
+    assert "8 times the set updates per episode" in warning
+
+
 def test_env_and_shapes_from_the_first_valid_episode() -> None:
     core = ReplayCore(replay_cfg(env=None))
     assert core.storage is None and core.stats().env_id == ""

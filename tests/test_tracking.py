@@ -44,9 +44,7 @@ def test_a_metrics_row_sends_its_finite_numbers() -> None:
 
 
 def test_an_experiment_tracks_every_run(tmp_path: Path) -> None:
-    cfg = parse_args(
-        ExperimentConfig, ["--experiment", "baselines", "--runs-dir", str(tmp_path), "--track", "mlflow"], prog="t"
-    )
+    cfg = parse_args(ExperimentConfig, ["baselines", "--runs-dir", str(tmp_path), "--track", "mlflow"], prog="t")
     assert {planned_settings(cfg, run)["train"]["track"] for run in plan(cfg)} == {"mlflow"}
 
 

@@ -69,6 +69,8 @@ class ReplayCore:
 
     def __init__(self, cfg: ReplayConfig) -> None:
         self.cfg = cfg
+        self.paced_other_batch: set[int] = set()
+        """Batch sizes asked for other than cfg.batch_size, each warned of once."""
         self.keys = Keys(cfg.run)
         self.method = method(cfg.method)
         self.phase = int(self.method.initial_phase)
@@ -230,6 +232,17 @@ class ReplayCore:
             details = f"batch_size {size} outside [1, {self.cfg.max_batch_size}]"
             self.reject("sample_bad_batch_size", "sample request: %s", details)
             raise RequestError("bad_batch_size", details)
+        if size != self.cfg.batch_size and size not in self.paced_other_batch:
+            # Served, but paced for cfg.batch_size: the learner gets size/batch_size times the
+            # updates per episode it was set to (services started with different profiles).
+            self.paced_other_batch.add(size)
+            log.warning(
+                "sample requests of %d transitions, but this replay paces for batches of %d (--batch-size, "
+                "--profile): the learner makes %.3g times the set updates per episode; give both the same",
+                size,
+                self.cfg.batch_size,
+                size / self.cfg.batch_size,
+            )
         return size
 
     @property

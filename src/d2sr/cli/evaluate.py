@@ -28,16 +28,15 @@ import sys
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, NoReturn
+from typing import TYPE_CHECKING, Annotated, Any, Literal, NoReturn
 
 import gymnasium as gym
 import numpy as np
 import tyro
 
-from d2sr.cli.args import positional
 from d2sr.core import run_dir as run_files
 from d2sr.core import tracking
-from d2sr.core.config import ConfigError, EnvId, LogLevel, ServiceConfig, parse_args
+from d2sr.core.config import ConfigError, EnvId, LogLevel, parse_command
 from d2sr.core.envs import ENVS, EnvSpec
 from d2sr.core.logs import setup_logging
 from d2sr.core.run_dir import CONFIG_FILE, EVALUATION_FILE
@@ -81,7 +80,7 @@ class EvaluateError(RuntimeError):
 
 
 @dataclass
-class EvaluateConfig(ServiceConfig):
+class EvaluateConfig:
     """Evaluate a run's checkpoint.pt: deterministic test episodes on fresh env seeds, no Zenoh.
 
     The actor acts without exploration noise on observations and goals normalised with the
@@ -101,19 +100,8 @@ class EvaluateConfig(ServiceConfig):
       d2sr evaluate --policy zero --env FetchPush-v4 --episodes 1000
     """
 
-    # The transport settings every service shares mean nothing here: hidden from --help.
-    run: tyro.conf.Suppress[str] = "default"
-    profile: tyro.conf.Suppress[str] = "paper"  # type: ignore[assignment]
-    config: tyro.conf.Suppress[Path | None] = None
-    zenoh_config: tyro.conf.Suppress[Path | None] = None
-    mode: tyro.conf.Suppress[str | None] = None  # type: ignore[assignment]
-    connect: tyro.conf.Suppress[tuple[str, ...]] = ()
-    listen: tyro.conf.Suppress[tuple[str, ...]] = ()
-    multicast: tyro.conf.Suppress[bool] = True
-    section: ClassVar[str] = "common"
-
-    run_dir: Path | None = None
-    """Run directory (with checkpoint.pt and config.yaml, or a shipped policy.pt), given as the first argument; none with --policy zero|random."""
+    run_dir: Annotated[tyro.conf.Positional[Path | None], tyro.conf.arg(metavar="[RUN_DIR]")] = None
+    """Run directory (with checkpoint.pt and config.yaml, or a shipped policy.pt); none with --policy zero|random."""
     policy: PolicyChoice = "run"
     """Who acts. run: RUN_DIR's checkpoint.pt, or its policy.pt where it has no checkpoint; checkpoint or shipped: that file of RUN_DIR; zero: all-zero actions; random: uniform actions in [-1, 1] from a generator seeded by each episode's seed. zero and random need --env and take no RUN_DIR."""
     ship: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
@@ -439,9 +427,18 @@ def evaluate(cfg: EvaluateConfig, loaded: Loaded, env: gym.Env) -> dict[str, Any
         "method": loaded.method,
         "epoch": loaded.epoch,
         "env_steps": loaded.env_steps,
-        "seed": cfg.seed,
+        "evaluation_seed": cfg.seed,  # of these episodes, not of the run's training
+        "run_seed": _run_seed(cfg.run_dir),
         "obs_noise": loaded.obs_noise,
     }
+
+
+def _run_seed(run_dir: Path | None) -> int | None:
+    """The seed the run trained with (its config.yaml), if there is one to read."""
+    if run_dir is None or not (run_dir / CONFIG_FILE).is_file():
+        return None
+    seed = (run_files.read_config(run_dir).get("train") or {}).get("seed")
+    return seed if isinstance(seed, int) else None
 
 
 def summary(result: dict[str, Any]) -> str:
@@ -464,7 +461,7 @@ def fail(message: str) -> NoReturn:
 
 
 def cli(argv: list[str] | None = None) -> None:
-    cfg = parse_args(EvaluateConfig, positional(argv, "--run-dir"), prog=PROG, description=EvaluateConfig.__doc__)
+    cfg = parse_command(EvaluateConfig, argv, prog=PROG)
     setup_logging(cfg.log_level)
     if cfg.video is not None:
         # Offscreen rendering without a display; mujoco reads it once, at import.

@@ -11,10 +11,10 @@ from typing import Annotated
 
 import numpy as np
 import tyro
+from mcap.writer import MCAP0_MAGIC
 
-from d2sr.cli.args import positional
 from d2sr.core.codec import CodecError, decode, parse
-from d2sr.core.config import ConfigError, ServiceConfig, parse_args
+from d2sr.core.config import ConfigError, ServiceConfig, parse_args, parse_command
 from d2sr.core.episode_log import LoadResult, read_episodes
 from d2sr.core.keys import Keys
 from d2sr.core.logs import setup_logging
@@ -29,10 +29,13 @@ def _check_files(files: tuple[Path, ...]) -> None:
     for f in files:
         if not Path(f).is_file():
             raise ConfigError(f"no such MCAP file: {f}")
+        with open(f, "rb") as handle:
+            if handle.read(len(MCAP0_MAGIC)) != MCAP0_MAGIC:
+                raise ConfigError(f"{f}: not an MCAP file (d2sr-replay --record writes them: episodes*.mcap)")
 
 
 @dataclass
-class InspectConfig(ServiceConfig):
+class InspectConfig:
     """Summarise MCAP episode logs: episodes, envs, actors, phases, success rate, time span.
 
     Examples:
@@ -40,7 +43,7 @@ class InspectConfig(ServiceConfig):
       d2sr inspect runs/exp/episodes*.mcap
     """
 
-    files: tuple[Path, ...] = ()
+    files: Annotated[tyro.conf.Positional[tuple[Path, ...]], tyro.conf.arg(metavar="MCAP...")]
     """MCAP files written by d2sr-replay --record."""
 
     def validate(self) -> None:
@@ -91,7 +94,7 @@ def inspect(files: list[Path]) -> str:
 
 
 def inspect_cli(argv: list[str] | None = None) -> None:
-    cfg = parse_args(InspectConfig, positional(argv, "--files"), prog="d2sr inspect", description=InspectConfig.__doc__)
+    cfg = parse_command(InspectConfig, argv, prog="d2sr inspect")
     print(inspect(list(cfg.files)))
 
 
@@ -107,7 +110,7 @@ class ReplayLogConfig(ServiceConfig):
       d2sr replay-log old.mcap --rate 20      # 20 episodes per second
     """
 
-    files: tuple[Path, ...] = ()
+    files: Annotated[tyro.conf.Positional[tuple[Path, ...]], tyro.conf.arg(metavar="MCAP...")] = ()
     """MCAP files written by d2sr-replay --record."""
     rate: float | None = None
     """Episodes per second (default: the recorded pace)."""
@@ -180,8 +183,6 @@ def replay_log(cfg: ReplayLogConfig) -> int:
 
 
 def replay_log_cli(argv: list[str] | None = None) -> None:
-    cfg = parse_args(
-        ReplayLogConfig, positional(argv, "--files"), prog="d2sr replay-log", description=ReplayLogConfig.__doc__
-    )
+    cfg = parse_args(ReplayLogConfig, argv, prog="d2sr replay-log", description=ReplayLogConfig.__doc__)
     setup_logging("warning")
     sys.exit(replay_log(cfg))

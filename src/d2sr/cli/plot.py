@@ -14,17 +14,17 @@ from collections import defaultdict
 from dataclasses import dataclass
 from functools import reduce
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import matplotlib
 
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt
 import numpy as np
+import tyro
 from matplotlib.figure import Figure
 
-from d2sr.cli.args import positional
-from d2sr.core.config import ConfigError, ServiceConfig, parse_args
+from d2sr.core.config import ConfigError, parse_command
 from d2sr.core.methods import METHODS
 from d2sr.core.run_dir import (
     CONFIG_FILE,
@@ -218,16 +218,20 @@ def plot_runs(
     the run-directory label (`<label>-s<seed>`, method names shown as the paper's), or the
     config's method / dense reward / noise. `seed_lines`: each seed's own curve too, thin;
     `reference`: a published result marked (at the right edge when it lies beyond the runs).
-    Returns the number of seeds per group."""
+    Returns the number of distinct seeds per group (fewer than its runs where a group holds
+    several variants of one seed, e.g. --label-by method over an experiment of dense rewards)."""
     if label_by not in ("label", "method", "dense_reward", "noise"):
         raise ValueError(f"label_by must be label, method, dense_reward or noise, got {label_by!r}")
     if x not in ("epoch", "env_steps"):
         raise ValueError(f"x must be epoch or env_steps, got {x!r}")
     prefixes = prefix_runs(run_dirs)
     groups: dict[str, list[Curve]] = defaultdict(list)
+    seeds: dict[str, set[object]] = defaultdict(set)
     for run_dir in run_dirs:
         if Path(run_dir).resolve() not in prefixes:
-            groups[_group_label(Path(run_dir), label_by)].append(read_run_curve(Path(run_dir)))
+            label = _group_label(Path(run_dir), label_by)
+            groups[label].append(read_run_curve(Path(run_dir)))
+            seeds[label].add((read_config(Path(run_dir)).get("train") or {}).get("seed", Path(run_dir).name))
     fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
     switches: set[float] = set()
     used: set[str] = set()
@@ -249,7 +253,10 @@ def plot_runs(
             else 0
         )
         (line,) = ax.plot(
-            xs[max(shared - 1, 0) :], mean[max(shared - 1, 0) :], label=f"{label} (n={len(curves)})", linewidth=1.4
+            xs[max(shared - 1, 0) :],
+            mean[max(shared - 1, 0) :],
+            label=f"{label} ({_sample(len(curves), len(seeds[label]))})",
+            linewidth=1.4,
         )
         if shared:
             ax.plot(xs[:shared], mean[:shared], color=line.get_color(), linestyle="--", alpha=0.5, linewidth=1.2)
@@ -289,11 +296,16 @@ def plot_runs(
         ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     _save(fig, out)
-    return {label: len(curves) for label, curves in groups.items()}
+    return {label: len(seeds[label]) for label in groups}
+
+
+def _sample(runs: int, seeds: int) -> str:
+    """What a mean is over: `n=5`, or `6 runs, 2 seeds` where a group holds several runs of a seed."""
+    return f"n={runs}" if runs == seeds else f"{runs} runs, {seeds} seed{'s' if seeds != 1 else ''}"
 
 
 @dataclass
-class PlotConfig(ServiceConfig):
+class PlotConfig:
     """Plot mean ± std test success over seeds per variant, as the paper's figures. Branches
     are joined to their prefix run, which is not drawn on its own.
 
@@ -303,7 +315,7 @@ class PlotConfig(ServiceConfig):
       d2sr plot runs/dense-rewards/*/ --label-by dense_reward --out rewards.png
     """
 
-    run_dirs: tuple[Path, ...] = ()
+    run_dirs: Annotated[tyro.conf.Positional[tuple[Path, ...]], tyro.conf.arg(metavar="RUN_DIR...")] = ()
     """Run directories (each with config.yaml and metrics.csv)."""
     out: Path = Path("comparison.png")
     """PNG file to write."""
@@ -332,9 +344,9 @@ class PlotConfig(ServiceConfig):
 
 
 def cli(argv: list[str] | None = None) -> None:
-    cfg = parse_args(PlotConfig, positional(argv, "--run-dirs"), prog="d2sr plot", description=PlotConfig.__doc__)
+    cfg = parse_command(PlotConfig, argv, prog="d2sr plot")
     try:
         counts = plot_runs([Path(d) for d in cfg.run_dirs], cfg.out, cfg.title, cfg.label_by, cfg.x)
     except ValueError as err:
         raise SystemExit(f"d2sr plot: error: {err}") from None
-    print(f"wrote {cfg.out}: " + ", ".join(f"{k} ({v} seeds)" for k, v in sorted(counts.items())))
+    print(f"wrote {cfg.out}: " + ", ".join(f"{k} ({v} seed{'s' if v != 1 else ''})" for k, v in sorted(counts.items())))

@@ -15,11 +15,11 @@ import sys
 from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+import tyro
 
-from d2sr.cli.args import positional
 from d2sr.cli.plot import (
     Reference,
     XAxis,
@@ -30,7 +30,7 @@ from d2sr.cli.plot import (
 )
 from d2sr.core import provenance
 from d2sr.core import run_dir as run_files
-from d2sr.core.config import ConfigError, ServiceConfig, parse_args
+from d2sr.core.config import ConfigError, parse_command
 from d2sr.core.logs import setup_logging
 from d2sr.core.run_dir import CONFIG_FILE, EVALUATION_FILE, METRICS_FILE, Curve, read_config, read_run_curve
 
@@ -483,19 +483,22 @@ def report(
     *,
     seed_lines: bool = False,
     reference: Reference | None = None,
+    out_dir: Path | None = None,
 ) -> str:
-    """Regenerate DIR/<DIR name>.png and DIR/report.md; returns the markdown. ValueError on
-    unreadable inputs (see collect)."""
+    """Regenerate <DIR name>.png and report.md in `out_dir` (default: DIR itself); returns the
+    markdown. ValueError on unreadable inputs (see collect)."""
     experiment = collect(experiment_dir)
     epochs = sorted(set(epochs)) if epochs else default_epochs(experiment)
-    figure = Path(experiment_dir) / f"{Path(experiment_dir).resolve().name}.png"
+    out_dir = Path(out_dir) if out_dir is not None else Path(experiment_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figure = out_dir / f"{Path(experiment_dir).resolve().name}.png"
     envs = sorted({str(r.train.get("env", "?")) for r in experiment.runs})
     title = f"{figure.stem} on {', '.join(envs)}"
     plot_runs(
         [r.run_dir for r in experiment.runs], figure, title=title, x=x, seed_lines=seed_lines, reference=reference
     )
     text = render(experiment, epochs, figure, x, seed_lines)
-    out = Path(experiment_dir) / REPORT_FILE
+    out = out_dir / REPORT_FILE
     tmp = out.with_name(f".{REPORT_FILE}.tmp")
     tmp.write_text(text)
     tmp.replace(out)  # atomically, like the figure
@@ -503,7 +506,7 @@ def report(
 
 
 @dataclass
-class ReportConfig(ServiceConfig):
+class ReportConfig:
     """Summarise an experiment folder: the paper-style figure and report.md (test success per
     variant at fixed epochs, and one row per run), every number read from the run directories.
 
@@ -516,7 +519,7 @@ class ReportConfig(ServiceConfig):
       d2sr report runs/ablation --x env_steps
     """
 
-    experiment_dir: Path = Path()
+    experiment_dir: Annotated[tyro.conf.Positional[Path], tyro.conf.arg(metavar="EXPERIMENT_DIR")]
     """Experiment folder: one run directory per (variant, seed), prefix runs beside their branches."""
     epochs: str = ""
     """Comma-separated epochs for the variant table, e.g. 20,25,60 (default: before, soon after the switch, final)."""
@@ -526,6 +529,8 @@ class ReportConfig(ServiceConfig):
     """Draw each seed's curve too, thin, beside its method's mean ± std."""
     reference: str = ""
     """A published result to mark, X:SUCCESS:TEXT (X in the figure's x units), e.g. '540000:0.9:DRLib Sparse'."""
+    out: Path | None = None
+    """Folder for the figure and report.md (default: the experiment folder), so that a regenerated report need not rewrite tracked files."""
 
     def validate(self) -> None:
         if self.reference:
@@ -554,19 +559,16 @@ class ReportConfig(ServiceConfig):
 
 
 def cli(argv: list[str] | None = None) -> None:
-    cfg = parse_args(
-        ReportConfig, positional(argv, "--experiment-dir"), prog="d2sr report", description=ReportConfig.__doc__
-    )
+    cfg = parse_command(ReportConfig, argv, prog="d2sr report")
     setup_logging("warning", "d2sr")
     try:
         reference = Reference.parse(cfg.reference) if cfg.reference else None
-        text = report(cfg.experiment_dir, cfg.epoch_list(), cfg.x, seed_lines=cfg.seed_lines, reference=reference)
+        text = report(
+            cfg.experiment_dir, cfg.epoch_list(), cfg.x, seed_lines=cfg.seed_lines, reference=reference, out_dir=cfg.out
+        )
     except (OSError, ValueError) as err:
         print(f"d2sr report: error: {err}", file=sys.stderr)
         sys.exit(1)
     sys.stdout.write(text)
-    name = Path(cfg.experiment_dir).resolve().name
-    print(
-        f"wrote {Path(cfg.experiment_dir) / f'{name}.png'} and {Path(cfg.experiment_dir) / REPORT_FILE}",
-        file=sys.stderr,
-    )
+    name, out = Path(cfg.experiment_dir).resolve().name, cfg.out or Path(cfg.experiment_dir)
+    print(f"wrote {out / f'{name}.png'} and {out / REPORT_FILE}", file=sys.stderr)

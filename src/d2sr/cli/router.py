@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import zenoh
 
-from d2sr.core.config import ConfigError, ServiceConfig, parse_args
+from d2sr.core.config import ConfigError, LogLevel, TransportSettings, parse_command
 from d2sr.core.logs import setup_logging
 from d2sr.core.shutdown import stop_on_signals
 from d2sr.core.transport import TransportError, zenoh_config
@@ -20,7 +20,7 @@ log = logging.getLogger("d2sr.router")
 
 
 @dataclass
-class RouterConfig(ServiceConfig):
+class RouterConfig(TransportSettings):
     """Run a Zenoh router for multi-host runs.
 
     `--config FILE.json5` is taken as the Zenoh config (the same as --zenoh-config). Set
@@ -31,8 +31,11 @@ class RouterConfig(ServiceConfig):
       d2sr router --zenoh-config deploy/router.json5 --listen tcp/0.0.0.0:7447
     """
 
+    log_level: LogLevel = "info"
+    """Logging level."""
+
     def validate(self) -> None:
-        super().validate()
+        self.validate_transport()
         if self.zenoh_config is None and not self.listen:
             raise ConfigError("give --zenoh-config FILE (see deploy/router.json5) or --listen ENDPOINT")
 
@@ -63,7 +66,7 @@ def cli(argv: list[str] | None = None) -> None:
         if arg == "--config" and argv[i + 1].endswith((".json5", ".json")):
             argv[i] = "--zenoh-config"  # a router's config is Zenoh's own
     zenoh.init_log_from_env_or("error")  # RUST_LOG shows the router's (ACL) decisions
-    cfg = parse_args(RouterConfig, argv, prog="d2sr router", description=RouterConfig.__doc__)
+    cfg = parse_command(RouterConfig, argv, prog="d2sr router")
     setup_logging(cfg.log_level, "d2sr-router")
     sys.exit(run_router(cfg))
 

@@ -72,17 +72,9 @@ class ConfigError(ValueError):
 
 
 @dataclass
-class ServiceConfig:
-    """Settings every service shares: run name, profile, config file, Zenoh transport."""
+class TransportSettings:
+    """How a process meets the others on Zenoh: its config file, mode and endpoints."""
 
-    section: ClassVar[str] = "common"
-
-    run: str = "default"
-    """Run name: the `<run>` chunk of every key expression."""
-    profile: Profile = "paper"
-    """Preset: `paper` (the paper's settings) or `cpu` (batch 256, sized for a CPU)."""
-    config: Path | None = None
-    """TOML or YAML file of settings; command-line flags override it."""
     zenoh_config: Path | None = None
     """Zenoh JSON5 config file (routers, ACL credentials, TLS); flags below override it."""
     mode: Literal["peer", "client"] | None = None
@@ -93,6 +85,29 @@ class ServiceConfig:
     """Zenoh endpoints to listen on, e.g. tcp/127.0.0.1:7447."""
     multicast: bool = True
     """Zenoh multicast scouting; --no-multicast turns it off (tests, routed deployments), and peers then need --connect."""
+
+    def validate_transport(self) -> None:
+        if self.zenoh_config is not None and not Path(self.zenoh_config).is_file():
+            raise ConfigError(f"Zenoh config file not found: {self.zenoh_config}")
+        for endpoint in (*self.connect, *self.listen):
+            if "/" not in endpoint:
+                raise ConfigError(
+                    f"invalid Zenoh endpoint {endpoint!r}: expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447"
+                )
+
+
+@dataclass
+class ServiceConfig(TransportSettings):
+    """Settings every service shares: run name, profile, config file, Zenoh transport."""
+
+    section: ClassVar[str] = "common"
+
+    run: str = "default"
+    """Run name: the `<run>` chunk of every key expression."""
+    profile: Profile = "paper"
+    """Preset: `paper` (the paper's settings) or `cpu` (batch 256, sized for a CPU)."""
+    config: Path | None = None
+    """TOML or YAML file of settings; command-line flags override it."""
     log_level: LogLevel = "info"
     """Logging level."""
 
@@ -106,14 +121,7 @@ class ServiceConfig:
             check_chunk(self.run, "run name")
         except KeyNameError as err:
             raise ConfigError(str(err)) from None
-        for path in (self.zenoh_config,):
-            if path is not None and not Path(path).is_file():
-                raise ConfigError(f"Zenoh config file not found: {path}")
-        for endpoint in (*self.connect, *self.listen):
-            if "/" not in endpoint:
-                raise ConfigError(
-                    f"invalid Zenoh endpoint {endpoint!r}: expected PROTO/ADDRESS, e.g. tcp/127.0.0.1:7447"
-                )
+        self.validate_transport()
 
 
 def _check_env(env: str | None) -> None:
@@ -646,6 +654,23 @@ def plain(value: Any) -> Any:
     return value
 
 
+T = TypeVar("T")
+
+
+def parse_command(cls: type[T], argv: Sequence[str] | None = None, *, prog: str, description: str | None = None) -> T:
+    """Parse a tool command's own options (no profile, settings file or run name: those are
+    the services'), then its `validate()`; exit 2 with the message on a bad one, before
+    anything starts."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    cfg = tyro.cli(cls, args=argv, prog=prog, description=description or cls.__doc__)
+    try:
+        cfg.validate()  # type: ignore[attr-defined]
+    except ConfigError as err:
+        print(f"{prog}: error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return cfg
+
+
 def to_dict(cfg: ServiceConfig) -> dict[str, Any]:
     """Plain data (for the resolved config file of a run)."""
     return {f.name: plain(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
@@ -662,8 +687,10 @@ __all__ = [
     "LearnerConfig",
     "ReplayConfig",
     "ServiceConfig",
+    "TransportSettings",
     "apply",
     "parse_args",
+    "parse_command",
     "parse_overrides",
     "read_file",
     "resolve",

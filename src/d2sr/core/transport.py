@@ -18,7 +18,7 @@ from collections.abc import Callable
 
 import zenoh
 
-from d2sr.core.config import ServiceConfig
+from d2sr.core.config import TransportSettings
 from d2sr.core.keys import Keys
 
 log = logging.getLogger(__name__)
@@ -44,7 +44,7 @@ Applied to every session wherever its JSON5 file leaves Zenoh's default value in
 that spells out Zenoh's default gets d2sr's value too)."""
 
 
-def zenoh_config(cfg: ServiceConfig) -> zenoh.Config:
+def zenoh_config(cfg: TransportSettings) -> zenoh.Config:
     """The Zenoh config of a service: its JSON5 file, d2sr's lossless settings where the file
     keeps Zenoh's defaults, then the command-line overrides."""
     try:
@@ -66,7 +66,7 @@ def zenoh_config(cfg: ServiceConfig) -> zenoh.Config:
     return conf
 
 
-def open_session(cfg: ServiceConfig) -> zenoh.Session:
+def open_session(cfg: TransportSettings) -> zenoh.Session:
     """Open the process's Zenoh session, or raise TransportError with the reason (for
     example a listen endpoint already in use)."""
     conf = zenoh_config(cfg)

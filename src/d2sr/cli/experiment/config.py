@@ -59,7 +59,7 @@ class ExperimentConfig(TrainConfig):
       d2sr experiment noise --launcher slurm --slurm-partition gpu --slurm-gpus 1 --device cuda
     """
 
-    experiment: ExperimentName = "baselines"
+    experiment: tyro.conf.Positional[ExperimentName] = "baselines"
     """Which comparison."""
     seeds: int = 5
     """Seeds per variant: --seed, --seed + 1, ... (the paper: 5)."""

@@ -6,7 +6,6 @@ from __future__ import annotations
 import logging
 import sys
 
-from d2sr.cli.args import positional
 from d2sr.cli.experiment.config import ExperimentConfig
 from d2sr.cli.experiment.local import run_local
 from d2sr.cli.experiment.plans import EXPERIMENTS, plan
@@ -65,8 +64,6 @@ def run_experiment(cfg: ExperimentConfig) -> int:
 
 
 def cli(argv: list[str] | None = None) -> None:
-    cfg = parse_args(
-        ExperimentConfig, positional(argv, "--experiment"), prog="d2sr experiment", description=ExperimentConfig.__doc__
-    )
+    cfg = parse_args(ExperimentConfig, argv, prog="d2sr experiment", description=ExperimentConfig.__doc__)
     setup_logging("warning", "d2sr")
     sys.exit(run_experiment(cfg))

@@ -419,3 +419,47 @@ def test_shipped_policy_of_a_real_run(run_dir: Path, tmp_path: Path) -> None:
     again = d2sr("evaluate", str(shipped_dir), "--episodes", "20", "--json")
     assert again.returncode == 0, again.stderr
     assert json.loads(again.stdout) == {**from_checkpoint, "policy": "shipped"}
+
+
+def test_the_python_api_loads_predicts_and_evaluates_as_the_cli(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import d2sr
+
+    run = fake_run(tmp_path / "reach")
+    out = tmp_path / "cli.json"
+    from_cli = _json([str(run), "--episodes", "8", "--seed", "2", "--ship", "--out", str(out)], capsys)
+    for where, source in ((run, "checkpoint"), (run / "checkpoint.pt", "checkpoint"), (run / POLICY_FILE, "shipped")):
+        policy = d2sr.load_policy(where)
+        assert (policy.env_id, policy.method, policy.epoch, policy.env_steps) == ("FetchReach-v4", "d2sr", 7, 17500)
+        assert d2sr.evaluate(policy, "FetchReach-v4", episodes=8, seed=2) == {**from_cli, "policy": source}
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "config.yaml", POLICY_FILE]  # nothing written
+
+    # The README's lines: one episode with the loaded policy.
+    policy = d2sr.load_policy(run)
+    env = gym.make(policy.env_id)
+    obs, _ = env.reset(seed=1)
+    for _ in range(50):
+        action = policy.predict(obs)
+        assert action.shape == (4,) and action.dtype == np.float32 and np.all(np.abs(action) <= 1)
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    assert info["is_success"] == 1.0  # the expert reaches its goal
+    assert np.array_equal(policy.predict(obs), policy.predict(obs))  # deterministic by default
+    explored = [policy.predict(obs, deterministic=False) for _ in range(5)]
+    assert any(not np.array_equal(a, policy.predict(obs)) for a in explored)
+    env.close()
+
+    with pytest.raises(d2sr.PolicyError, match="no such file or directory"):
+        d2sr.load_policy(tmp_path / "nothing.pt")
+    with pytest.raises(d2sr.PolicyError, match="neither checkpoint.pt nor policy.pt"):
+        d2sr.load_policy(tmp_path)
+    with pytest.raises(d2sr.PolicyError, match=r"takes observation \(10,\) and desired_goal \(3,\)"):
+        policy.predict({"observation": np.zeros(3), "desired_goal": np.zeros(3)})
+    with pytest.raises(d2sr.PolicyError, match="'observation' and 'desired_goal'"):
+        policy.predict({"obs": np.zeros(10)})
+    with pytest.raises(d2sr.PolicyError, match="of FetchReach-v4, not FetchPush-v4"):
+        d2sr.evaluate(policy, "FetchPush-v4")
+    assert set(d2sr.__all__) == {"PolicyError", "TrainedPolicy", "__version__", "evaluate", "load_policy"}
+    assert (Path(d2sr.__file__).parent / "py.typed").is_file()

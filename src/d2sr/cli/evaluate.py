@@ -390,7 +390,7 @@ def write_video(path: Path, frames: list[np.ndarray]) -> None:
     os.replace(tmp, path)
 
 
-def evaluate(cfg: EvaluateConfig, loaded: Loaded, env: gym.Env) -> dict[str, Any]:
+def evaluate_policy(cfg: EvaluateConfig, loaded: Loaded, env: gym.Env) -> dict[str, Any]:
     """Run the episodes; the result as the JSON object written to evaluation.json."""
     from d2sr.actor.worker import collect_episode
 
@@ -475,7 +475,7 @@ def cli(argv: list[str] | None = None) -> None:
 
     torch.set_num_threads(1)  # a 3 x 256 MLP on one observation: more threads only contend
     try:
-        result = evaluate(cfg, loaded, env)
+        result = evaluate_policy(cfg, loaded, env)
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; nothing written", file=sys.stderr)
         raise SystemExit(130) from None

@@ -1,5 +1,5 @@
 # `make train` and `make test` set themselves up: a local virtual environment in .venv with
-# a CPU build of torch (an unpinned torch would pull a multi-GB CUDA build) and d2sr.
+# torch pinned (an unpinned torch pulls the newest multi-GB CUDA build; TORCH picks another) and d2sr.
 VENV ?= .venv
 PY := $(VENV)/bin/python
 TORCH ?= torch==2.13.0
@@ -11,7 +11,7 @@ ARGS ?=
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet "$(TORCH)"
+	$(PY) -m pip install --quiet $(TORCH)  # unquoted: TORCH may carry pip options (--index-url)
 	$(PY) -m pip install --quiet -e ".[dev]"
 	touch $(STAMP)
 
@@ -28,8 +28,8 @@ test-fast: $(STAMP)  ## lint, format check and the tests not marked slow (traini
 	$(PY) -m ruff format --check .
 	$(PY) -m pytest -m "not slow and not bench" $(ARGS)
 
-bench: $(STAMP)  ## benchmarks: each prints what it measured (about 15 min on 2 cores; SB3 for the end-to-end one)
-	$(PY) -m pip install --quiet "$(TORCH)" -e ".[dev,sb3]"
+bench: $(STAMP)  ## benchmarks: each prints what it measured (about 35 min on 2 cores, README's Benchmarks; SB3 for the end-to-end one)
+	$(PY) -m pip install --quiet $(TORCH) -e ".[dev,sb3]"
 	$(PY) -m pytest -m bench -s tests/bench $(ARGS)
 
 format: $(STAMP)

@@ -134,3 +134,11 @@ def test_plot_by_method_counts_seeds_not_runs(tmp_path: Path) -> None:
     result = run(str(BIN / "d2sr"), "plot", *dirs, "--label-by", "method", "--out", str(tmp_path / "m.png"))
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == f"wrote {tmp_path / 'm.png'}: D2SR (2 seeds), Sparse (1 seed)"
+
+
+def test_the_readme_names_every_d2sr_command() -> None:
+    from d2sr.cli.main import COMMANDS
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    (row,) = [line for line in readme.splitlines() if line.startswith("| `src/d2sr/cli/` |")]
+    assert [c for c in COMMANDS if f"`{c}`" not in row] == []

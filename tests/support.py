@@ -19,10 +19,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
+import yaml
 import zenoh
 
 from d2sr.core import codec
-from d2sr.core.envs import env_spec
+from d2sr.core.envs import ENVS, env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE
 from d2sr.core.transport import query_one
@@ -696,3 +697,45 @@ def tiny_experiment_args(tmp_path: Path, *extra: str) -> list[str]:
     settings.write_text(TINY)
     return ["--env", "FetchReach-v4", "--epochs", "2", "--switch-epoch", "1", "--actors", "1",
             "--runs-dir", str(tmp_path), "--config", str(settings), "--no-multicast", *extra]  # fmt: skip
+
+
+# -- a trained run without training -----------------------------------------------------------
+
+
+def _normalizer_state(mean: np.ndarray, std: np.ndarray, count: int = 1000) -> dict:
+    """A learner Normalizer state dict whose statistics are `mean` and `std`."""
+    mean, std = np.asarray(mean, np.float64), np.asarray(std, np.float64)
+    return {"sum": count * mean, "sumsq": count * (std**2 + mean**2), "count": count, "eps": 0.01, "clip": 5.0}
+
+
+def fake_run(run_dir: Path, env_id: str = "FetchReach-v4", obs_noise: float = 0.0) -> Path:
+    """A run directory with a checkpoint.pt in the learner's layout (the keys evaluate reads) and
+    config.yaml: for FetchReach, support's hand-built expert behind its normalisers (so episodes
+    succeed); otherwise a random paper-sized (3 x 256) actor."""
+    import torch
+
+    from d2sr.core.networks import Actor
+    from d2sr.learner import checkpoint
+
+    spec = ENVS[env_id]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    obs_mean, obs_std = np.zeros(spec.obs_dim), np.ones(spec.obs_dim)
+    goal_mean, goal_std = np.zeros(spec.goal_dim), np.ones(spec.goal_dim)
+    if env_id == "FetchReach-v4":
+        actor = expert_actor()
+        obs_mean[:3], obs_std[:3], goal_mean[:], goal_std[:] = CENTRE, SCALE, CENTRE, SCALE
+    else:
+        torch.manual_seed(0)
+        actor = Actor(spec.obs_dim, spec.goal_dim, spec.act_dim, (256, 256, 256))
+    state = {
+        "method": "d2sr",
+        "env_id": env_id,
+        "config": {"run": "fake", "hidden_sizes": list(actor.hidden_sizes)},
+        "td3": {"actor": actor.state_dict(), "critic1": {}},
+        "obs_norm": _normalizer_state(obs_mean, obs_std),
+        "goal_norm": _normalizer_state(goal_mean, goal_std),
+        "progress": {"epoch": 7, "env_steps": 17500, "weights_version": 12, "phase": 2},
+    }
+    checkpoint.save(checkpoint.path_in(run_dir), state)
+    (run_dir / "config.yaml").write_text(yaml.safe_dump({"actor": {"obs_noise": obs_noise}}))
+    return run_dir

@@ -22,11 +22,10 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from support import CENTRE, SCALE, expert_actor, free_port
+from support import fake_run, free_port
 
 from d2sr.cli.evaluate import VIDEO_FPS, cli, episode_seeds, wilson_interval, write_video
 from d2sr.core.envs import ENVS
-from d2sr.core.networks import Actor
 from d2sr.core.shipped_policy import POLICY_FILE, ShippedPolicyError, load_policy, save_policy
 from d2sr.learner import checkpoint
 
@@ -204,40 +203,6 @@ def test_errors_exit_2_with_one_line(run_dir: Path, tmp_path: Path, capsys: pyte
 
 
 # -- the shipped policy --------------------------------------------------------------------
-
-
-def _normalizer_state(mean: np.ndarray, std: np.ndarray, count: int = 1000) -> dict:
-    """A learner Normalizer state dict whose statistics are `mean` and `std`."""
-    mean, std = np.asarray(mean, np.float64), np.asarray(std, np.float64)
-    return {"sum": count * mean, "sumsq": count * (std**2 + mean**2), "count": count, "eps": 0.01, "clip": 5.0}
-
-
-def fake_run(run_dir: Path, env_id: str = "FetchReach-v4", obs_noise: float = 0.0) -> Path:
-    """A run directory with a checkpoint.pt in the learner's layout (the keys evaluate reads) and
-    config.yaml: for FetchReach, support's hand-built expert behind its normalisers (so episodes
-    succeed); otherwise a random paper-sized (3 x 256) actor."""
-    spec = ENVS[env_id]
-    run_dir.mkdir(parents=True, exist_ok=True)
-    obs_mean, obs_std = np.zeros(spec.obs_dim), np.ones(spec.obs_dim)
-    goal_mean, goal_std = np.zeros(spec.goal_dim), np.ones(spec.goal_dim)
-    if env_id == "FetchReach-v4":
-        actor = expert_actor()
-        obs_mean[:3], obs_std[:3], goal_mean[:], goal_std[:] = CENTRE, SCALE, CENTRE, SCALE
-    else:
-        torch.manual_seed(0)
-        actor = Actor(spec.obs_dim, spec.goal_dim, spec.act_dim, (256, 256, 256))
-    state = {
-        "method": "d2sr",
-        "env_id": env_id,
-        "config": {"run": "fake", "hidden_sizes": list(actor.hidden_sizes)},
-        "td3": {"actor": actor.state_dict(), "critic1": {}},
-        "obs_norm": _normalizer_state(obs_mean, obs_std),
-        "goal_norm": _normalizer_state(goal_mean, goal_std),
-        "progress": {"epoch": 7, "env_steps": 17500, "weights_version": 12, "phase": 2},
-    }
-    checkpoint.save(checkpoint.path_in(run_dir), state)
-    (run_dir / "config.yaml").write_text(yaml.safe_dump({"actor": {"obs_noise": obs_noise}}))
-    return run_dir
 
 
 def _json(argv: list[str], capsys: pytest.CaptureFixture[str]) -> dict:

@@ -128,6 +128,8 @@ class EvaluateConfig:
         """The policy that acts: checkpoint, shipped, zero or random (run resolved by RUN_DIR's files)."""
         if self.policy != "run":
             return self.policy
+        if self.run_dir is not None and is_exported(self.run_dir):
+            return "exported"
         has_checkpoint = self.run_dir is not None and (self.run_dir / CHECKPOINT).is_file()
         has_policy = self.run_dir is not None and (self.run_dir / POLICY_FILE).is_file()
         return "shipped" if has_policy and not has_checkpoint else "checkpoint"
@@ -135,7 +137,7 @@ class EvaluateConfig:
     @property
     def result_path(self) -> Path | None:
         """Where the JSON goes: --out, else RUN_DIR/evaluation.json; None for a baseline without --out."""
-        if self.out is not None or self.run_dir is None:
+        if self.out is not None or self.run_dir is None or self.source == "exported":
             return self.out
         return self.run_dir / RESULT_FILE
 
@@ -153,6 +155,13 @@ class EvaluateConfig:
         elif self.run_dir is None:
             raise ConfigError(
                 "give a run directory: d2sr evaluate RUN_DIR (or --policy zero|random --env ENV for the floor)"
+            )
+        elif self.source == "exported":
+            if self.ship or self.policy != "run":
+                raise ConfigError(f"{self.run_dir}: an exported policy is evaluated as it is (no --ship or --policy)")
+        elif self.run_dir.is_file():
+            raise ConfigError(
+                f"{self.run_dir}: give a run directory, or a file written by d2sr export ({', '.join(EXPORTED)})"
             )
         else:
             self._validate_run_dir(self.run_dir)
@@ -201,17 +210,27 @@ class Loaded:
     """The worker's policy (None for zero and random)."""
     shipped: ShippedPolicy | None = None
     """The policy's contents, as policy.pt holds them (None for zero and random)."""
+    exported: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+    """An exported file's batched act (d2sr export), None otherwise."""
+    exported_meta: dict[str, str] | None = None
+    """Its metadata: env, method, progress."""
 
     @property
     def method(self) -> str | None:
+        if self.exported_meta is not None:
+            return self.exported_meta.get("method")
         return self.shipped.method if self.shipped is not None else None
 
     @property
     def epoch(self) -> int | None:
+        if self.exported_meta is not None:
+            return int(self.exported_meta.get("epoch", 0))
         return self.shipped.epoch if self.shipped is not None else None
 
     @property
     def env_steps(self) -> int | None:
+        if self.exported_meta is not None:
+            return int(self.exported_meta.get("env_steps", 0))
         return self.shipped.env_steps if self.shipped is not None else None
 
 
@@ -250,6 +269,16 @@ def load_run(cfg: EvaluateConfig) -> Loaded:
         assert cfg.env is not None  # validate() made sure
         return Loaded(ENVS[cfg.env], source, obs_noise=0.0)
     assert cfg.run_dir is not None
+    if source == "exported":
+        from d2sr.cli.export import runner
+
+        try:
+            act, meta = runner(cfg.run_dir)
+        except ValueError as err:
+            raise EvaluateError(str(err)) from None
+        if cfg.env is not None and meta["env_id"] != cfg.env:
+            raise EvaluateError(f"{cfg.run_dir}: the exported policy is of {meta['env_id']}, not --env {cfg.env}")
+        return Loaded(ENVS[meta["env_id"]], source, float(meta.get("obs_noise", 0.0)), exported=act, exported_meta=meta)
     if source == "checkpoint":
         path, what = checkpoint.path_in(cfg.run_dir), "checkpoint"
     else:
@@ -305,9 +334,20 @@ def actor_of(loaded: Loaded, episode_seed: int) -> Callable[[np.ndarray, np.ndar
     if loaded.source == "random":
         rng = np.random.default_rng(np.random.SeedSequence([episode_seed, ACTION_STREAM]))
         return lambda obs, goal: rng.uniform(-1.0, 1.0, act_dim).astype(np.float32)
+    if loaded.exported is not None:
+        exported = loaded.exported
+        return lambda obs, goal: exported(obs[None], goal[None])[0]
     policy = loaded.policy
     assert policy is not None
     return lambda obs, goal: policy.act(obs, goal, deterministic=True)
+
+
+EXPORTED = (".onnx", ".ts.pt")
+"""The files d2sr export writes, by name ending."""
+
+
+def is_exported(path: Path) -> bool:
+    return Path(path).is_file() and Path(path).name.endswith(EXPORTED)
 
 
 class FrameRecorder(gym.Wrapper):

@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "experiment": ("d2sr.cli.experiment:cli", "run one of the paper's comparisons over seeds"),
     "plot": ("d2sr.cli.plot:cli", "plot mean ± std test success of run directories by method"),
     "evaluate": ("d2sr.cli.evaluate:cli", "test a run's checkpoint on fresh seeds: success rate, 95% CI, video"),
+    "export": ("d2sr.cli.export:cli", "a run's actor with its normalisers as ONNX or TorchScript, checked"),
     "report": ("d2sr.cli.report:cli", "an experiment folder's figure and report.md tables, read from its runs"),
     "router": ("d2sr.cli.router:cli", "run a Zenoh router (ACL, TLS, credentials) from a JSON5 config"),
 }

@@ -25,7 +25,7 @@ from d2sr.actor.worker import worker_streams
 from d2sr.core import run_dir as run_files
 from d2sr.core.codec import parse
 from d2sr.core.config import ActorConfig, ConfigError
-from d2sr.core.episode_log import PROVENANCE_METADATA, read_episodes, read_metadata
+from d2sr.core.episode_log import CONFIG_METADATA, PROVENANCE_METADATA, read_episodes, read_metadata
 from d2sr.core.seeding import Purpose, stream
 from d2sr.v1.episode_pb2 import Episode
 
@@ -101,6 +101,12 @@ def test_a_killed_train_takes_its_services_and_a_resume_trains_alone(tmp_path: P
     assert config["actor"]["start"] == config["replay"]["start"] == 2
     logged = sorted(read_metadata(log)[PROVENANCE_METADATA]["start"] for log in run_files.episode_logs(run_dir))
     assert logged == ["0", "1", "2"]
+    # Each log also holds the settings it was written under: the replay's and the run's of that start.
+    for log in run_files.episode_logs(run_dir):
+        settings = read_metadata(log)[CONFIG_METADATA]
+        replay, run_config = yaml.safe_load(settings["replay"]), yaml.safe_load(settings["config.yaml"])
+        assert replay["start"] == run_config["replay"]["start"] == int(read_metadata(log)[PROVENANCE_METADATA]["start"])
+        assert run_config["train"]["env"] == "FetchReach-v4" and replay["run"] == run_config["replay"]["run"]
 
 
 # --- one learner and one replay a run ---------------------------------------------------------

@@ -5,15 +5,18 @@ from __future__ import annotations
 import logging
 import sys
 import threading
+from pathlib import Path
 
+import yaml
 import zenoh
 
 from d2sr.core import provenance
-from d2sr.core.config import ReplayConfig, parse_args
-from d2sr.core.episode_log import PROVENANCE_METADATA, EpisodeLog
+from d2sr.core.config import ReplayConfig, parse_args, to_dict
+from d2sr.core.episode_log import CONFIG_METADATA, PROVENANCE_METADATA, EpisodeLog
 from d2sr.core.keys import Keys
 from d2sr.core.logs import setup_logging
 from d2sr.core.methods import phase_name
+from d2sr.core.run_dir import CONFIG_FILE
 from d2sr.core.shutdown import stop_on_signals, stop_with_parent
 from d2sr.core.transport import Rivals, TransportError, open_session
 from d2sr.replay.core import ReplayCore
@@ -70,6 +73,11 @@ def _serve(cfg: ReplayConfig, core: ReplayCore, session: zenoh.Session, stop: th
             PROVENANCE_METADATA,
             provenance.flat(provenance.collect(run=cfg.run, start=cfg.start, seed=cfg.seed, method=cfg.method)),
         )
+        run_config = Path(cfg.record).parent / CONFIG_FILE
+        settings = {"replay": yaml.safe_dump(to_dict(cfg), sort_keys=False)}
+        if run_config.is_file():  # d2sr train wrote it for this start before starting the replay
+            settings[CONFIG_FILE] = run_config.read_text()
+        core.record.add_metadata(CONFIG_METADATA, settings)
         log.info("recording accepted episodes to %s", core.record.path)
     server = ReplayServer(core, session)
     try:

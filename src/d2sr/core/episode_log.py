@@ -33,6 +33,9 @@ log = logging.getLogger(__name__)
 
 EPISODE_SCHEMA = Episode.DESCRIPTOR.full_name
 PROVENANCE_METADATA = "d2sr.provenance"
+CONFIG_METADATA = "d2sr.config"
+"""Metadata record of the settings a log was written under: `replay` (the replay's own,
+YAML) and, where the log lies in a run directory, `config.yaml` (the run's, as that start wrote it)."""
 """Name of the metadata record with what made the log: the run, its start, the code, the machine."""
 
 

@@ -383,7 +383,11 @@ def test_shipped_policy_of_a_real_run(run_dir: Path, tmp_path: Path) -> None:
     shutil.copy(policy, shipped_dir / POLICY_FILE)
     again = d2sr("evaluate", str(shipped_dir), "--episodes", "20", "--json")
     assert again.returncode == 0, again.stderr
-    assert json.loads(again.stdout) == {**from_checkpoint, "policy": "shipped"}
+    assert json.loads(again.stdout) == {
+        **from_checkpoint,
+        "policy": "shipped",
+        "run_seed": None,
+    }  # no config.yaml beside it
 
 
 def test_the_python_api_loads_predicts_and_evaluates_as_the_cli(

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import re
 import shutil
 import statistics
@@ -394,3 +395,13 @@ def test_the_comparison_statistics_match_an_independent_computation(tmp_path: Pa
             )
             assert reached[run_dir.name][column] == want, (run_dir.name, column)
     assert "40 updates of batch 256 per episode" in text
+
+
+def test_one_seed_has_no_interval_over_seeds() -> None:
+    from d2sr.cli.comparison import method_scores, versus
+
+    one, two = method_scores({"D2SR": [0.95], "Sparse": [0.2, 0.4]})
+    assert one.mean == 0.95 and all(math.isnan(v) for v in (*one.mean_ci, *one.iqm_ci))
+    assert not any(math.isnan(v) for v in (*two.mean_ci, *two.iqm_ci)) and two.mean_ci[0] < two.mean_ci[1]
+    against = versus("D2SR", [0.95], "Sparse", [0.2, 0.4])
+    assert against.probability_of_improvement == 1.0 and all(math.isnan(v) for v in against.poi_ci)

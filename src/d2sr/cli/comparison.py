@@ -79,7 +79,8 @@ def _interval(array: np.ndarray) -> tuple[float, float]:
 
 
 def method_scores(groups: dict[str, Sequence[float]]) -> list[MethodScores]:
-    """Mean and IQM with stratified bootstrap intervals for each method with one seed or more."""
+    """Mean and IQM with stratified bootstrap intervals for each method with one seed or more
+    (NaN intervals with one seed: there is no spread to resample)."""
     from rliable import library as rly
     from rliable import metrics
 
@@ -98,6 +99,8 @@ def method_scores(groups: dict[str, Sequence[float]]) -> list[MethodScores]:
     out = []
     for name in data:
         lows, highs = np.asarray(intervals[name], dtype=float)
+        if len(data[name]) < 2:  # a bootstrap of one seed is that seed: no interval
+            lows, highs = np.full(2, math.nan), np.full(2, math.nan)
         out.append(
             MethodScores(
                 name=name,
@@ -153,7 +156,7 @@ def versus(x_name: str, x: Sequence[float], y_name: str, y: Sequence[float]) -> 
         x=x_name,
         y=y_name,
         probability_of_improvement=float(np.asarray(point["poi"]).reshape(-1)[0]),
-        poi_ci=_interval(interval["poi"]),
+        poi_ci=_interval(interval["poi"]) if len(xs) >= 2 and len(ys) >= 2 else nan2,
         mean_difference=float(xs.mean() - ys.mean()),
         difference_ci=difference_ci,
         welch_p=welch_p,

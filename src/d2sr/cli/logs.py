@@ -23,7 +23,7 @@ from d2sr.core.transport import LOCAL_HUB, TransportError, alive, open_session, 
 from d2sr.v1.episode_pb2 import Episode
 
 
-def _check_files(files: tuple[Path, ...]) -> None:
+def check_mcap_files(files: tuple[Path, ...]) -> None:
     if not files:
         raise ConfigError("give at least one MCAP file")
     for f in files:
@@ -47,7 +47,7 @@ class InspectConfig:
     """MCAP files written by d2sr-replay --record."""
 
     def validate(self) -> None:
-        _check_files(self.files)
+        check_mcap_files(self.files)
 
 
 def inspect(files: list[Path]) -> str:
@@ -121,7 +121,7 @@ class ReplayLogConfig(ServiceConfig):
 
     def validate(self) -> None:
         super().validate()
-        _check_files(self.files)
+        check_mcap_files(self.files)
         if self.rate is not None and not self.rate > 0:
             raise ConfigError(f"rate must be > 0 episodes/s, got {self.rate}")
         if self.rate is not None and self.fast:

@@ -11,6 +11,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "switch": ("d2sr.cli.ops:switch_cli", "switch a running learner from the dense to the sparse reward now"),
     "status": ("d2sr.cli.ops:status_cli", "one screen of which services are alive and how they are doing"),
     "inspect": ("d2sr.cli.logs:inspect_cli", "summarise MCAP episode logs"),
+    "export-log": ("d2sr.cli.export_log:cli", "an episode log as Foxglove plots it: one message per step"),
     "replay-log": ("d2sr.cli.logs:replay_log_cli", "re-publish logged episodes onto the bus"),
     "experiment": ("d2sr.cli.experiment:cli", "run one of the paper's comparisons over seeds"),
     "plot": ("d2sr.cli.plot:cli", "plot mean ± std test success of run directories by method"),

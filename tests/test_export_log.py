@@ -1,0 +1,88 @@
+"""`d2sr export-log --foxglove`: an episode log as one JSON message per step, read back with the
+mcap library's own reader and compared number for number with the episodes and the reward table."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import yaml
+from mcap.reader import make_reader
+from support import make_episode, random_arrays
+from support import run_d2sr as d2sr
+
+from d2sr.core.envs import ENVS
+from d2sr.core.episode_log import CONFIG_METADATA, EpisodeLog
+from d2sr.core.methods import DENSE, SPARSE
+from d2sr.core.rewards import reward
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def test_the_foxglove_view_holds_every_step_with_the_runs_reward(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    spec = ENVS["FetchPush-v4"]
+    episodes = []
+    log = EpisodeLog(tmp_path / "episodes.mcap")
+    log.add_metadata(CONFIG_METADATA, {"replay": yaml.safe_dump({"dense_reward": "r2"})})
+    for index, phase in enumerate((DENSE, SPARSE, DENSE)):
+        arrays = random_arrays(rng)
+        episode = make_episode(arrays, actor_id="a-1", index=index)
+        episode.stored_phase = phase
+        log.write("d2sr/x/episodes/a-1", episode, log_time_ns=(10 + index) * 1_000_000_000)
+        episodes.append((arrays, phase))
+    log.close()
+
+    out = d2sr("export-log", str(tmp_path / "episodes.mcap"), "--foxglove", str(tmp_path / "view.mcap"))
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == f"wrote {tmp_path / 'view.mcap'}: 150 steps of 3 episodes on /d2sr/step"
+
+    with open(tmp_path / "view.mcap", "rb") as f:
+        reader = make_reader(f)
+        (channel,) = reader.get_summary().channels.values()
+        (schema,) = reader.get_summary().schemas.values()
+        messages = [(m.log_time, json.loads(m.data)) for _, _, m in reader.iter_messages()]
+    assert (channel.topic, channel.message_encoding, schema.encoding) == ("/d2sr/step", "json", "jsonschema")
+    assert set(json.loads(schema.data)["properties"]) >= {"reward", "success", "gripper", "object", "goal"}
+    assert len(messages) == 150
+    for index, (arrays, phase) in enumerate(episodes):
+        rows = [row for _, row in messages if row["episode"] == index]
+        stamps = [stamp for stamp, row in messages if row["episode"] == index]
+        assert stamps[-1] == (10 + index) * 1_000_000_000 and np.all(np.diff(stamps) == 40_000_000)
+        name = "r2" if phase == DENSE else "sparse"  # the log's own dense reward, r2
+        expected = reward(name)(
+            arrays["observation"][1:, 0:3], arrays["achieved_goal"][1:], arrays["desired_goal"],
+            threshold=spec.distance_threshold, has_object=True,
+        )  # fmt: skip
+        np.testing.assert_allclose([r["reward"] for r in rows], expected, rtol=1e-6)
+        np.testing.assert_array_equal([r["success"] for r in rows], arrays["is_success"])
+        np.testing.assert_allclose([r["action"] for r in rows], arrays["action"], rtol=1e-6)
+        np.testing.assert_allclose(
+            [[r["object"][a] for a in "xyz"] for r in rows], arrays["achieved_goal"][1:], rtol=1e-6
+        )
+        np.testing.assert_allclose([[r["goal"][a] for a in "xyz"] for r in rows], arrays["desired_goal"], rtol=1e-6)
+        assert {r["phase"] for r in rows} == {"dense" if phase == DENSE else "sparse"}
+
+
+def test_the_layout_plots_fields_the_view_has() -> None:
+    from d2sr.cli.export_log import STEP_SCHEMA, TOPIC
+
+    layout = json.loads((REPO / "deploy" / "foxglove" / "d2sr-steps.json").read_text())
+    paths = [p["value"] for panel in layout["configById"].values() for p in panel.get("paths", [])]
+    assert paths
+    for path in paths:
+        topic, _, field = path.partition(".")
+        assert topic == TOPIC
+        node = STEP_SCHEMA
+        for part in field.split("."):
+            node = node["properties"][part]
+        assert node["type"] == "number", path
+
+
+def test_export_log_refuses_bad_inputs(tmp_path: Path) -> None:
+    out = d2sr("export-log", str(tmp_path / "none.mcap"), "--foxglove", str(tmp_path / "v.mcap"))
+    assert out.returncode == 2 and "no such MCAP file" in out.stderr
+    out = d2sr("export-log", str(REPO / "pyproject.toml"), "--foxglove", str(tmp_path / "v.mcap"))
+    assert out.returncode == 2 and "not an MCAP file" in out.stderr
+    assert not (tmp_path / "v.mcap").exists()

@@ -4,9 +4,11 @@ mcap library's own reader and compared number for number with the episodes and t
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 from mcap.reader import make_reader
 from support import make_episode, random_arrays
@@ -65,6 +67,44 @@ def test_the_foxglove_view_holds_every_step_with_the_runs_reward(tmp_path: Path)
         assert {r["phase"] for r in rows} == {"dense" if phase == DENSE else "sparse"}
 
 
+def test_the_minari_dataset_holds_the_same_episodes_and_rewards(tmp_path: Path) -> None:
+    minari = pytest.importorskip("minari")
+    rng = np.random.default_rng(5)
+    log = EpisodeLog(tmp_path / "episodes.mcap")
+    arrays = [random_arrays(rng) for _ in range(3)]
+    for index, a in enumerate(arrays):
+        episode = make_episode(a, index=index)
+        episode.stored_phase, episode.seed = SPARSE, 100 + index
+        log.write("d2sr/x/episodes/a-0", episode)
+    log.close()
+    datasets = tmp_path / "datasets"
+    out = d2sr(
+        "export-log", str(tmp_path / "episodes.mcap"), "--minari", str(datasets), "--dataset-id", "d2sr/test/push-v0"
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == f"wrote Minari dataset d2sr/test/push-v0 in {datasets}: 150 steps of 3 episodes"
+
+    os.environ["MINARI_DATASETS_PATH"] = str(datasets)
+    dataset = minari.load_dataset("d2sr/test/push-v0")  # Minari's own reader
+    assert (dataset.total_episodes, dataset.total_steps) == (3, 150)
+    spec = ENVS["FetchPush-v4"]
+    for a, read in zip(arrays, dataset.iterate_episodes(), strict=True):
+        np.testing.assert_array_equal(read.observations["observation"], a["observation"])
+        np.testing.assert_array_equal(read.observations["achieved_goal"], a["achieved_goal"])
+        np.testing.assert_array_equal(read.observations["desired_goal"][:-1], a["desired_goal"])
+        np.testing.assert_array_equal(read.actions, a["action"])
+        expected = reward("sparse")(
+            a["observation"][1:, 0:3], a["achieved_goal"][1:], a["desired_goal"], threshold=spec.distance_threshold
+        )
+        np.testing.assert_allclose(read.rewards, expected)
+        assert not read.terminations.any() and read.truncations[-1] and not read.truncations[:-1].any()
+        np.testing.assert_array_equal(read.infos["is_success"][1:], a["is_success"])
+    out = d2sr(
+        "export-log", str(tmp_path / "episodes.mcap"), "--minari", str(datasets), "--dataset-id", "d2sr/test/push-v0"
+    )
+    assert out.returncode == 2 and "exists" in out.stderr  # never overwritten
+
+
 def test_the_layout_plots_fields_the_view_has() -> None:
     from d2sr.cli.export_log import STEP_SCHEMA, TOPIC
 
@@ -86,3 +126,11 @@ def test_export_log_refuses_bad_inputs(tmp_path: Path) -> None:
     out = d2sr("export-log", str(REPO / "pyproject.toml"), "--foxglove", str(tmp_path / "v.mcap"))
     assert out.returncode == 2 and "not an MCAP file" in out.stderr
     assert not (tmp_path / "v.mcap").exists()
+    out = d2sr("export-log", str(tmp_path / "none.mcap"))
+    assert out.returncode == 2
+    log = EpisodeLog(tmp_path / "e.mcap")
+    log.close()
+    out = d2sr("export-log", str(tmp_path / "e.mcap"))
+    assert out.returncode == 2 and "give --foxglove OUT.mcap, --minari DATASETS_DIR, or both" in out.stderr
+    out = d2sr("export-log", str(tmp_path / "e.mcap"), "--minari", str(tmp_path), "--dataset-id", "bad id")
+    assert out.returncode == 2 and "expected NAMESPACE/NAME-vN" in out.stderr

@@ -4,7 +4,6 @@ mcap library's own reader and compared number for number with the episodes and t
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -67,7 +66,9 @@ def test_the_foxglove_view_holds_every_step_with_the_runs_reward(tmp_path: Path)
         assert {r["phase"] for r in rows} == {"dense" if phase == DENSE else "sparse"}
 
 
-def test_the_minari_dataset_holds_the_same_episodes_and_rewards(tmp_path: Path) -> None:
+def test_the_minari_dataset_holds_the_same_episodes_and_rewards(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     minari = pytest.importorskip("minari")
     rng = np.random.default_rng(5)
     log = EpisodeLog(tmp_path / "episodes.mcap")
@@ -84,7 +85,7 @@ def test_the_minari_dataset_holds_the_same_episodes_and_rewards(tmp_path: Path) 
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == f"wrote Minari dataset d2sr/test/push-v0 in {datasets}: 150 steps of 3 episodes"
 
-    os.environ["MINARI_DATASETS_PATH"] = str(datasets)
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(datasets))
     dataset = minari.load_dataset("d2sr/test/push-v0")  # Minari's own reader
     assert (dataset.total_episodes, dataset.total_steps) == (3, 150)
     spec = ENVS["FetchPush-v4"]

@@ -22,10 +22,20 @@ def run(*args: str | Path, cwd: Path | None = None, timeout: float = 300) -> sub
     return out
 
 
+def _setuptools_major() -> int:
+    try:
+        import setuptools
+    except ImportError:
+        return 0
+    return int(setuptools.__version__.split(".")[0])
+
+
 @pytest.mark.slow
 def test_the_wheel_installs_into_a_fresh_venv_and_runs(tmp_path: Path) -> None:
-    # Built from this checkout without build isolation (no index needed), as `pip wheel .` would.
-    run(sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", tmp_path, ROOT)
+    # Built from this checkout as `pip wheel .` would; without build isolation (no index needed)
+    # where this environment's setuptools can build it (SPDX licence strings: setuptools >= 77).
+    isolation = [] if _setuptools_major() < 77 else ["--no-build-isolation"]
+    run(sys.executable, "-m", "pip", "wheel", "--no-deps", *isolation, "-q", "-w", tmp_path, ROOT)
     (wheel,) = tmp_path.glob(f"d2sr-{d2sr.__version__}-py3-none-any.whl")
     with zipfile.ZipFile(wheel) as archive:
         names = set(archive.namelist())

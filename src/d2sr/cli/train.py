@@ -97,7 +97,11 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
     """Any service setting, e.g. --set learner.batch_size=512 replay.her_k=8: over the --config file, under this command's flags."""
 
     def override_tables(self) -> dict[str, dict[str, Any]]:
-        return parse_overrides(self.overrides, {"train": type(self), **SERVICE_CLASSES})
+        return self.parse(*self.overrides)
+
+    def parse(self, *items: str) -> dict[str, dict[str, Any]]:
+        """`TABLE.KEY=VALUE` items as typed tables of this command's and the services' settings."""
+        return parse_overrides(items, {"train": type(self), **SERVICE_CLASSES})
 
     def validate(self) -> None:
         super().validate()
@@ -217,8 +221,11 @@ def service_configs(cfg: TrainConfig, *, resuming: bool, start: int = 0) -> Serv
 
     def build(cls: type[ServiceConfig], **own: Any) -> Any:
         section = cls.section
-        for name in sorted(overrides.get(section, {}).keys() & (common.keys() | own.keys())):
-            raise ConfigError(f"--set {section}.{name}: d2sr train gives it; {_given_by_train(cfg, section, name)}")
+        lost = sorted(overrides.get(section, {}).keys() & (common.keys() | own.keys()))
+        if lost:
+            raise ConfigError(
+                f"--set {section}.{lost[0]}: d2sr train gives it; {_given_by_train(cfg, section, lost[0])}"
+            )
         built = dataclasses.replace(
             resolve(cls, profile=cfg.profile, config_file=cfg.config, overrides=overrides), **common, **own, config=None
         )

@@ -18,13 +18,16 @@ local store beside the run directories (`mlflow.db`, artefacts in `mlartifacts/`
 from __future__ import annotations
 
 import csv
+import importlib
 import importlib.util
 import logging
 import math
 import os
+import typing
 import uuid
 from collections.abc import Mapping
 from pathlib import Path
+from types import ModuleType
 from typing import Any, Literal, Protocol
 
 import numpy as np
@@ -35,7 +38,7 @@ from d2sr.core import run_dir as run_files
 log = logging.getLogger("d2sr.tracking")
 
 TrackerName = Literal["tensorboard", "wandb", "mlflow"]
-TRACKERS: tuple[str, ...] = ("tensorboard", "wandb", "mlflow")
+TRACKERS: tuple[str, ...] = typing.get_args(TrackerName)
 TRACKING_FILE = "tracking.json"
 PROJECT = "d2sr"
 """The W&B project and MLflow experiment of every tracked run."""
@@ -81,8 +84,7 @@ def numeric_row(row: Mapping[str, str]) -> dict[str, float]:
 class Tracker:
     """One run's tracking through `backend`, kept in step with its run directory."""
 
-    def __init__(self, name: str, run_dir: Path, backend: Backend, state: dict[str, Any]) -> None:
-        self.name = name
+    def __init__(self, run_dir: Path, backend: Backend, state: dict[str, Any]) -> None:
         self.run_dir = Path(run_dir)
         self.backend = backend
         self.state = state
@@ -154,7 +156,7 @@ def open_tracker(name: str, run_dir: Path) -> Tracker:
         raise TrackingError(f"{run_dir} is tracked with {state['tracker']}, not {name}")
     state["tracker"] = name
     backend = {"tensorboard": _TensorBoard, "wandb": _Wandb, "mlflow": _Mlflow}[name](run_dir, state)
-    return Tracker(name, run_dir, backend, state)
+    return Tracker(run_dir, backend, state)
 
 
 def track_evaluation(run_dir: Path) -> bool:
@@ -175,10 +177,19 @@ def track_evaluation(run_dir: Path) -> bool:
 
 
 def check_installed(name: str) -> None:
-    """TrackingError, naming the install, where the tracker's package is missing: said before a run starts."""
-    module = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}[name]
-    if importlib.util.find_spec(module) is None:
-        raise TrackingError(f"--track {name} needs the {module} package: pip install 'd2sr[track]'")
+    """TrackingError, naming the install, where the tracker's package (named as the tracker) is
+    missing: said before a run starts."""
+    if importlib.util.find_spec(name) is None:
+        raise TrackingError(f"--track {name} needs the {name} package: pip install 'd2sr[track]'")
+
+
+def _imported(name: str) -> ModuleType:
+    """The tracker's package, imported; TrackingError as check_installed's where it cannot be."""
+    check_installed(name)
+    try:
+        return importlib.import_module(name)
+    except ImportError as err:
+        raise TrackingError(f"--track {name}: {err}; pip install 'd2sr[track]'") from None
 
 
 class _TensorBoard:
@@ -216,11 +227,7 @@ class _TensorBoard:
 
 class _Wandb:
     def __init__(self, run_dir: Path, state: dict[str, Any]) -> None:
-        try:
-            import wandb
-        except ImportError as err:
-            raise TrackingError(f"--track wandb: {err}; pip install 'd2sr[track]'") from None
-        self.wandb = wandb
+        self.wandb = wandb = _imported("wandb")
         state.setdefault("id", uuid.uuid4().hex[:12])  # kept in tracking.json: a resume goes on in it
         quiet = wandb.Settings(quiet=True, console="off")  # the progress bar is the console's
         self.run = wandb.init(
@@ -245,11 +252,7 @@ class _Wandb:
 
 class _Mlflow:
     def __init__(self, run_dir: Path, state: dict[str, Any]) -> None:
-        try:
-            import mlflow
-        except ImportError as err:
-            raise TrackingError(f"--track mlflow: {err}; pip install 'd2sr[track]'") from None
-        self.mlflow = mlflow
+        self.mlflow = mlflow = _imported("mlflow")
         for name in ("mlflow", "alembic"):  # their INFO lines (database set-up) are not the user's
             logging.getLogger(name).setLevel(logging.WARNING)
         experiment_id = None

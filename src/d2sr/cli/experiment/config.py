@@ -7,14 +7,14 @@ import dataclasses
 import itertools
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 import tyro
 
 from d2sr.cli.experiment.plans import ExperimentName
-from d2sr.cli.train import SERVICE_CLASSES, TrainConfig, service_configs
+from d2sr.cli.train import TrainConfig, service_configs
 from d2sr.core import devices
-from d2sr.core.config import ConfigError, LearnerConfig, ServiceConfig, parse_overrides
+from d2sr.core.config import ConfigError, LearnerConfig, ServiceConfig
 
 Launcher = Literal["local", "slurm", "submitit-local"]
 
@@ -119,10 +119,6 @@ class ExperimentConfig(TrainConfig):
         """Every combination of the swept values (one empty point without --sweep)."""
         return list(itertools.product(*self.sweep_axes()))
 
-    def parse(self, *items: str) -> dict[str, dict[str, Any]]:
-        """`TABLE.KEY=VALUE` items as typed tables, checked as --set's are."""
-        return parse_overrides(items, {"train": type(self), **SERVICE_CLASSES})
-
     def check_device(self, name: str) -> str:
         """Checked on this machine, unless the runs go to Slurm nodes (there: its syntax only)."""
         return devices.check_name(name) if self.launcher == "slurm" else devices.resolve(name)
@@ -143,8 +139,8 @@ class ExperimentConfig(TrainConfig):
                 flag = f"--{name.replace('_', '-')} {getattr(self, name)}"
                 what = "names each run (place them with --root)" if name == "run" else f"gives each run its {name}"
                 raise ConfigError(f"{flag}: the experiment {what} from its plan (see --dry-run); leave it out")
-        super().validate()
-        for point in self.grid():  # every grid point's services, checked as d2sr train will
+        super().validate()  # the services without a sweep
+        for point in self.grid() if self.sweep else ():  # and at every grid point of one
             try:
                 service_configs(dataclasses.replace(self, overrides=(*self.overrides, *point)), resuming=False)
             except ConfigError as err:

@@ -29,8 +29,7 @@ def test_paper_defaults() -> None:
     assert (actor.action_noise, actor.random_eps, actor.env) == (0.2, 0.3, "FetchPush-v4")
     replay = ReplayConfig()
     assert replay.capacity == 1_000_000 and replay.her_k == 4
-    assert (replay.updates_per_episode, replay.batch_size) == (40.0, 2048)
-    assert replay.samples_per_insert(50) == pytest.approx(40 * 2048 / 50)
+    assert replay.updates_per_episode == 40.0 and not hasattr(replay, "batch_size")
 
 
 def test_cpu_profile_changes_only_the_batch() -> None:
@@ -39,13 +38,15 @@ def test_cpu_profile_changes_only_the_batch() -> None:
     assert {k: v for k, v in vars(cpu).items() if k not in ("batch_size", "profile")} == {
         k: v for k, v in vars(paper).items() if k not in ("batch_size", "profile")
     }
-    replay = resolve(ReplayConfig, profile="cpu")
-    assert replay.updates_per_episode == 40.0 and replay.samples_per_insert(50) == pytest.approx(40 * 256 / 50)
+    assert vars(resolve(ReplayConfig, profile="cpu")) == {
+        **vars(resolve(ReplayConfig, profile="paper")),
+        "profile": "cpu",
+    }
 
 
 def test_batch_size_alone_keeps_the_updates_per_episode(tmp_path: Path) -> None:
     """`d2sr train --batch-size 512` must not change the paper's 40 updates per episode: the
-    replay's limiter is told the learner's batch, so its transition ratio follows it."""
+    replay's limiter counts batches, whatever their size."""
     from d2sr.cli.train import TrainConfig, service_configs
 
     toml = tmp_path / "b.toml"
@@ -55,9 +56,21 @@ def test_batch_size_alone_keeps_the_updates_per_episode(tmp_path: Path) -> None:
         (parse_args(TrainConfig, ["--profile", "cpu", "--updates-per-episode", "20"], prog="t"), 256, 20.0),
     ):
         services = service_configs(cfg, resuming=False)
-        assert services.learner.batch_size == services.replay.batch_size == batch
+        assert services.learner.batch_size == batch
         assert services.replay.updates_per_episode == upe
-        assert services.replay.samples_per_insert(50) == pytest.approx(upe * batch / 50)
+
+
+def test_every_command_defaults_to_the_profile_of_its_device() -> None:
+    """One rule everywhere: `auto`, which is `paper` on a CUDA device and `cpu` otherwise. The
+    replay needs none (its limiter counts batches), so services started apart pace alike."""
+    from d2sr.cli.experiment.config import ExperimentConfig
+    from d2sr.cli.train import TrainConfig
+
+    commands = (ReplayConfig, ActorConfig, LearnerConfig, TrainConfig, ExperimentConfig)
+    assert {cls.__name__: cls().profile for cls in commands} == {cls.__name__: "auto" for cls in commands}
+    for cls in (ReplayConfig, ActorConfig, LearnerConfig):
+        assert parse_args(cls, [], prog="t").profile == "cpu"  # this machine has no CUDA
+    assert parse_args(LearnerConfig, [], prog="t").batch_size == 256
 
 
 def test_train_profile_follows_the_device() -> None:

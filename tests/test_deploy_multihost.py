@@ -180,10 +180,8 @@ def test_router_replay_learner_and_actors_on_separate_hosts(hosts: Hosts, tmp_pa
             *run,
             "--min-size-to-sample",
             "200",
-            "--batch-size",
-            "50",
             "--updates-per-episode",
-            "50",
+            "39",
             *client("replay"),
         )
         learner = start(

@@ -30,7 +30,7 @@ ENV = "FetchReach-v4"
 EPISODES_PER_EPOCH = 10
 SWITCH_AFTER_EPOCH = 4
 MAX_EPOCHS = 40  # the env-step budget: 40 epochs x 10 episodes x 50 steps = 20k steps
-SAMPLES_PER_INSERT = 80.0  # 80 * 50 / 256 = ~16 updates of batch 256 per episode
+UPDATES_PER_EPISODE = 16.0  # of batch 256 (the cpu profile)
 TIME_LIMIT_S = 240.0
 
 
@@ -46,10 +46,8 @@ def test_fetch_reach_learns_switches_and_relearns(
         *common,
         "--env",
         ENV,
-        "--batch-size",
-        "50",
         "--updates-per-episode",
-        str(SAMPLES_PER_INSERT),
+        str(UPDATES_PER_EPISODE),
         "--min-size-to-sample",
         "500",
     )

@@ -115,9 +115,38 @@ def test_plan_covers_every_variant_of_every_table() -> None:
         assert {f"{v.label}-s{s}" for v in experiment.variants for s in (3, 4)} <= names
 
 
+def test_adaptive_gains_the_samples_and_warmup_variants_and_variants_picks_some() -> None:
+    """The two variants of the sample-quality trigger and the reset warm-up, on 3 seeds; a subset
+    branches from the prefixes the whole experiment would (here shared by D2SR and D2SR-warmup)."""
+    from d2sr.cli.experiment.reuse import planned_settings
+
+    args = ["adaptive", "--seeds", "4", "--epochs", "120", "--switch-epoch", "40"]
+    cfg = parse_args(ExperimentConfig, [*args, "--variants", "d2sr-samples", "d2sr-warmup"], prog="t")
+    runs = {r.name: r for r in plan(cfg)}
+    assert list(runs) == ["prefix-s0", "prefix-s1", "prefix-s2"] + [
+        f"{label}-s{s}" for s in range(3) for label in ("d2sr-samples", "d2sr-warmup")
+    ]
+    samples, warmup, prefix = runs["d2sr-samples-s1"], runs["d2sr-warmup-s1"], runs["prefix-s1"]
+    assert (samples.switch_trigger, samples.branch_from, warmup.branch_from) == ("samples", None, "prefix-s1")
+    train = {name: planned_settings(cfg, runs[name])["train"] for name in ("d2sr-samples-s1", "d2sr-warmup-s1")}
+    assert train["d2sr-samples-s1"]["switch_epoch"] == 80  # the backstop: twice the switch epoch
+    assert train["d2sr-warmup-s1"]["reset_warmup_updates"] == 20_000 and train["d2sr-warmup-s1"]["switch_epoch"] == 40
+    assert planned_settings(cfg, prefix)["train"]["reset_warmup_updates"] == 0  # the shared prefix is plain
+    # Without --variants the same prefixes, and every other variant too.
+    whole = {r.name: r for r in plan(parse_args(ExperimentConfig, args, prog="t"))}
+    assert whole["d2sr-warmup-s1"] == warmup and "d2sr-plateau-s3" in whole and "d2sr-warmup-s3" not in whole
+    # FetchReach has no object to move: its samples trigger counts goal-reaching episodes, and says so.
+    reach = plan(parse_args(ExperimentConfig, [*args, "--env", "FetchReach-v4"], prog="t"))
+    assert next(r for r in reach if r.name == "d2sr-samples-s0").settings == (
+        "train.switch_epoch=80",
+        "train.switch_samples_kind=reached",
+    )
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
+        (["--variants", "d2sr", "nope"], "--variants nope: baselines has dense, sparse, d2s, d2sr"),
         (["--parallel", "0"], "parallel must be > 0"),
         (["--resume", "runs/x"], "resumes and branches its runs itself"),
         (["--switch-epoch", "300"], "branching needs 0 < switch_epoch < epochs"),

@@ -18,6 +18,7 @@ import zenoh
 from support import ServiceProcess, control, random_episode, replay_stats, wait_for_queryable, wait_until
 
 from d2sr.core import codec
+from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE, SPARSE
 from d2sr.core.transport import fetch_latest, query_one, reliable_publisher, subscribe
@@ -188,11 +189,20 @@ def test_mismatched_method_or_reward_and_missing_checkpoint_are_refused(
     assert "dense_reward='r3'" in wrong_reward.log()
 
 
-def publish_episodes(session: zenoh.Session, run: str, n: int, rng: np.random.Generator) -> None:
+def publish_episodes(
+    session: zenoh.Session, run: str, n: int, rng: np.random.Generator, *, reached: int = 0, start: int = 0
+) -> None:
+    """`n` random episodes from actor svc-0, numbered from `start`; the first `reached` of them end
+    at the goal (is_success 1 at the last step)."""
     publisher = reliable_publisher(session, Keys(run).episodes("svc-0"))
     wait_until(lambda: publisher.matching_status.matching, 20, "the replay's episode subscriber")
     for i in range(n):
-        publisher.put(random_episode(rng, ENV, "svc-0", i).SerializeToString())
+        episode = random_episode(rng, ENV, "svc-0", start + i)
+        if i < reached:
+            success = np.zeros(env_spec(ENV).episode_steps, np.float32)
+            success[-1] = 1.0
+            codec.encode(success, episode.is_success)
+        publisher.put(episode.SerializeToString())
     publisher.undeclare()
 
 
@@ -256,6 +266,48 @@ def test_automatic_switch_then_finish_after_the_epochs_with_logs_and_no_actor(
         rows = list(csv.DictReader(f))
     assert [(r["epoch"], r["phase"], r["switched"]) for r in rows] == [("1", "dense", "0"), ("2", "sparse", "1")]
     assert any((out / "tb").iterdir()) and (out / "checkpoint.pt").is_file()
+
+
+def test_the_samples_trigger_switches_on_the_replays_counts_which_metrics_show_per_epoch(
+    service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
+) -> None:
+    """Episodes published by hand, so the counts are known: 1 goal-reaching episode in epoch 1
+    (below N = 2), 2 in epoch 2 (3 in all): the switch comes at the end of epoch 2, by samples."""
+    got: queue.Queue[LearnerMetrics] = queue.Queue()
+    sub = subscribe(hub, Keys(run_name).metrics, lambda s: got.put(codec.parse(LearnerMetrics, s.payload.to_bytes())))
+    start_replay(service, run_name, connect_args, "d2sr", "--no-rate-limit", "--min-size-to-sample", "100", hub=hub)
+    out = tmp_path / "run"
+    trigger = ("--switch-trigger", "samples", "--switch-samples", "2", "--switch-samples-kind", "reached")
+    learner = start_learner(
+        service,
+        run_name,
+        connect_args,
+        out,
+        *("--epochs", "3", "--episodes-per-epoch", "3", "--eval-timeout-s", "1", "--switch-epoch", "10", *trigger),
+        hub=hub,
+    )
+    rng = np.random.default_rng(3)
+    seen = []
+    for epoch, reached in enumerate((1, 2, 0)):
+        publish_episodes(hub, run_name, 3, rng, reached=reached, start=3 * epoch)
+        seen.append(got.get(timeout=30))
+    assert learner.proc.wait(30) == 0
+    sub.undeclare()
+    assert [(m.reached_episodes, m.epoch_reached, m.HasField("moved_episodes")) for m in seen] == [
+        (1, 1, False),
+        (3, 2, False),
+        (3, 0, False),
+    ]
+    assert [m.trigger for m in seen] == ["", "switch: the dense phase stored 3 episodes that reached the goal "
+                                         "(--switch-samples 2)", ""]  # fmt: skip
+    assert replay_stats(hub, run_name).phase == SPARSE
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["reached_episodes"], r["epoch_reached"], r["moved_episodes"]) for r in rows] == [
+        ("1", "1", ""),
+        ("3", "2", ""),
+        ("3", "0", ""),
+    ]
 
 
 def test_the_broadcasts_around_the_reset_keep_the_normaliser_and_change_the_actor(

@@ -38,7 +38,7 @@ from d2sr.learner.td3 import (
     td_target,
 )
 from d2sr.v1.learner_pb2 import EvalResult
-from d2sr.v1.replay_pb2 import ReplayStats, SampleBatch
+from d2sr.v1.replay_pb2 import PhaseQuality, ReplayStats, SampleBatch
 
 GAMMA = 0.98
 OBS, GOAL, ACT = 5, 3, 2
@@ -526,3 +526,24 @@ def test_a_checkpoint_of_another_method_env_or_shape_is_refused(tmp_path: Path) 
     ):
         with pytest.raises(RefusalError, match=why):
             check_checkpoint(cfg, state, tmp_path, branch=True)
+
+
+def test_epoch_quality_counts_from_the_first_counts_seen_and_survives_a_checkpoint() -> None:
+    """A branch's replay has loaded its prefix's episodes: the epoch columns count from there on,
+    the running totals are the replay's; the base is checkpointed, the counts are not."""
+    progress = Progress(phase=DENSE)
+    progress.observe_quality([PhaseQuality(phase=DENSE, episodes=2000, moved=308, reached=106)])  # type: ignore[arg-type]
+    assert (progress.moved_at_epoch, progress.reached_at_epoch) == (308, 106)
+    progress.observe_quality([])  # a batch from a replay that says nothing keeps the last counts
+    progress.observe_quality(
+        [
+            PhaseQuality(phase=DENSE, episodes=2000, moved=308, reached=106),  # type: ignore[arg-type]
+            PhaseQuality(phase=SPARSE, episodes=50, moved=9, reached=4),  # type: ignore[arg-type]
+        ]
+    )
+    assert progress.quality.count("moved", DENSE) == 308 and progress.quality.count("moved") == 317
+    assert progress.epoch_quality() == {
+        "moved_episodes": 317, "reached_episodes": 110, "epoch_moved": 9, "epoch_reached": 4,
+    }  # fmt: skip
+    resumed = Progress.from_state(progress.state_dict())
+    assert (resumed.moved_at_epoch, resumed.reached_at_epoch) == (317, 110) and resumed.quality.count("moved") == 0

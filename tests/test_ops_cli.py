@@ -25,9 +25,7 @@ def test_status_then_switch_then_a_second_switch(
     service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
 ) -> None:
     common = ["--run", run_name, "--env", ENV, "--profile", "cpu", *connect_args]
-    replay = service(
-        "d2sr.replay.main", *common, "--min-size-to-sample", "200", "--batch-size", "50", "--updates-per-episode", "20"
-    )
+    replay = service("d2sr.replay.main", *common, "--min-size-to-sample", "200", "--updates-per-episode", "16")
     replay.wait_for_log("replay ready", 60)
     learner = service(
         "d2sr.learner.main", *common, "--out-dir", str(tmp_path / "run"), "--episodes-per-epoch", "4",

@@ -82,7 +82,7 @@ def test_precedence_file_then_overrides_then_flags(tmp_path: Path) -> None:
     assert cfg.overrides == ("train.epochs=20", "learner.polyak=0.99", "replay.her_k=8")
     services = service_configs(cfg, resuming=False)
     assert (services.learner.polyak, services.learner.gamma, services.learner.epochs) == (0.99, 0.97, 12)
-    assert services.replay.her_k == 8 and services.learner.batch_size == services.replay.batch_size == 256
+    assert services.replay.her_k == 8 and services.learner.batch_size == 256
     assert parse_args(TrainConfig, argv, prog="t").epochs == 20
 
 
@@ -92,7 +92,7 @@ def test_precedence_file_then_overrides_then_flags(tmp_path: Path) -> None:
         (["learner.epochs=3"], "--set learner.epochs: d2sr train gives it; use --epochs"),
         (["actor.n=4"], "--set actor.n: d2sr train gives it; use --actors"),
         (["replay.reward_noise=0.1"], "--set replay.reward_noise: d2sr train gives it; use --noise"),
-        (["replay.batch_size=64"], "--set replay.batch_size: d2sr train gives it; it is learner.batch_size's"),
+        (["replay.batch_size=64"], "unknown replay setting 'batch_size'"),  # the limiter counts batches
         (["learner.out_dir=elsewhere"], "--set learner.out_dir: d2sr train gives it; it comes from the run"),
         (["learner.gamma=2"], "learner: gamma must be in (0, 1), got 2.0"),  # a valid type, a bad value
         (["learner.hidden_sizes=[]"], "learner: hidden_sizes must be positive widths"),

@@ -32,7 +32,7 @@ from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE, METHODS, SPARSE
 from d2sr.core.transport import TransportError, query_one, reliable_publisher
 from d2sr.v1.episode_pb2 import Episode
-from d2sr.v1.replay_pb2 import FlowControl, ReplayStats, SampleBatch, SampleRequest, SetPhase
+from d2sr.v1.replay_pb2 import FlowControl, ReplayStats, SampleBatch, SampleRequest, SetPhase, Warmup
 
 
 def start_replay(
@@ -207,6 +207,8 @@ def test_her_statistics_and_every_bad_input_over_zenoh(
         (keys.replay_sample, b"\x08" * 5000, "oversized"),
         (keys.replay_phase, SetPhase(phase=0).SerializeToString(), "bad_phase"),
         (keys.replay_phase, b"\xff\xfe", "unparsable"),
+        (keys.replay_warmup, Warmup(updates=10_000_001).SerializeToString(), "too_many"),
+        (keys.replay_warmup, b"\xff\xfe", "unparsable"),
     ]
     for key, payload, reason in hostile:
         with pytest.raises(TransportError, match=reason):
@@ -218,9 +220,11 @@ def test_her_statistics_and_every_bad_input_over_zenoh(
         "sample_oversized": 1,
         "phase_bad_phase": 1,
         "phase_unparsable": 1,
+        "warmup_too_many": 1,
+        "warmup_unparsable": 1,
     }.items():
         assert stats.rejected[reason] == count, reason
-    assert stats.episodes == 11 and proc.alive()
+    assert stats.episodes == 11 and stats.warmup_left == 0 and proc.alive()
     assert "rejected (" in proc.log()
 
 
@@ -265,21 +269,20 @@ class HeldQuery:
 def test_rate_limiter_holds_samples_and_pauses_actors(
     service: Callable[..., ServiceProcess], connect_args: list[str], hub: zenoh.Session, run_name: str
 ) -> None:
-    # spi 4, min size 100, error buffer 300 (>= (50*4 + 100)/2): offset 400, diff in [100, 700].
+    # 4 updates an episode, min size 100 (2 episodes), error buffer 3 (>= (4 + 1)/2): offset 8,
+    # diff in [5, 11], counted in batches whatever their size.
     proc = start_replay(
         service,
         connect_args,
         run_name,
         "--env",
         "FetchPush-v4",
-        "--batch-size",
-        "50",
         "--updates-per-episode",
         "4",
         "--min-size-to-sample",
         "100",
         "--error-buffer",
-        "300",
+        "3",
         "--max-batch-size",
         "100",
     )
@@ -300,18 +303,18 @@ def test_rate_limiter_holds_samples_and_pauses_actors(
     wait_until(lambda: replay_stats(hub, run_name).sample_waits == 1, 10, "the sample request held")
     time.sleep(1.0)
     assert not held.done()  # below min size: the learner waits
-    put(2)  # 100 stored, diff 400: released
+    put(2)  # 100 stored, diff 8: released (diff 7 after it)
     wait_until(held.done, 10, "the held sample to be answered")
     assert isinstance(held.result, SampleBatch) and len(decode_batch(held.result)["reward"]) == 100
-    put(2)  # diff 300 + 400 = 700: one more episode would overshoot -> pause
+    put(1)  # diff 11: one more episode would overshoot -> pause
     wait_until(lambda: flow.paused() is True, 5, "pause")
     stats = replay_stats(hub, run_name)
     assert stats.inserts_paused and stats.insert_pauses == 1 and stats.sample_waits == 1 and stats.sample_wait_s > 0.5
-    sample(hub, run_name, 100)
-    sample(hub, run_name, 100)  # diff 500: inserting fits again
+    for size in (100, 10, 100, 1):
+        sample(hub, run_name, size)  # diff 7 after four batches of any size: inserting fits again
     wait_until(lambda: flow.paused() is False, 5, "release of the pause")
-    for _ in range(4):
-        sample(hub, run_name, 100)  # diff 100: the next sample would go below min_diff
+    for _ in range(2):
+        sample(hub, run_name, 100)  # diff 5: the next sample would go below min_diff
     held = HeldQuery(hub, run_name, 100)
     wait_until(lambda: replay_stats(hub, run_name).sample_waits == 2, 10, "the sample request held")
     assert not held.done()  # the learner is ahead: it waits
@@ -319,8 +322,20 @@ def test_rate_limiter_holds_samples_and_pauses_actors(
     wait_until(held.done, 10, "the held sample after an insert")
     assert isinstance(held.result, SampleBatch)
     stats = replay_stats(hub, run_name)
-    assert stats.sample_waits == 2 and stats.sampled_transitions == 800 and stats.inserted_transitions == 250
-    assert True in flow.seen and flow.seen[-1] is False
+    assert (stats.sample_waits, stats.sampled_batches, stats.sampled_transitions) == (2, 8, 611)
+    assert (stats.inserted_transitions, stats.updates_per_episode) == (200, 4.0)
+    wait_until(lambda: flow.paused() is True, 5, "pause: that insert left no room for another")
+    assert flow.seen.count(True) == 2
+    # A warm-up grant: 12 batches beyond the ratio (diff 8 allows 2), actors paused until served.
+    granted = ReplayStats.FromString(query_one(hub, keys.replay_warmup, Warmup(updates=12).SerializeToString()))
+    assert granted.warmup_left == 12 and granted.inserts_paused
+    for _ in range(12):
+        assert sample(hub, run_name, 10).warmup
+    assert flow.paused() is True  # warm-up batches leave the ratio where it stood: diff 8, no room
+    assert not sample(hub, run_name, 10).warmup  # at the ratio again: diff 7, room for an episode
+    wait_until(lambda: flow.paused() is False, 5, "collection resumes after the warm-up")
+    stats = replay_stats(hub, run_name)
+    assert (stats.warmup_batches, stats.warmup_left, stats.sampled_batches) == (12, 0, 21)
     pub.undeclare()
     assert proc.terminate() == 0
 
@@ -328,9 +343,7 @@ def test_rate_limiter_holds_samples_and_pauses_actors(
 def test_refuses_deadlocking_rate_limiter_at_start(
     service: Callable[..., ServiceProcess], connect_args: list[str], run_name: str
 ) -> None:
-    proc = start_replay(
-        service, connect_args, run_name, "--batch-size", "50", "--updates-per-episode", "100", "--error-buffer", "10"
-    )
+    proc = start_replay(service, connect_args, run_name, "--updates-per-episode", "100", "--error-buffer", "10")
     assert proc.proc.wait(30) == 2
     assert "would deadlock" in proc.log()
 
@@ -385,7 +398,7 @@ def test_real_actor_episodes_rewarded_and_paused(
     """Episodes of real MuJoCo FetchReach envs from the actor service: accepted, rewarded by the
     table (no object: d1 = 0), and the actor stops while the replay says pause."""
     replay = start_replay(
-        service, connect_args, run_name, "--batch-size", "50", "--updates-per-episode", "4", "--min-size-to-sample", "100",
+        service, connect_args, run_name, "--updates-per-episode", "4", "--min-size-to-sample", "100",
         "--max-batch-size", "256",
     )  # fmt: skip
     replay.wait_for_log("replay ready")
@@ -397,7 +410,7 @@ def test_real_actor_episodes_rewarded_and_paused(
     held = replay_stats(hub, run_name).inserted_episodes
     time.sleep(1.5)
     assert replay_stats(hub, run_name).inserted_episodes == held  # paused actors insert nothing
-    for _ in range(3):
+    for _ in range(10):  # 10 updates: room for two more episodes of 4 beyond the ones in flight
         arr = decode_batch(sample(hub, run_name, 256))
         want = independent_reward("r3", arr["next_observation"][:, :3], arr["next_achieved_goal"], arr["goal"], False)
         np.testing.assert_allclose(arr["reward"], want, rtol=1e-5, atol=1e-5)

@@ -25,6 +25,7 @@ from support import (
     random_arrays,
 )
 
+from d2sr.core.codec import decode as codec_decode
 from d2sr.core.config import ReplayConfig
 from d2sr.core.envs import env_spec
 from d2sr.core.episode_log import EpisodeLog, LoadResult, free_path, read_episodes
@@ -32,6 +33,7 @@ from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE, SPARSE
 from d2sr.replay.core import ReplayCore, RequestError
 from d2sr.replay.ledger import OVERFLOW_ID, ActorLedger, ActorSequence
+from d2sr.replay.quality import episode_quality
 from d2sr.replay.rate_limiter import SampleToInsertRatio, default_error_buffer
 from d2sr.replay.sampler import HerSampler
 from d2sr.replay.storage import EpisodeStorage, Shapes
@@ -266,65 +268,158 @@ def test_initial_phase_follows_method() -> None:
 
 
 def test_rate_limiter_refuses_deadlocking_settings_with_numbers() -> None:
-    with pytest.raises(ValueError, match=r"deadlock.*error_buffer 1000.*50 \* 100 \+ 256"):
-        SampleToInsertRatio(100, 1000, 1000, steps=50, max_batch_size=256)
-    with pytest.raises(ValueError, match="samples_per_insert"):
-        SampleToInsertRatio(0, 1000, None, steps=50, max_batch_size=256)
-    limiter = SampleToInsertRatio(100, 1000, None, steps=50, max_batch_size=256)
-    assert limiter.error_buffer == default_error_buffer(50, 100, 256) == 4 * 50 * 100 + 256
-    SampleToInsertRatio(100, 1000, (50 * 100 + 256) / 2, steps=50, max_batch_size=256)  # the bound itself
-    SampleToInsertRatio(0, 0, 0, steps=50, max_batch_size=256, enabled=False)
+    with pytest.raises(ValueError, match=r"deadlock.*error_buffer 20.*\(40 \+ 1\)/2 = 20\.5"):
+        SampleToInsertRatio(40, 1000, 20, steps=50)
+    with pytest.raises(ValueError, match="updates_per_episode"):
+        SampleToInsertRatio(0, 1000, None, steps=50)
+    limiter = SampleToInsertRatio(40, 1000, None, steps=50)
+    assert limiter.error_buffer == default_error_buffer(40) == 4 * 40 + 1
+    SampleToInsertRatio(40, 1000, 20.5, steps=50)  # the bound itself
+    SampleToInsertRatio(0, 0, 0, steps=50, enabled=False)
 
 
 def test_core_refuses_deadlock_and_unreachable_min_size() -> None:
     with pytest.raises(ValueError, match="deadlock"):
-        ReplayCore(replay_cfg(rate_limit=True, batch_size=50, updates_per_episode=10.0, error_buffer=10.0))
+        ReplayCore(replay_cfg(rate_limit=True, updates_per_episode=10.0, error_buffer=5.0))
     with pytest.raises(ValueError, match="min_size_to_sample"):
         ReplayCore(replay_cfg(min_size_to_sample=20_000, capacity=10_000))
 
 
 def test_rate_limiter_blocks_and_releases_both_sides() -> None:
-    lim = SampleToInsertRatio(2.0, 100, 150.0, steps=50, max_batch_size=100)
-    assert not lim.can_sample(10, stored=0) and lim.can_insert(stored=0)
-    lim.insert(50)
-    lim.insert(50)  # 100 stored: diff 200 = offset
-    assert lim.can_sample(100, stored=100)
-    assert lim.can_insert(stored=100)  # 200 + 100 <= 350
-    lim.insert(50)  # diff 300
+    # 2 updates an episode, sampling from 100 stored transitions (2 episodes of 50): offset 4.
+    lim = SampleToInsertRatio(2.0, 100, 3.0, steps=50)
+    assert lim.offset == 4.0 and (lim.min_diff, lim.max_diff) == (1.0, 7.0)
+    assert not lim.can_sample(stored=0) and lim.can_insert(stored=0)
+    lim.insert()
+    lim.insert()  # 100 stored: diff 4 = offset
+    assert lim.can_sample(stored=100)
+    assert lim.can_insert(stored=100)  # 4 + 2 <= 7
+    lim.insert()  # diff 6
     assert not lim.can_insert(stored=150) and lim.update_pause(150) and lim.paused
     assert lim.stats.insert_pauses == 1
     for _ in range(2):
-        lim.sample(100)  # diff 100
+        lim.sample()  # diff 4
     assert lim.can_insert(stored=150) and lim.update_pause(150) and not lim.paused
-    assert not lim.can_sample(100, stored=150)  # 100 - 100 < 50: the learner waits
-    assert lim.can_sample(50, stored=150)
+    for _ in range(3):
+        lim.sample()  # diff 1
+    assert not lim.can_sample(stored=150)  # 1 - 1 < 1: the learner waits
+
+
+def test_the_target_is_updates_per_episode_whatever_the_batch_size() -> None:
+    """The paper's 40 updates per episode hold for a learner of batch 256 and one of 2048 alike:
+    the replay needs no batch size, and its stats say how many transitions that made."""
+    core = ReplayCore(replay_cfg(rate_limit=True, updates_per_episode=4.0, min_size_to_sample=50))
+    rng = np.random.default_rng(0)
+    for i in range(10):
+        assert ingest(core, make_episode(random_arrays(rng), index=i))
+    served = {}
+    for batch_size in (256, 2048):
+        before = core.limiter.sampled_batches
+        while core.can_sample():
+            core.sample(batch_size)
+        served[batch_size] = core.limiter.sampled_batches - before
+        for i in range(5):
+            assert ingest(core, make_episode(random_arrays(rng), index=10 + i))
+    # 10 episodes' 40 updates, less the offset of one episode's 4, plus the error buffer 4 * 4 + 1;
+    # then 5 episodes' 20, at either batch size (5 more episodes follow each).
+    assert served == {256: 40 - 4 + 17, 2048: 20}
+    stats = core.stats()
+    assert (stats.updates_per_episode, stats.sampled_batches) == (4.0, 73)
+    assert stats.sampled_transitions == 53 * 256 + 20 * 2048
+    # The deprecated field: the same target in transitions per transition, at the batches served.
+    assert stats.samples_per_insert == pytest.approx(4.0 * (53 * 256 + 20 * 2048) / 73 / 50)
+    flow = core.flow_control()
+    assert (flow.inserted_episodes, flow.inserted_transitions, flow.sampled_batches) == (20, 1000, 73)
 
 
 @settings(max_examples=60, deadline=None)
 @given(
-    spi=st.floats(0.1, 50.0),
+    upe=st.floats(0.1, 200.0),
     steps=st.integers(1, 60),
-    max_batch=st.integers(1, 512),
     min_size=st.integers(0, 500),
     slack=st.floats(1.0, 3.0),
-    choices=st.lists(st.integers(1, 512), min_size=1, max_size=80),
+    choices=st.lists(st.booleans(), min_size=1, max_size=120),
 )
 def test_rate_limiter_never_deadlocks_when_accepted(
-    spi: float, steps: int, max_batch: int, min_size: int, slack: float, choices: list[int]
+    upe: float, steps: int, min_size: int, slack: float, choices: list[bool]
 ) -> None:
-    """Accepted settings: whatever batch sizes the learner asks for, one side can always go."""
-    error_buffer = slack * (steps * spi + max_batch) / 2
-    lim = SampleToInsertRatio(spi, min_size, error_buffer, steps=steps, max_batch_size=max_batch)
+    """Accepted settings: whichever side wants to go first, one side can always go."""
+    error_buffer = slack * (upe + 1) / 2
+    lim = SampleToInsertRatio(upe, min_size, error_buffer, steps=steps)
     stored = 0
-    for want in choices:
-        batch = min(want, max_batch)
-        can_s, can_i = lim.can_sample(batch, stored), lim.can_insert(stored)
+    for learner_first in choices:
+        can_s, can_i = lim.can_sample(stored), lim.can_insert(stored)
         assert can_s or can_i, f"deadlock at diff {lim.diff}"
-        if can_s:
-            lim.sample(batch)
+        if can_s and (learner_first or not can_i):
+            lim.sample()
         else:
-            lim.insert(steps)
+            lim.insert()
             stored += steps
+
+
+def test_a_warmup_grant_serves_beyond_the_ratio_with_actors_paused() -> None:
+    lim = SampleToInsertRatio(2.0, 100, 3.0, steps=50)
+    for _ in range(3):
+        lim.insert()  # diff 6: room for no more episode (6 + 2 > 7)
+    lim.grant_warmup(4)
+    assert not lim.can_insert(stored=150) and lim.update_pause(150) and lim.paused
+    assert [lim.sample() for _ in range(4)] == [True] * 4  # served whatever the diff: warm-up
+    assert (lim.warmup_batches, lim.warmup_left, lim.sampled_batches, lim.diff) == (4, 0, 0, 6.0)
+    assert lim.sample() is False and lim.can_insert(stored=150)  # at the ratio again: diff 5
+    # Below the minimum size nothing can be sampled, so a grant must not stop the actors.
+    empty = SampleToInsertRatio(2.0, 100, 3.0, steps=50)
+    empty.grant_warmup(10)
+    assert empty.can_insert(stored=50) and not empty.can_sample(stored=50)
+    with pytest.raises(ValueError, match="warm-up"):
+        lim.grant_warmup(-1)
+
+
+def pushed_episode(
+    start: tuple[float, float, float], end: tuple[float, float, float], goal: tuple[float, float, float]
+) -> Episode:
+    """A FetchPush episode whose object goes from `start` to `end` in a straight line."""
+    arrays = random_arrays(np.random.default_rng(0))
+    t = env_spec("FetchPush-v4").episode_steps
+    path = np.linspace(start, end, t + 1).astype(np.float32)
+    arrays["achieved_goal"] = path
+    arrays["desired_goal"] = np.repeat(np.float32([goal]), t, axis=0)
+    arrays["is_success"] = (np.linalg.norm(path[1:] - np.float32(goal), axis=-1) < 0.05).astype(np.float32)
+    return make_episode(arrays)
+
+
+def test_sample_quality_indicators_on_hand_made_episodes() -> None:
+    spec = env_spec("FetchPush-v4")
+    still = pushed_episode((1.3, 0.7, 0.42), (1.3, 0.7, 0.42), (1.4, 0.8, 0.42))
+    pushed = pushed_episode((1.3, 0.7, 0.42), (1.36, 0.7, 0.42), (1.4, 0.8, 0.42))  # 6 cm: more than 5
+    nudged = pushed_episode((1.3, 0.7, 0.42), (1.34, 0.7, 0.42), (1.4, 0.8, 0.42))  # 4 cm: not moved
+    delivered = pushed_episode((1.3, 0.7, 0.42), (1.4, 0.79, 0.42), (1.4, 0.8, 0.42))
+    at_goal = pushed_episode((1.4, 0.8, 0.42), (1.4, 0.8, 0.42), (1.4, 0.8, 0.42))  # reached without moving
+    expected = {"still": (False, False), "pushed": (True, False), "nudged": (False, False),
+                "delivered": (True, True), "at_goal": (False, True)}  # fmt: skip
+    episodes = {"still": still, "pushed": pushed, "nudged": nudged, "delivered": delivered, "at_goal": at_goal}
+    for name, ep in episodes.items():
+        ag, success = codec_decode(ep.achieved_goal, "ag"), codec_decode(ep.is_success, "success")
+        quality = episode_quality(ag, success, spec)
+        assert (quality.moved, quality.reached) == expected[name], name
+    # Counted by the phase they were inserted in, loaded ones too, and published per phase.
+    core = ReplayCore(replay_cfg(method="d2sr"))
+    for i, ep in enumerate(episodes.values()):
+        ep.episode_index = i
+        assert ingest(core, ep)
+    core.set_phase(SetPhase(phase=SPARSE, recompute=True).SerializeToString())
+    delivered.episode_index = 5
+    assert ingest(core, delivered)
+    by_phase = {q.phase: (q.episodes, q.moved, q.reached) for q in core.stats().quality}
+    assert by_phase == {DENSE: (5, 2, 2), SPARSE: (1, 1, 1)}  # recompute relabels rewards, not these counts
+    assert [q.phase for q in core.sample(8).quality] == [DENSE, SPARSE]
+
+
+def test_fetch_reach_has_no_moved_indicator() -> None:
+    core = ReplayCore(replay_cfg(env="FetchReach-v4"))
+    rng = np.random.default_rng(4)
+    assert ingest(core, make_episode(random_arrays(rng, "FetchReach-v4"), env_id="FetchReach-v4"))
+    (quality,) = core.stats().quality
+    assert quality.episodes == 1 and not quality.HasField("moved")
 
 
 # -- validation ----------------------------------------------------------------------------
@@ -351,17 +446,6 @@ def test_every_bad_input_is_rejected_by_reason_and_touches_nothing() -> None:
     with pytest.raises(RequestError, match="bad_batch_size"):
         core.parse_sample_request(SampleRequest(batch_size=core.cfg.max_batch_size + 1).SerializeToString())
     assert core.rejected["sample_bad_batch_size"] == 2 and core.rejected["sample_unparsable"] == 1
-
-
-def test_a_learner_asking_for_other_batches_than_paced_for_is_warned_of_once(caplog: pytest.LogCaptureFixture) -> None:
-    """Services started with different profiles: served, but the pace is off by the ratio, said once."""
-    core = ReplayCore(replay_cfg(batch_size=256))
-    with caplog.at_level("WARNING", logger="d2sr.replay"):
-        for size in (256, 2048, 2048, 256):
-            assert core.parse_sample_request(SampleRequest(batch_size=size).SerializeToString()) == size
-    (warning,) = [r.getMessage() for r in caplog.records]
-    assert "requests of 2048 transitions, but this replay paces for batches of 256" in warning
-    assert "8 times the set updates per episode" in warning
 
 
 def test_env_and_shapes_from_the_first_valid_episode() -> None:
@@ -513,13 +597,13 @@ def test_mcap_log_round_trip_truncation_and_no_overwrite(tmp_path: Path) -> None
     ]
     assert decoded[25][3].stored_phase == SPARSE and list(decoded[0][3].observation.shape) == [51, 25]
     # A replay loads it with the recorded phases.
-    core = ReplayCore(
-        replay_cfg(method="d2s", rate_limit=True, batch_size=50, updates_per_episode=2.0, min_size_to_sample=500)
-    )
+    core = ReplayCore(replay_cfg(method="d2s", rate_limit=True, updates_per_episode=2.0, min_size_to_sample=500))
     core.load((cut,))
     assert core.storage.episodes == 30 and stored_phases(core.storage) == {DENSE: 20, SPARSE: 10}
     # The limiter restarts at its neutral point: both sides may go, neither floods.
-    assert core.limiter.diff == 2.0 * 500 and core.can_sample(256) and core.limiter.can_insert(core.stored_transitions)
+    assert (
+        core.limiter.diff == 2.0 * 500 / 50 and core.can_sample() and core.limiter.can_insert(core.stored_transitions)
+    )
     assert core.stats().inserted_episodes == 30 and core.stats().sampled_transitions == 0
 
 

@@ -212,6 +212,35 @@ def test_one_run_curves_are_written(exp: Path, tmp_path: Path) -> None:
     assert sorted(p.name for p in tmp_path.iterdir() if p.suffix == ".png") == ["branch.png", "own.png"]  # no tmp left
 
 
+def png_height(path: Path) -> int:
+    return int.from_bytes(path.read_bytes()[20:24], "big")  # the IHDR chunk's height
+
+
+def test_the_sample_quality_indicators_get_a_second_panel(exp: Path, tmp_path: Path) -> None:
+    """Runs recorded with the replay's indicators are drawn with a panel of them under the curve
+    (the branch's prefix has none: its rows are NaN there); runs recorded before keep one panel."""
+    branch = exp / "d2sr-s0"
+    plot_run(branch, tmp_path / "before.png")
+    plot_runs([exp / "prefix-s0", branch], tmp_path / "group-before.png")
+    table = rows(branch)
+    for i, row in enumerate(table):
+        row.update(moved_episodes=str(10 * i), reached_episodes=str(2 * i), epoch_moved="10", epoch_reached="2")
+    with open(branch / "metrics.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(table[0]))
+        writer.writeheader()
+        writer.writerows(table)
+    curve = read_run_curve(branch)
+    n = curve.prefix_rows
+    assert (
+        n > 0 and np.isnan(curve.reached[:n]).all() and list(curve.reached[n:]) == [2.0 * i for i in range(len(table))]
+    )
+    assert curve.has_quality and not read_run_curve(exp / "prefix-s0").has_quality
+    plot_run(branch, tmp_path / "after.png")
+    plot_runs([exp / "prefix-s0", branch], tmp_path / "group-after.png")
+    assert png_height(tmp_path / "after.png") > 1.3 * png_height(tmp_path / "before.png")
+    assert png_height(tmp_path / "group-after.png") > 1.3 * png_height(tmp_path / "group-before.png")
+
+
 def test_report_errors(exp: Path, tmp_path: Path) -> None:
     result = d2sr("report", str(tmp_path / "missing"))
     assert result.returncode == 2 and "no such directory" in result.stderr

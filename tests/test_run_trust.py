@@ -268,7 +268,8 @@ def test_an_old_config_is_migrated_to_updates_per_episode(tmp_path: Path) -> Non
     config = run_files.read_config(run)
     # 102.4 sampled transitions per inserted one, at batch 256 and 50-step episodes: 20 updates an episode.
     assert config["replay"]["updates_per_episode"] == config["train"]["updates_per_episode"] == 20.0
-    assert "samples_per_insert" not in config["replay"] and config["replay"]["batch_size"] == 256
+    # Nor has the replay a batch size now: its limiter counts batches.
+    assert not {"samples_per_insert", "batch_size"} & config["replay"].keys()
     assert run_files.next_start(run) == 0  # no starts recorded and no episode log copied
 
     raw["replay"]["samples_per_insert"] = "lots"
@@ -290,6 +291,14 @@ def test_the_committed_prefix_is_kept_or_resumed_by_todays_baselines_plan(tmp_pa
     )  # fmt: skip
     assert out.returncode == 0, out.stderr
     assert f"run={root / 'prefix-s0'} method=dense" in out.stdout
+
+
+def test_a_replay_batch_size_goes_and_an_error_buffer_in_transitions_becomes_updates() -> None:
+    from d2sr.core.config import migrate
+
+    old = {"replay": {"batch_size": 256, "error_buffer": 51_456.0, "updates_per_episode": 40.0}}
+    assert migrate(old, "config.yaml") == {"replay": {"error_buffer": 201.0, "updates_per_episode": 40.0}}
+    assert migrate({"replay": {"batch_size": 256, "error_buffer": None}}, "c") == {"replay": {"error_buffer": None}}
 
 
 def test_a_migration_that_cannot_be_made_names_the_setting() -> None:

@@ -1,4 +1,4 @@
-"""The switch and reset triggers on hand-made and recorded curves (services/learner/trigger.py)."""
+"""The switch and reset triggers on hand-made and recorded curves and counts (d2sr.core.trigger)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,19 @@ from pathlib import Path
 
 import pytest
 
-from d2sr.core.trigger import PlateauRule, plateaued, reset_reason, switch_reason
+from d2sr.core.trigger import (
+    DEFAULT_SWITCH_SAMPLES,
+    PlateauRule,
+    SamplesRule,
+    plateaued,
+    reset_reason,
+    smoothed,
+    switch_reason,
+)
 
 RECORDED = Path(__file__).parent / "fixtures" / "curves" / "fetchpush-dense-r3-prefix.csv"
+RECORDED_COUNTS = Path(__file__).parent / "fixtures" / "curves" / "push-120-prefix-s1-quality.csv"
+"""Cumulative sample-quality counts per epoch of push-120's dense prefix of seed 1 (its episode log)."""
 RULE = PlateauRule(delta=0.02, epochs=10)
 
 
@@ -22,6 +32,64 @@ def first_switch(
         if switch_reason("plateau", epoch, values[:epoch], rule, min_epoch=min_epoch, switch_epoch=switch_epoch):
             return epoch
     return None
+
+
+def recorded_counts() -> dict[str, list[int]]:
+    with open(RECORDED_COUNTS, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {kind: [int(row[f"{kind}_episodes"]) for row in rows] for kind in ("moved", "reached")}
+
+
+def first_samples_switch(
+    counts: list[int], rule: SamplesRule, *, min_epoch: int = 0, switch_epoch: int = 0
+) -> int | None:
+    """The epoch at whose end the samples trigger switches, given the counts at each epoch's end."""
+    for epoch, stored in enumerate(counts, start=1):
+        if switch_reason(
+            "samples", epoch, [0.0] * epoch, RULE, min_epoch=min_epoch, switch_epoch=switch_epoch,
+            samples=rule, stored=stored,
+        ):  # fmt: skip
+            return epoch
+    return None
+
+
+def test_samples_trigger_fires_at_n_on_recorded_counts_never_before_the_minimum() -> None:
+    counts = recorded_counts()
+    moved = counts["moved"]
+    at = next(epoch for epoch, n in enumerate(moved, start=1) if n >= 100)
+    assert moved[at - 2] < 100 <= moved[at - 1]
+    assert first_samples_switch(moved, SamplesRule(100, "moved")) == at
+    assert first_samples_switch(moved, SamplesRule(100, "moved"), min_epoch=at + 5) == at + 5
+    # The default: about what this prefix had stored at the paper-protocol switch after epoch 40
+    # (308), so on this seed the trigger switches where the paper's protocol does, give or take one.
+    assert moved[39] == 308 and first_samples_switch(moved, SamplesRule()) == 39
+    # Goal-reaching episodes are rarer in a dense phase: the same N is not met within 40 epochs.
+    assert first_samples_switch(counts["reached"], SamplesRule(DEFAULT_SWITCH_SAMPLES, "reached")) is None
+    reason = switch_reason(
+        "samples", 12, [0.0] * 12, RULE, min_epoch=0, switch_epoch=0, samples=SamplesRule(100), stored=120
+    )
+    assert reason == "the dense phase stored 120 episodes that moved the object (--switch-samples 100)"
+
+
+def test_samples_trigger_has_the_switch_epoch_as_backstop_and_waits_for_counts() -> None:
+    rule = SamplesRule(10_000, "moved")
+    reason = switch_reason("samples", 40, [0.0] * 40, RULE, min_epoch=0, switch_epoch=40, samples=rule, stored=5)
+    assert reason == "switch epoch 40 reached (the samples trigger's backstop)"
+    assert switch_reason("samples", 9, [0.0] * 9, RULE, min_epoch=0, switch_epoch=40, samples=rule, stored=None) is None
+    with pytest.raises(ValueError, match="switch samples"):
+        SamplesRule(0)
+
+
+def test_plateau_smoothing_looks_past_one_lucky_epoch() -> None:
+    """A lucky test at epoch 3, then a real rise: each epoch's own value calls it a plateau at
+    epoch 7; a 3-epoch moving mean sees the rise and never does."""
+    values = [0.0, 0.0, 0.4, 0.0, 0.1, 0.1, 0.2, 0.2, 0.3, 0.3, 0.4, 0.4, 0.5, 0.5, 0.6, 0.6]
+    assert first_switch(values, PlateauRule(0.02, 4)) == 7
+    assert first_switch(values, PlateauRule(0.02, 4, smooth=3)) is None
+    assert smoothed([0.0, math.nan, 0.3, 0.6], 2) == [0.0, 0.0, 0.3, pytest.approx(0.45)]
+    assert math.isnan(smoothed([math.nan, math.nan], 2)[1])
+    reason = switch_reason("plateau", 11, [0.2] * 11, PlateauRule(0.02, 10, smooth=3), min_epoch=0, switch_epoch=0)
+    assert reason is not None and "(3-epoch mean)" in reason
 
 
 def test_rising_curve_never_plateaus_and_flat_curve_does_after_the_window() -> None:
@@ -79,3 +147,5 @@ def test_rule_refuses_nonsense() -> None:
         PlateauRule(epochs=0)
     with pytest.raises(ValueError, match="delta"):
         PlateauRule(delta=-0.1)
+    with pytest.raises(ValueError, match="smoothing"):
+        PlateauRule(smooth=0)

@@ -1,6 +1,7 @@
-"""The plateau trigger and repeated resets in a real run (`d2sr train`, FetchReach-v4): the
-switch comes from the plateau rule, a second reset follows, both show in metrics.csv and on
-the bus, and a kill -9 of the learner after the second reset plus --resume makes no third."""
+"""The triggers in real runs (`d2sr train`, FetchReach-v4): the switch comes from the plateau
+rule, a second reset follows, both show in metrics.csv and on the bus, and a kill -9 of the
+learner after the second reset plus --resume makes no third; and a warm-up after the reset
+pauses the actors, then collection resumes."""
 
 from __future__ import annotations
 
@@ -20,8 +21,9 @@ from support import free_port, wait_until
 from d2sr.core import codec
 from d2sr.core.config import ServiceConfig
 from d2sr.core.keys import Keys
-from d2sr.core.transport import open_session
+from d2sr.core.transport import TransportError, open_session, query_one
 from d2sr.v1.learner_pb2 import LearnerMetrics
+from d2sr.v1.replay_pb2 import ReplayStats
 
 BIN = Path(sys.executable).parent
 SMALL = """
@@ -136,3 +138,58 @@ def test_plateau_switch_then_a_second_reset_survives_kill_and_resume(tmp_path: P
     assert [r["trigger"] for r in after if r["trigger"].startswith("reset")] == [resets[0]["trigger"]]
     assert {r["resets"] for r in after[len(before) :]} == {"2"}
     assert (run_dir / "curve.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.slow
+def test_the_warmup_after_the_reset_pauses_the_actors_then_collection_resumes(tmp_path: Path) -> None:
+    """`--reset-warmup-updates U`: right after the switch's reset the replay says the actors pause
+    while any of the U updates is left, no episode but the one in flight arrives meanwhile, the
+    learner makes all U (counted apart, and in `updates`), and collection resumes."""
+    settings = tmp_path / "small.toml"
+    settings.write_text(SMALL)
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    run_dir = tmp_path / "warm"
+    warmup = 1500
+    args = ["--env", "FetchReach-v4", "--profile", "cpu", "--actors", "1", "--no-multicast", "--config", str(settings),
+            "--run", "warm", "--runs-dir", str(tmp_path), "--epochs", "6", "--switch-epoch", "2",
+            "--reset-warmup-updates", str(warmup)]  # fmt: skip
+    train = subprocess.Popen(
+        [str(BIN / "d2sr"), "train", *args, "--hub", hub], stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
+    polls: list[tuple[int, int, bool, int]] = []  # (warmup_left, inserted_episodes, inserts_paused, warmup_batches)
+    time.sleep(3)  # the hub listens once `d2sr train` is up
+    session = open_session(ServiceConfig(connect=(hub,), multicast=False))
+    try:
+
+        def served_and_resumed() -> bool:
+            if train.poll() is not None:
+                raise AssertionError(f"d2sr train ended ({train.returncode}) before the warm-up was seen; {polls[-5:]}")
+            try:
+                stats = codec.parse(ReplayStats, query_one(session, Keys("warm").replay_stats, timeout_s=2.0))
+            except (TransportError, codec.CodecError):
+                return False
+            polls.append((stats.warmup_left, stats.inserted_episodes, stats.inserts_paused, stats.warmup_batches))
+            during = [n for left, n, _, _ in polls if left > 0]
+            return bool(during) and stats.warmup_batches == warmup and stats.inserted_episodes > during[-1] + 2
+
+        wait_until(served_and_resumed, 300, "the warm-up served and collection resumed")
+        output = train.communicate(timeout=300)[0].decode()
+        assert train.returncode == 0, output
+    finally:
+        train.kill()
+        session.close()
+
+    warming = [(n, paused) for left, n, paused, _ in polls if left > 0]
+    assert len(warming) >= 3, polls  # the warm-up lasted long enough to be watched
+    assert all(paused for _, paused in warming)
+    assert warming[-1][0] - warming[0][0] <= 1  # the episode in hand when the pause came, nothing else
+    table = rows(run_dir)
+    (switch,) = [r for r in table if r["trigger"].startswith("switch")]
+    assert switch["epoch"] == "2" and switch["warmup_updates"] == "0"
+    after = table[table.index(switch) + 1 :]
+    assert after and {r["warmup_updates"] for r in after} == {str(warmup)}
+    assert int(after[0]["updates"]) - int(switch["updates"]) >= warmup  # in `updates` too
+    assert int(table[-1]["episodes"]) > int(after[0]["episodes"])  # collection went on
+    assert {r["moved_episodes"] for r in table} == {""}  # FetchReach has no object: left out, not 0
+    log = (run_dir / "logs" / "learner.log").read_text()
+    assert f"warm-up of {warmup} updates" in log

@@ -25,7 +25,7 @@ from d2sr.core import codec
 from d2sr.core.envs import EnvSpec
 from d2sr.core.logs import RateLimitedLog
 from d2sr.core.methods import DENSE, SPARSE
-from d2sr.v1.replay_pb2 import SampleBatch, SampleRequest
+from d2sr.v1.replay_pb2 import PhaseQuality, SampleBatch, SampleRequest
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +49,10 @@ class RawBatch:
     phase_epoch: int
     inserted_episodes: int
     inserted_transitions: int
+    quality: tuple[PhaseQuality, ...] = ()
+    """The replay's sample-quality counts when it drew the batch."""
+    warmup: bool = False
+    """Served by a warm-up grant, beyond the rate limiter's ratio."""
 
 
 def decode_batch(payload: bytes, spec: EnvSpec, batch_size: int) -> RawBatch:
@@ -78,6 +82,8 @@ def decode_batch(payload: bytes, spec: EnvSpec, batch_size: int) -> RawBatch:
         phase_epoch=int(msg.phase_epoch),
         inserted_episodes=int(msg.inserted_episodes),
         inserted_transitions=int(msg.inserted_transitions),
+        quality=tuple(msg.quality),
+        warmup=msg.warmup,
     )
 
 

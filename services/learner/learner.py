@@ -30,12 +30,12 @@ from d2sr.core.config import LearnerConfig, to_dict
 from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.logs import RateLimitedLog
-from d2sr.core.methods import SPARSE, method, phase_name
+from d2sr.core.methods import DENSE, SPARSE, method, phase_name
 from d2sr.core.networks import actor_to_proto
 from d2sr.core.normalizer import Normalizer
 from d2sr.core.target_clip import TargetClip
 from d2sr.core.transport import LatestValue, Rivals, TransportError, process_ident
-from d2sr.core.trigger import PlateauRule, reset_reason, switch_reason
+from d2sr.core.trigger import PlateauRule, SamplesRule, reset_reason, switch_reason
 from d2sr.learner import checkpoint, startup
 from d2sr.learner.control import Control
 from d2sr.learner.evaluation import Evaluator
@@ -67,7 +67,8 @@ class Learner:
         self.run_dir = Path(cfg.run_dir)
         self.ckpt_path = checkpoint.path_in(self.run_dir)
         self.control = Control(self.keys.control, cfg)
-        self.plateau = PlateauRule(cfg.plateau_delta, cfg.plateau_epochs, cfg.plateau_indicator)
+        self.plateau = PlateauRule(cfg.plateau_delta, cfg.plateau_epochs, cfg.plateau_indicator, cfg.plateau_smooth)
+        self.samples = SamplesRule(cfg.switch_samples, cfg.switch_samples_kind)
         self.reset_plateau = dataclasses.replace(self.plateau, epochs=cfg.reset_plateau_epochs or cfg.plateau_epochs)
         self._rlog = RateLimitedLog(log)
         self._session_start = time.monotonic()
@@ -98,9 +99,24 @@ class Learner:
         # this run directory that actors still remember, stay below the ones published now.
         self.progress.weights_version = max(self.progress.weights_version, checkpoint.read_version(self.run_dir))
         self.progress.rebase(stats.inserted_episodes, stats.inserted_transitions)
+        self.progress.observe_quality(stats.quality)
 
     def _set_phase(self, phase: int, recompute: bool) -> ReplayStats:
         return startup.set_phase(self.session, self.keys.replay_phase, phase, recompute)
+
+    def _warm_up(self) -> str:
+        """Right after a reset: ask the replay for the warm-up updates (none: ""); what happened,
+        for the log line. A replay that does not answer costs the warm-up, not the run."""
+        updates = self.cfg.reset_warmup_updates
+        if updates <= 0:
+            return ""
+        try:
+            startup.request_warmup(self.session, self.keys.replay_warmup, updates)
+        except TransportError as err:
+            log.warning("the replay did not grant the %d warm-up updates (%s): collecting at once", updates, err)
+            return ", warm-up not granted"
+        log.info("warm-up: %d updates on the kept buffer, actors paused meanwhile", updates)
+        return f", warm-up of {updates} updates"
 
     # --- the run -------------------------------------------------------------------------
 
@@ -194,6 +210,7 @@ class Learner:
                 continue
             self._update(batch)
             self.progress.observe_replay(batch.inserted_episodes, batch.inserted_transitions)
+            self.progress.observe_quality(batch.quality)
             while (
                 self.progress.epoch < cfg.epochs
                 and self.progress.episodes >= (self.progress.epoch + 1) * cfg.episodes_per_epoch
@@ -220,6 +237,7 @@ class Learner:
         )
         metrics = self.td3.update(batch)
         self.progress.updates += 1
+        self.progress.warmup_updates += int(raw.warmup)
         self.epoch_stats.add(metrics)
         if self.progress.updates % self.cfg.weights_every == 0:
             self.publish_weights()
@@ -264,6 +282,9 @@ class Learner:
         p.distance_history.append(outcome.final_distance)
         # The row describes the epoch as trained; `trigger` says what fired at its end.
         phase, switched, resets = p.phase, p.switched, p.resets
+        quality = p.epoch_quality()
+        if not self.spec.has_object:  # nothing to move: left out, not counted as 0
+            quality.update(moved_episodes="", epoch_moved="")
         trigger = self._fire_triggers()
         self.reporter.epoch(
             {
@@ -281,6 +302,8 @@ class Learner:
                 "wall_time_s": self.wall_time_s(),
                 "test_s": test_s,
                 "weights_version": p.weights_version,
+                **quality,
+                "warmup_updates": p.warmup_updates,
             },
             phase,
         )
@@ -311,7 +334,7 @@ class Learner:
 
     def do_switch(self) -> SwitchResult:
         result = switch_to_sparse(
-            self.method, self.progress, self.td3, self.feeder, self._set_phase, self.publish_weights
+            self.method, self.progress, self.td3, self.feeder, self._set_phase, self.publish_weights, self._warm_up
         )
         if result.ok:
             self.save_checkpoint()  # a crash right after must not reset a second time
@@ -335,6 +358,8 @@ class Learner:
             self.plateau,
             min_epoch=cfg.min_switch_epoch,
             switch_epoch=cfg.switch_epoch,
+            samples=self.samples,
+            stored=p.quality.count(self.samples.kind, DENSE),
         )
 
     def _fire_triggers(self) -> str:
@@ -356,9 +381,10 @@ class Learner:
         self.td3.reset()  # the same reset as the switch's: buffer, normalisers and rewards stay
         p.resets += 1
         p.segment_start = p.epoch
+        warmed = self._warm_up()
         self.publish_weights()
         self.save_checkpoint()  # a crash right after must not reset once more
-        log.info("reset %d: %s", p.resets, reason)
+        log.info("reset %d: %s%s", p.resets, reason, warmed)
         return f"reset {p.resets}: {reason}"
 
     def _maybe_auto_switch(self) -> None:

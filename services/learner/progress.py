@@ -3,14 +3,42 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from typing import Any
+
+from d2sr.core.trigger import SamplesKind
+from d2sr.v1.replay_pb2 import PhaseQuality
 
 log = logging.getLogger(__name__)
 
 REBASE_EPISODES = 8
 """Batches of queries in flight may arrive slightly out of order, so their inserted-episode
 totals can step back a little; a drop larger than this means the replay restarted."""
+
+
+@dataclass(frozen=True)
+class ReplayQuality:
+    """The replay's sample-quality counts (PhaseQuality entries), per phase of insertion."""
+
+    moved: dict[int, int] = field(default_factory=dict)
+    """Episodes that moved the object, by phase (empty without an object)."""
+    reached: dict[int, int] = field(default_factory=dict)
+    """Episodes that ended at the goal, by phase."""
+
+    @classmethod
+    def of(cls, entries: Iterable[PhaseQuality]) -> ReplayQuality:
+        moved, reached = {}, {}
+        for entry in entries:
+            if entry.HasField("moved"):
+                moved[int(entry.phase)] = int(entry.moved)
+            reached[int(entry.phase)] = int(entry.reached)
+        return cls(moved, reached)
+
+    def count(self, kind: SamplesKind, phase: int | None = None) -> int:
+        """Episodes of `kind` in `phase` (None: all phases)."""
+        counts = self.moved if kind == "moved" else self.reached
+        return sum(counts.values()) if phase is None else counts.get(phase, 0)
 
 
 @dataclass
@@ -39,9 +67,17 @@ class Progress:
     """Mean final distance of every epoch."""
     segment_start: int = 0
     """Epochs finished when the current segment began (the start, the switch or the last reset)."""
+    warmup_updates: int = 0
+    """Updates of warm-ups after resets (counted in `updates` too)."""
+    moved_at_epoch: int = -1
+    """The replay's episodes that moved the object at the last epoch's end (-1: not seen yet)."""
+    reached_at_epoch: int = -1
+    """The replay's episodes that reached the goal at the last epoch's end (-1: not seen yet)."""
     # The replay's totals last seen: not checkpointed, re-based at every (re)start.
     _seen_episodes: int | None = field(default=None, repr=False)
     _seen_transitions: int | None = field(default=None, repr=False)
+    quality: ReplayQuality = field(default_factory=ReplayQuality, repr=False)
+    """The replay's sample-quality counts last seen (not checkpointed: the replay has them)."""
 
     def rebase(self, inserted_episodes: int, inserted_transitions: int) -> None:
         """Count from the replay's current totals on (count only what is inserted from now on)."""
@@ -64,8 +100,28 @@ class Progress:
             )
             self.rebase(inserted_episodes, inserted_transitions)
 
+    def observe_quality(self, entries: Iterable[PhaseQuality]) -> None:
+        """The replay's sample-quality counts, from a batch or its stats; the first ones seen
+        are where the epoch counts start (a fresh run or a branch)."""
+        if entries:
+            self.quality = ReplayQuality.of(entries)
+        if self.moved_at_epoch < 0:
+            self.moved_at_epoch, self.reached_at_epoch = self.quality.count("moved"), self.quality.count("reached")
+
+    def epoch_quality(self) -> dict[str, int]:
+        """The sample-quality columns of the epoch now ending (and its counts become the base)."""
+        moved, reached = self.quality.count("moved"), self.quality.count("reached")
+        row = {
+            "moved_episodes": moved,
+            "reached_episodes": reached,
+            "epoch_moved": max(0, moved - self.moved_at_epoch),
+            "epoch_reached": max(0, reached - self.reached_at_epoch),
+        }
+        self.moved_at_epoch, self.reached_at_epoch = moved, reached
+        return row
+
     def state_dict(self) -> dict[str, Any]:
-        return {k: v for k, v in asdict(self).items() if not k.startswith("_")}
+        return {k: v for k, v in asdict(self).items() if not k.startswith("_") and k != "quality"}
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> Progress:

@@ -44,7 +44,14 @@ CSV_FIELDS = (
     "wall_time_s",
     "test_s",
     "weights_version",
+    "moved_episodes",
+    "reached_episodes",
+    "epoch_moved",
+    "epoch_reached",
+    "warmup_updates",
 )
+QUALITY_FIELDS = ("moved_episodes", "reached_episodes", "epoch_moved", "epoch_reached")
+"""The replay's sample-quality indicators (empty moved columns where the env has no object)."""
 TB_SCALARS = (
     "test_success",
     "test_final_distance",
@@ -119,6 +126,9 @@ class Reporter:
         if self._tb is not None:
             for name in TB_SCALARS:
                 self._tb.add_scalar(f"learner/{name}", row[name], row["env_steps"])
+            for name in QUALITY_FIELDS:
+                if row[name] != "":
+                    self._tb.add_scalar(f"replay/{name}", row[name], row["env_steps"])
             self._tb.add_scalar("learner/phase_sparse", float(phase == SPARSE), row["env_steps"])
             self._tb.flush()
         metrics = LearnerMetrics(
@@ -142,7 +152,12 @@ class Reporter:
             resets=row["resets"],
             trigger=row["trigger"],
             updates_per_episode=row["updates_per_episode"],
+            reached_episodes=row["reached_episodes"],
+            epoch_reached=row["epoch_reached"],
+            warmup_updates=row["warmup_updates"],
         )
+        if row["moved_episodes"] != "":
+            metrics.moved_episodes, metrics.epoch_moved = row["moved_episodes"], row["epoch_moved"]
         self._publisher.put(metrics.SerializeToString())
         self._log_line(row)  # last: who waits for this line finds the row written
 

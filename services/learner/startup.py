@@ -28,7 +28,7 @@ from d2sr.learner import checkpoint
 from d2sr.learner.progress import Progress
 from d2sr.learner.switch import SetPhaseFn
 from d2sr.learner.td3 import TD3
-from d2sr.v1.replay_pb2 import ReplayStats, SetPhase
+from d2sr.v1.replay_pb2 import ReplayStats, SetPhase, Warmup
 
 log = logging.getLogger("d2sr.learner")
 
@@ -151,6 +151,16 @@ def set_phase(session: zenoh.Session, key: str, phase: int, recompute: bool) -> 
             last = err
             log.warning("SetPhase(%s) attempt %d/%d failed: %s", phase_name(phase), attempt, SET_PHASE_ATTEMPTS, err)
     raise TransportError(str(last))
+
+
+def request_warmup(session: zenoh.Session, key: str, updates: int) -> ReplayStats:
+    """Warmup(updates) to the replay and its acknowledgement; TransportError if it never comes
+    (a warm-up is not retried: one given late would pause actors in the middle of the phase)."""
+    payload = Warmup(updates=updates).SerializeToString()
+    try:
+        return codec.parse(ReplayStats, query_one(session, key, payload, SET_PHASE_TIMEOUT_S))
+    except codec.CodecError as err:
+        raise TransportError(str(err)) from None
 
 
 def agree_on_phase(

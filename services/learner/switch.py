@@ -7,7 +7,9 @@ At the switch (automatic at `switch_epoch`, or an operator's `switch` command), 
   2. the last weights of the dense phase are published, so the broadcasts just before and
      just after the reset are adjacent (no update between them) and can be compared;
   3. what the method resets is reset: actor, both critics, both targets, both optimizers,
-     freshly initialised (the replay buffer and the observation/goal normalisers are kept);
+     freshly initialised (the replay buffer and the observation/goal normalisers are kept),
+     and, with `--reset-warmup-updates U`, the replay is asked for U warm-up updates: the
+     learner trains on the kept buffer while the actors pause (beyond the paper);
   4. prefetched batches of the dense phase are dropped;
   5. new weights (phase sparse) are published at once.
 The TD target clip needs no step here: each batch row says which reward produced it
@@ -60,6 +62,7 @@ def switch_to_sparse(
     feeder: Feeder,
     set_phase: SetPhaseFn,
     publish_weights: Callable[[], None],
+    warm_up: Callable[[], str] | None = None,
 ) -> SwitchResult:
     """Switch the run to the sparse reward as `method` prescribes; see the module docstring."""
     reason = refusal(method, progress)
@@ -78,10 +81,14 @@ def switch_to_sparse(
     #    changed (the networks) and what it kept (the normalisers), with nothing in between.
     publish_weights()
 
-    # 3. The reset: fresh networks and optimizers; buffer and normalisers stay.
+    # 3. The reset: fresh networks and optimizers; buffer and normalisers stay. The warm-up is
+    #    asked for before the new weights go out, so actors pause before they collect with them.
+    warmed = ""
     if method.reset:
         td3.reset()
         progress.resets += 1
+        if warm_up is not None:
+            warmed = warm_up()
 
     # 4. Batches drawn before the replay changed phase are dense: never train on them now.
     dropped = feeder.expect(SPARSE, ack.phase_epoch)
@@ -96,6 +103,7 @@ def switch_to_sparse(
     message = (
         f"switched to sparse at update {progress.updates}, epoch {progress.epoch}: replay phase_epoch "
         f"{ack.phase_epoch}, recompute={method.recompute}, reset={method.reset}, {dropped} prefetched batches dropped"
+        f"{warmed}"
     )
     log.info("%s", message)
     return SwitchResult(True, message, reset_done=method.reset)

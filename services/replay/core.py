@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from d2sr.core.codec import CodecError, decode, encode, parse
-from d2sr.core.config import ReplayConfig
+from d2sr.core.config import MAX_WARMUP_UPDATES, ReplayConfig
 from d2sr.core.envs import ENVS, EnvSpec, UnknownEnvError, env_spec
 from d2sr.core.episode_log import EpisodeLog, LoadResult, read_episodes
 from d2sr.core.keys import Keys
@@ -21,11 +21,12 @@ from d2sr.core.logs import RateLimitedLog
 from d2sr.core.methods import DENSE, SPARSE, method, phase_name
 from d2sr.core.seeding import Purpose, stream
 from d2sr.replay.ledger import ActorLedger
+from d2sr.replay.quality import QualityCounts, episode_quality
 from d2sr.replay.rate_limiter import SampleToInsertRatio
 from d2sr.replay.sampler import HerSampler
 from d2sr.replay.storage import EpisodeStorage, Shapes
 from d2sr.v1.episode_pb2 import Episode
-from d2sr.v1.replay_pb2 import ReplayStats, SampleBatch, SampleRequest, SetPhase
+from d2sr.v1.replay_pb2 import FlowControl, ReplayStats, SampleBatch, SampleRequest, SetPhase, Warmup
 
 log = logging.getLogger("d2sr.replay")
 
@@ -69,8 +70,6 @@ class ReplayCore:
 
     def __init__(self, cfg: ReplayConfig) -> None:
         self.cfg = cfg
-        self.paced_other_batch: set[int] = set()
-        """Batch sizes asked for other than cfg.batch_size, each warned of once."""
         self.keys = Keys(cfg.run)
         self.method = method(cfg.method)
         self.phase = int(self.method.initial_phase)
@@ -78,16 +77,11 @@ class ReplayCore:
         # Its own stream for each start of the run (d2sr.core.seeding), not cfg.seed again.
         streams = stream(Purpose.HER_SAMPLER, seed=cfg.seed, start=cfg.start, seed_stream=cfg.seed_stream)
         self.sampler = HerSampler(cfg.dense_reward, cfg.her_k, cfg.reward_noise, streams)
-        # Every Fetch task has episodes of the same length; before the env is known, check
-        # the limiter with the longest (the deadlock bound grows with T).
+        # Every Fetch task has episodes of the same length; before the env is known, size
+        # with the longest (the limiter learns the env's T with the storage).
         steps = env_spec(cfg.env).episode_steps if cfg.env else max(s.episode_steps for s in ENVS.values())
         self.limiter = SampleToInsertRatio(
-            cfg.samples_per_insert(steps),
-            cfg.min_size_to_sample,
-            cfg.error_buffer,
-            steps=steps,
-            max_batch_size=cfg.max_batch_size,
-            enabled=cfg.rate_limit,
+            cfg.updates_per_episode, cfg.min_size_to_sample, cfg.error_buffer, steps=steps, enabled=cfg.rate_limit
         )
         slots = cfg.capacity // steps
         if slots < 1:
@@ -97,6 +91,8 @@ class ReplayCore:
                 f"min_size_to_sample {cfg.min_size_to_sample} exceeds the capacity of {slots * steps} "
                 "stored transitions: sampling could never start"
             )
+        self.quality = QualityCounts()
+        """Sample-quality indicators of the inserted episodes, per phase (quality.py)."""
         self.spec: EnvSpec | None = None
         self.storage: EpisodeStorage | None = None
         if cfg.env:
@@ -117,6 +113,7 @@ class ReplayCore:
         shapes = Shapes.of_env(spec)
         self.storage = EpisodeStorage(self.cfg.capacity, shapes)
         self.limiter.steps = shapes.steps
+        self.quality.has_object = spec.has_object
         log.info(
             "storage for %s: %d episodes of %d steps (%d transitions), %.1f MB, %.1f bytes/transition (raw %d)",
             spec.env_id,
@@ -175,7 +172,8 @@ class ReplayCore:
         self.storage.add(
             arrays.observation, arrays.achieved_goal, arrays.desired_goal, arrays.action, arrays.success, phase
         )
-        self.limiter.insert(self.storage.shapes.steps)
+        self.limiter.insert()
+        self.quality.add(phase, episode_quality(arrays.achieved_goal, arrays.success, spec))
         if self.record is not None and source == "wire":
             episode.stored_phase = phase  # type: ignore[assignment]
             self.record.write(key, episode)
@@ -215,7 +213,7 @@ class ReplayCore:
                 log.warning("load %s: stopped early (%s), as after a crash", path, result.truncated)
             log.info("loaded %d of %d episodes from %s", loaded, result.episodes, path)
         if self.storage is not None:
-            self.limiter.restore_neutral(self.storage.inserted_episodes * self.storage.shapes.steps)
+            self.limiter.restore_neutral(self.storage.inserted_episodes)
 
     # -- sampling ------------------------------------------------------------------------
 
@@ -232,38 +230,29 @@ class ReplayCore:
             details = f"batch_size {size} outside [1, {self.cfg.max_batch_size}]"
             self.reject("sample_bad_batch_size", "sample request: %s", details)
             raise RequestError("bad_batch_size", details)
-        if size != self.cfg.batch_size and size not in self.paced_other_batch:
-            # Served, but paced for cfg.batch_size: the learner gets size/batch_size times the
-            # updates per episode it was set to (services started with different profiles).
-            self.paced_other_batch.add(size)
-            log.warning(
-                "sample requests of %d transitions, but this replay paces for batches of %d (--batch-size, "
-                "--profile): the learner makes %.3g times the set updates per episode; give both the same",
-                size,
-                self.cfg.batch_size,
-                size / self.cfg.batch_size,
-            )
         return size
 
     @property
     def stored_transitions(self) -> int:
         return self.storage.transitions if self.storage is not None else 0
 
-    def can_sample(self, batch_size: int) -> bool:
-        return self.limiter.can_sample(batch_size, self.stored_transitions)
+    def can_sample(self) -> bool:
+        return self.limiter.can_sample(self.stored_transitions)
 
     def sample(self, batch_size: int) -> SampleBatch:
         """One batch (the caller checked can_sample)."""
         assert self.storage is not None
         batch = self.sampler.sample(self.storage, batch_size)
-        self.limiter.sample(batch_size)
+        warmup = self.limiter.sample()
         self.sampled_transitions += batch_size
         out = SampleBatch(
             phase=self.phase,  # type: ignore[arg-type]
             phase_epoch=self.phase_epoch,
             inserted_episodes=self.storage.inserted_episodes,
             inserted_transitions=self.storage.inserted_episodes * self.storage.shapes.steps,
+            warmup=warmup,
         )
+        self.quality.to_proto(out.quality)
         encode(batch.observation, out.observation)
         encode(batch.action, out.action)
         encode(batch.reward, out.reward)
@@ -276,6 +265,47 @@ class ReplayCore:
 
     def update_pause(self) -> bool:
         return self.limiter.update_pause(self.stored_transitions)
+
+    def served_batches(self) -> int:
+        """Batches served at the ratio and by warm-up grants."""
+        return self.limiter.sampled_batches + self.limiter.warmup_batches
+
+    def samples_per_insert_equivalent(self) -> float:
+        """The target in sampled transitions per inserted transition at the batch sizes served so
+        far (0 before the first batch), for the deprecated wire fields `samples_per_insert`."""
+        batches = self.served_batches()
+        if not batches:
+            return 0.0
+        steps = self.storage.shapes.steps if self.storage else self.limiter.steps
+        return self.limiter.updates_per_episode * (self.sampled_transitions / batches) / steps
+
+    def flow_control(self) -> FlowControl:
+        """The flow signal actors obey, with the counts behind it."""
+        inserted = self.storage.inserted_episodes if self.storage else 0
+        return FlowControl(
+            pause=self.limiter.paused,
+            inserted_transitions=inserted * (self.storage.shapes.steps if self.storage else 0),
+            sampled_transitions=self.sampled_transitions,
+            samples_per_insert=self.samples_per_insert_equivalent(),
+            updates_per_episode=self.limiter.updates_per_episode,
+            inserted_episodes=inserted,
+            sampled_batches=self.served_batches(),
+        )
+
+    def grant_warmup(self, payload: bytes) -> ReplayStats:
+        """A Warmup request: serve its updates beyond the ratio, actors paused meanwhile."""
+        try:
+            request = parse(Warmup, payload, max_bytes=MAX_REQUEST_BYTES)
+        except CodecError as err:
+            self.reject(f"warmup_{err.reason}", "warm-up request: %s", err)
+            raise RequestError(err.reason, str(err)) from None
+        if request.updates > MAX_WARMUP_UPDATES:
+            details = f"{request.updates} warm-up updates, more than {MAX_WARMUP_UPDATES:,}"
+            self.reject("warmup_too_many", "warm-up request: %s", details)
+            raise RequestError("too_many", details)
+        self.limiter.grant_warmup(int(request.updates))
+        log.info("warm-up: %d updates beyond the ratio, actors paused until they are served", request.updates)
+        return self.stats()
 
     # -- phases --------------------------------------------------------------------------
 
@@ -331,7 +361,11 @@ class ReplayCore:
             sample_waits=limiter.stats.sample_waits,
             sample_wait_s=limiter.stats.sample_wait_s,
             insert_pauses=limiter.stats.insert_pauses,
-            samples_per_insert=limiter.samples_per_insert,
+            samples_per_insert=self.samples_per_insert_equivalent(),
+            updates_per_episode=limiter.updates_per_episode,
+            sampled_batches=self.served_batches(),
+            warmup_batches=limiter.warmup_batches,
+            warmup_left=limiter.warmup_left,
             min_size_to_sample=limiter.min_size_to_sample,
             env_id=self.spec.env_id if self.spec else "",
             inserted_transitions=inserted_eps * steps,
@@ -342,4 +376,5 @@ class ReplayCore:
         for reason, count in self.rejected.items():
             out.rejected[reason] = count
         self.ledger.to_proto(out)
+        self.quality.to_proto(out.quality)
         return out

@@ -85,14 +85,14 @@ def _serve(cfg: ReplayConfig, core: ReplayCore, session: zenoh.Session, stop: th
         stats = core.stats()
         log.info(
             "replay ready: run=%s method=%s dense_reward=%s phase=%s capacity=%d transitions, %d episodes loaded, "
-            "samples_per_insert=%g min_size_to_sample=%d error_buffer=%g rate_limit=%s",
+            "updates_per_episode=%g min_size_to_sample=%d error_buffer=%g updates rate_limit=%s",
             cfg.run,
             cfg.method,
             cfg.dense_reward,
             phase_name(core.phase),
             stats.capacity_transitions,
             stats.episodes,
-            core.limiter.samples_per_insert,
+            core.limiter.updates_per_episode,
             core.limiter.min_size_to_sample,
             core.limiter.error_buffer,
             cfg.rate_limit,

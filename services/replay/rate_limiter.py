@@ -1,23 +1,30 @@
-"""Reverb's SampleToInsertRatio rate limiter, counted in transitions.
+"""Reverb's SampleToInsertRatio rate limiter, counted in the learner's updates.
 
-An insert is one episode (T transitions), a sample is one batch (B transitions). With
-spi = samples per insert and diff = inserted * spi - sampled (Reverb's definitions):
+An insert is one episode, a sample is one batch: one learner update, whatever its size. The
+target is the paper's `updates_per_episode` (40) for every batch size, so the replay needs no
+batch size and paces a learner of any profile or device right. With upe = updates_per_episode
+and diff = inserted_episodes * upe - sampled_batches (Reverb's definitions, in these units):
 
-    offset   = spi * min_size_to_sample
+    offset   = upe * min_size_to_sample / T      (T: the env's episode length)
     min_diff = offset - error_buffer        max_diff = offset + error_buffer
-    can_sample(B): stored >= min_size_to_sample  and  diff - B     >= min_diff
-    can_insert:    stored <  min_size_to_sample  or   diff + T*spi <= max_diff
+    can_sample: stored >= min_size_to_sample  and  diff - 1   >= min_diff
+    can_insert: stored <  min_size_to_sample  or   diff + upe <= max_diff
 (an empty storage counts as below any min size: nothing can be sampled from it)
 
 A sample request that cannot be served waits (the server holds the query); actors are told to
 pause before their next episode while inserting would overshoot. Inserts are never refused:
 episodes in flight when the pause flips are still accepted, so the learner catches up.
 
+A warm-up grant (`grant_warmup(U)`, after a network reset) lets the learner take U batches beyond
+the ratio: while any is left (and the minimum size is stored), sampling is always allowed and
+inserting never, so actors pause; warm-up batches do not count in diff, and collection resumes at
+the ratio where it stood.
+
 Deadlock freedom: at any diff one side must be able to proceed, i.e. no diff may satisfy
-diff < min_diff + B and diff > max_diff - T*spi at once. That holds for every batch up to
-max_batch_size iff 2 * error_buffer >= T*spi + max_batch_size; weaker settings are refused.
-The default error buffer is 4 episodes' worth of samples plus one largest batch,
-4*T*spi + max_batch_size, which satisfies it with room for actors whose episodes are in flight.
+diff < min_diff + 1 and diff > max_diff - upe at once. That holds iff
+2 * error_buffer >= upe + 1; weaker settings are refused. The default error buffer is four
+episodes' worth of updates plus one, 4 * upe + 1, which satisfies it with room for actors whose
+episodes are in flight.
 """
 
 from __future__ import annotations
@@ -25,8 +32,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 
-def default_error_buffer(steps: int, samples_per_insert: float, max_batch_size: int) -> float:
-    return 4.0 * steps * samples_per_insert + max_batch_size
+def default_error_buffer(updates_per_episode: float) -> float:
+    return 4.0 * updates_per_episode + 1.0
 
 
 @dataclass
@@ -41,71 +48,99 @@ class RateLimiterStats:
 class SampleToInsertRatio:
     def __init__(
         self,
-        samples_per_insert: float,
+        updates_per_episode: float,
         min_size_to_sample: int,
         error_buffer: float | None,
         *,
         steps: int,
-        max_batch_size: int,
         enabled: bool = True,
     ) -> None:
-        if steps < 1 or max_batch_size < 1:
-            raise ValueError(f"steps ({steps}) and max_batch_size ({max_batch_size}) must be >= 1")
+        if steps < 1:
+            raise ValueError(f"steps ({steps}) must be >= 1")
         if min_size_to_sample < 0:
             raise ValueError(f"min_size_to_sample must be >= 0, got {min_size_to_sample}")
-        if enabled and not samples_per_insert > 0:
+        if enabled and not updates_per_episode > 0:
             raise ValueError(
-                f"samples_per_insert must be > 0 with the rate limiter on, got {samples_per_insert} "
+                f"updates_per_episode must be > 0 with the rate limiter on, got {updates_per_episode} "
                 "(turn the limiter off instead)"
             )
         if error_buffer is None:
-            error_buffer = default_error_buffer(steps, samples_per_insert, max_batch_size)
-        if enabled and 2.0 * error_buffer < steps * samples_per_insert + max_batch_size:
+            error_buffer = default_error_buffer(updates_per_episode)
+        if enabled and 2.0 * error_buffer < updates_per_episode + 1:
             raise ValueError(
                 f"rate limiter would deadlock: error_buffer {error_buffer:g} must be at least "
-                f"(T*samples_per_insert + max_batch_size)/2 = ({steps} * {samples_per_insert:g} + {max_batch_size})/2 "
-                f"= {(steps * samples_per_insert + max_batch_size) / 2:g} sampled transitions, or a sample of "
-                f"{max_batch_size} and an insert of {steps} transitions can both be blocked"
+                f"(updates_per_episode + 1)/2 = ({updates_per_episode:g} + 1)/2 = {(updates_per_episode + 1) / 2:g} "
+                "updates, or a sample of one batch and an insert of one episode can both be blocked"
             )
-        self.samples_per_insert = float(samples_per_insert)
+        self.updates_per_episode = float(updates_per_episode)
         self.min_size_to_sample = int(min_size_to_sample)
         self.error_buffer = float(error_buffer)
         self.steps = steps
-        self.max_batch_size = max_batch_size
+        """T, the episode length: min_size_to_sample is in transitions. Set once the env is known."""
         self.enabled = enabled
-        offset = self.samples_per_insert * self.min_size_to_sample
-        self.min_diff = offset - self.error_buffer
-        self.max_diff = offset + self.error_buffer
-        self.inserted = 0
-        self.sampled = 0
+        self.inserted_episodes = 0
+        self.sampled_batches = 0
+        """Batches sampled at the ratio: learner updates (warm-up ones apart)."""
+        self.warmup_left = 0
+        """Batches the current warm-up grant still allows."""
+        self.warmup_batches = 0
+        """Batches served by warm-up grants."""
         self.stats = RateLimiterStats()
         self._paused = False
 
     @property
-    def diff(self) -> float:
-        return self.inserted * self.samples_per_insert - self.sampled
+    def offset(self) -> float:
+        return self.updates_per_episode * self.min_size_to_sample / self.steps
 
-    def can_sample(self, batch_size: int, stored: int) -> bool:
+    @property
+    def min_diff(self) -> float:
+        return self.offset - self.error_buffer
+
+    @property
+    def max_diff(self) -> float:
+        return self.offset + self.error_buffer
+
+    @property
+    def diff(self) -> float:
+        return self.inserted_episodes * self.updates_per_episode - self.sampled_batches
+
+    def can_sample(self, stored: int) -> bool:
         if stored < max(self.min_size_to_sample, 1):
             return False
-        return not self.enabled or self.diff - batch_size >= self.min_diff
+        return not self.enabled or self.warmup_left > 0 or self.diff - 1 >= self.min_diff
 
     def can_insert(self, stored: int) -> bool:
-        if not self.enabled or stored < max(self.min_size_to_sample, 1):
+        if stored < max(self.min_size_to_sample, 1):
             return True  # sampling is blocked by size then, so inserting must not be
-        return self.diff + self.steps * self.samples_per_insert <= self.max_diff
+        if self.warmup_left > 0:
+            return False  # the learner trains on the kept buffer first
+        return not self.enabled or self.diff + self.updates_per_episode <= self.max_diff
 
-    def insert(self, transitions: int) -> None:
-        self.inserted += transitions
+    def insert(self) -> None:
+        self.inserted_episodes += 1
 
-    def sample(self, transitions: int) -> None:
-        self.sampled += transitions
+    def sample(self) -> bool:
+        """Count one served batch; whether it was a warm-up one."""
+        if self.warmup_left > 0:
+            self.warmup_left -= 1
+            self.warmup_batches += 1
+            return True
+        self.sampled_batches += 1
+        return False
 
-    def restore_neutral(self, inserted: int) -> None:
-        """Count `inserted` transitions (loaded from a log) as if sampled at the target ratio,
-        so a restarted replay neither floods the learner nor stalls the actors."""
-        self.inserted = inserted
-        self.sampled = round(max(0, inserted - self.min_size_to_sample) * self.samples_per_insert)
+    def grant_warmup(self, updates: int) -> None:
+        """Allow `updates` batches beyond the ratio, actors paused meanwhile (replaces what is
+        left of an earlier grant)."""
+        if updates < 0:
+            raise ValueError(f"warm-up updates must be >= 0, got {updates}")
+        self.warmup_left = int(updates)
+
+    def restore_neutral(self, inserted_episodes: int) -> None:
+        """Count `inserted_episodes` (loaded from a log) as if sampled at the target ratio, so a
+        restarted replay neither floods the learner nor stalls the actors."""
+        self.inserted_episodes = inserted_episodes
+        min_episodes = self.min_size_to_sample / self.steps
+        self.sampled_batches = round(max(0.0, inserted_episodes - min_episodes) * self.updates_per_episode)
 
     def update_pause(self, stored: int) -> bool:
         """The pause signal for actors now; counts flips to true. Returns whether it flipped."""

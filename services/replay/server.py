@@ -8,7 +8,8 @@ serves before each queued event, so a flood of episodes never starves the learne
 - subscriber `episodes/*`: episodes in; rejected ones are counted by reason
 - queryable `replay/sample`: SampleRequest -> SampleBatch; held while the rate limiter says
   wait and answered later from the worker; hostile requests get an error reply
-- queryable `replay/stats`: -> ReplayStats; queryable `replay/phase`: SetPhase -> ReplayStats
+- queryable `replay/stats`: -> ReplayStats; queryable `replay/phase`: SetPhase -> ReplayStats;
+  queryable `replay/warmup`: Warmup -> ReplayStats
 - put `replay/flow`: FlowControl when the pause signal flips and once a second
 - liveliness token `alive/replay/<id>`
 """
@@ -29,7 +30,6 @@ import zenoh
 from d2sr.core.methods import phase_name
 from d2sr.core.transport import process_ident, reliable_publisher
 from d2sr.replay.core import ReplayCore, RequestError
-from d2sr.v1.replay_pb2 import FlowControl
 
 log = logging.getLogger("d2sr.replay")
 
@@ -73,11 +73,16 @@ class _PhaseIn(NamedTuple):
     payload: bytes
 
 
+class _WarmupIn(NamedTuple):
+    query: zenoh.Query
+    payload: bytes
+
+
 class _Tick(NamedTuple):
     """Wakes the worker (a fast-path sample flipped the pause signal); carries nothing."""
 
 
-_Event = _EpisodeIn | _SampleIn | _StatsIn | _PhaseIn | _Tick
+_Event = _EpisodeIn | _SampleIn | _StatsIn | _PhaseIn | _WarmupIn | _Tick
 _TICK = _Tick()
 
 
@@ -154,6 +159,9 @@ class ReplayServer:
     def _on_phase(self, query: zenoh.Query) -> None:
         self._enqueue(_PhaseIn(query, _payload(query)))
 
+    def _on_warmup(self, query: zenoh.Query) -> None:
+        self._enqueue(_WarmupIn(query, _payload(query)))
+
     def declare(self) -> None:
         s = self.session
         keys = self.keys
@@ -163,6 +171,7 @@ class ReplayServer:
             s.declare_queryable(keys.replay_sample, self._on_sample, complete=True),
             s.declare_queryable(keys.replay_stats, self._on_stats, complete=True),
             s.declare_queryable(keys.replay_phase, self._on_phase, complete=True),
+            s.declare_queryable(keys.replay_warmup, self._on_warmup, complete=True),
             self._flow_pub,
         ]
         self._token = s.liveliness().declare_token(keys.alive("replay", process_ident(self.core.cfg.id)))
@@ -211,13 +220,15 @@ class ReplayServer:
                 pass  # a fast-path sample will flip the pause signal: the loop's _tick publishes it
             elif isinstance(event, _StatsIn):
                 self._reply(event.query, self.keys.replay_stats, self.core.stats().SerializeToString())
-            elif isinstance(event, _PhaseIn):
+            elif isinstance(event, _PhaseIn | _WarmupIn):
+                key = self.keys.replay_phase if isinstance(event, _PhaseIn) else self.keys.replay_warmup
+                handler = self.core.set_phase if isinstance(event, _PhaseIn) else self.core.grant_warmup
                 try:
-                    stats = self.core.set_phase(event.payload)
+                    stats = handler(event.payload)
                 except RequestError as err:
                     self._reply_err(event.query, str(err))
                 else:
-                    self._reply(event.query, self.keys.replay_phase, stats.SerializeToString())
+                    self._reply(event.query, key, stats.SerializeToString())
                     self._update_flow()
         except Exception:
             # A bug must not take the replay down with its data; it is logged with its trace.
@@ -231,7 +242,7 @@ class ReplayServer:
         except RequestError as err:
             self._reply_err(query, str(err))
             return None
-        if self._pending or not self.core.can_sample(size):
+        if self._pending or not self.core.can_sample():
             self.core.limiter.stats.sample_waits += 1
             self._pending.append(_Pending(query, size, since))
             return None
@@ -252,7 +263,7 @@ class ReplayServer:
                 self.core.rejected["sample_expired"] += 1
                 self._reply_err(head.query, f"timeout: held {now - head.since:.0f} s by the rate limiter")
                 continue
-            if not self.core.can_sample(head.batch_size):
+            if not self.core.can_sample():
                 break
             self._pending.popleft()
             self.core.limiter.stats.sample_wait_s += now - head.since
@@ -275,13 +286,7 @@ class ReplayServer:
             query.drop()
 
     def _flow_message(self) -> bytes:
-        core = self.core
-        return FlowControl(
-            pause=core.limiter.paused,
-            inserted_transitions=core.limiter.inserted,
-            sampled_transitions=core.limiter.sampled,
-            samples_per_insert=core.limiter.samples_per_insert,
-        ).SerializeToString()
+        return self.core.flow_control().SerializeToString()
 
     def _publish_flow(self) -> None:
         self._flow_pub.put(self._flow_message())

@@ -327,9 +327,8 @@ def train_once(label: str, flags: list[str], root: Path, config: Path, index: in
     nan = float("nan")
     steps = episodes = updates = nan
     if begin.replay is not None and final.replay is not None:
-        batch = float(learner_cfg.get("batch_size") or 256)
         steps, episodes = final.replay[0] - begin.replay[0], final.replay[1] - begin.replay[1]
-        updates = (final.replay[2] - begin.replay[2]) / batch
+        updates = final.replay[2] - begin.replay[2]
     return RunResult(
         label=label,
         threads=threads,
@@ -345,12 +344,12 @@ def train_once(label: str, flags: list[str], root: Path, config: Path, index: in
 
 
 def replay_counts(session: zenoh.Session, run: str) -> tuple[int, int, int] | None:
-    """The replay's (inserted transitions, inserted episodes, sampled transitions), or None."""
+    """The replay's (inserted transitions, inserted episodes, sampled batches), or None."""
     try:
         stats = codec.parse(ReplayStats, query_one(session, Keys(run).replay_stats, timeout_s=3.0))
     except (TransportError, codec.CodecError):
         return None
-    return int(stats.inserted_transitions), int(stats.inserted_episodes), int(stats.sampled_transitions)
+    return int(stats.inserted_transitions), int(stats.inserted_episodes), int(stats.sampled_batches)
 
 
 # --- the benchmark --------------------------------------------------------------------------------

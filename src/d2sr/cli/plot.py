@@ -82,8 +82,28 @@ def _switch_at(curve: Curve, x: XAxis) -> float | None:
     return float(curve.env_steps[first - 1]) if first > 0 else 0.0
 
 
+def _figure(width: float, height: float, quality: bool) -> tuple[Figure, Any, Any]:
+    """The success axes, and below them, sharing x, the sample-quality axes when there are
+    indicators to draw (None otherwise: runs recorded before them keep their one panel)."""
+    if not quality:
+        fig, ax = plt.subplots(figsize=(width, height), dpi=110)
+        return fig, ax, None
+    fig, (ax, qax) = plt.subplots(
+        2, 1, figsize=(width, height * 1.45), dpi=110, sharex=True, gridspec_kw={"height_ratios": (2, 1)}
+    )
+    return fig, ax, qax
+
+
+def _finish_quality(qax: Any, xlabel: str) -> None:
+    qax.plot([], [], color="black", linewidth=1.2, label="reached the goal")
+    qax.plot([], [], color="black", linewidth=1.2, linestyle="--", label="moved the object")
+    qax.set(xlabel=xlabel, ylabel="episodes so far")
+    qax.grid(alpha=0.3)
+    qax.legend(loc="upper left", fontsize=7)
+
+
 def _draw_curve(curve: Curve, out: Path, title: str) -> None:
-    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=110)
+    fig, ax, qax = _figure(6, 3.6, curve.has_quality)
     n = curve.prefix_rows
     if n:
         # The shared dense phase, lighter and dashed; the run's own line starts at its last
@@ -124,8 +144,15 @@ def _draw_curve(curve: Curve, out: Path, title: str) -> None:
         )
     if n or at is not None:
         ax.legend(loc="lower right", fontsize=8)
-    ax.set(xlabel="env steps", ylabel="test success rate", ylim=(-0.02, 1.02), title=title)
+    ax.set(xlabel="env steps" if qax is None else "", ylabel="test success rate", ylim=(-0.02, 1.02), title=title)
     ax.grid(alpha=0.3)
+    if qax is not None and curve.reached is not None and curve.moved is not None:
+        # The replay's sample-quality indicators: what the buffer holds for the sparse reward.
+        qax.plot(curve.env_steps, curve.reached, color="tab:purple", linewidth=1.2)
+        qax.plot(curve.env_steps, curve.moved, color="tab:purple", linewidth=1.2, linestyle="--")
+        if at is not None:
+            qax.axvline(at, color="tab:red", linestyle="--", linewidth=1)
+        _finish_quality(qax, "env steps")
     fig.tight_layout()
     _save(fig, out)
 
@@ -232,7 +259,7 @@ def plot_runs(
             label = _group_label(Path(run_dir), label_by)
             groups[label].append(read_run_curve(Path(run_dir)))
             seeds[label].add((read_config(Path(run_dir)).get("train") or {}).get("seed", Path(run_dir).name))
-    fig, ax = plt.subplots(figsize=(7, 4.2), dpi=110)
+    fig, ax, qax = _figure(7, 4.2, any(c.has_quality for curves in groups.values() for c in curves))
     switches: set[float] = set()
     used: set[str] = set()
     for label, curves in sorted(groups.items(), key=lambda item: group_order(item[0])):
@@ -261,6 +288,16 @@ def plot_runs(
         if shared:
             ax.plot(xs[:shared], mean[:shared], color=line.get_color(), linestyle="--", alpha=0.5, linewidth=1.2)
         ax.fill_between(xs, mean - std, mean + std, alpha=0.2)
+        if qax is not None:
+            with warnings.catch_warnings():  # a group without indicators (older runs) draws nothing
+                warnings.simplefilter("ignore", RuntimeWarning)
+                for values, style in ((lambda c: c.reached, "-"), (lambda c: c.moved, "--")):
+                    columns = [values(c) for c in curves]
+                    if all(v is not None for v in columns):
+                        stacked = np.stack([v[r] for v, r in zip(columns, rows, strict=True)])  # type: ignore[index]
+                        qax.plot(
+                            xs, np.nanmean(stacked, axis=0), color=line.get_color(), linestyle=style, linewidth=1.2
+                        )
         if seed_lines:
             for c in curves:
                 ax.plot(c.env_steps if x == "env_steps" else c.epoch, c.test_success, color=line.get_color(),
@@ -288,7 +325,12 @@ def plot_runs(
     for marker, text in (("v", "a seed's switch"), ("^", "a seed's reset again (plateau)")):
         if marker in used:
             ax.plot([], [], marker, color="white", markeredgecolor="black", label=text)
-    ax.set(xlabel="epoch" if x == "epoch" else "env steps", ylabel="test success rate", ylim=(-0.02, 1.02), title=title)
+    xlabel = "epoch" if x == "epoch" else "env steps"
+    ax.set(xlabel=xlabel if qax is None else "", ylabel="test success rate", ylim=(-0.02, 1.02), title=title)
+    if qax is not None:
+        for at in sorted(switches):
+            qax.axvline(at, color="grey", linestyle="--", linewidth=0.8)
+        _finish_quality(qax, xlabel)
     if reference is not None:
         _draw_reference(ax, reference)
     ax.grid(alpha=0.3)

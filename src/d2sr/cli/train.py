@@ -257,7 +257,6 @@ def service_configs(cfg: TrainConfig, *, resuming: bool, start: int = 0) -> Serv
             **settings_of(cfg, RateSettings),
             **streams,
             reward_noise=cfg.noise,
-            batch_size=learner.batch_size,
             record=run_dir / EPISODE_LOG,
             load=(*prefix_logs, *own_logs),
         ),
@@ -268,8 +267,6 @@ def service_configs(cfg: TrainConfig, *, resuming: bool, start: int = 0) -> Serv
 
 def _given_by_train(cfg: TrainConfig, section: str, name: str) -> str:
     """What to give instead of an override of a service setting `d2sr train` sets itself."""
-    if section == "replay" and name == "batch_size":
-        return "it is learner.batch_size's"
     flag = TRAIN_FLAGS.get(name) or (f"--{name.replace('_', '-')}" if hasattr(cfg, name) else None)
     return f"use {flag}" if flag else "it comes from the run (its directory, hub and start)"
 

@@ -29,11 +29,11 @@ from d2sr.core.keys import KeyNameError, check_chunk
 from d2sr.core.methods import METHODS
 from d2sr.core.rewards import DENSE_REWARDS
 from d2sr.core.target_clip import TargetClipMode
-from d2sr.core.trigger import PlateauIndicator, SwitchTrigger
+from d2sr.core.trigger import DEFAULT_SWITCH_SAMPLES, PlateauIndicator, SamplesKind, SwitchTrigger
 
 Profile = Literal["paper", "cpu"]
 ProfileChoice = Literal["auto", "paper", "cpu"]
-"""`d2sr train`'s choice: `auto` is `paper` on CUDA and `cpu` otherwise."""
+"""What a command takes: `auto` is `paper` on CUDA and `cpu` otherwise."""
 # The choices come from the tables themselves (Literal of a tuple = Literal of its items), so
 # a new method, reward or env is a flag choice without a second list to keep in step.
 MethodName = Literal[tuple(METHODS)]  # type: ignore[valid-type]
@@ -41,26 +41,29 @@ DenseReward = Literal[DENSE_REWARDS]  # type: ignore[valid-type]
 EnvId = Literal[tuple(ENVS)]  # type: ignore[valid-type]
 LogLevel = Literal["debug", "info", "warning", "error"]
 
-# Paper profile = the dataclass defaults. `cpu` sizes the update for a 2-core machine; the
-# replay's rate limiter counts sampled transitions, so it is told the batch size too, and
-# the paper's 40 updates per episode stay 40 whatever the batch.
+# Paper profile = the dataclass defaults. `cpu` sizes the update for a 2-core machine. The
+# replay's rate limiter counts the learner's batches, so the paper's 40 updates per episode
+# stay 40 whatever the batch, and the replay needs no profile of its own.
 PROFILES: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {},
     "cpu": {
         "learner": {"batch_size": 256},
-        "replay": {"batch_size": 256},
         "train": {"actors": 2},
     },
 }
 
 
-def auto_profile(device: str) -> str:
+def auto_profile(device: str) -> Profile:
     """The profile `auto` stands for: the paper's batch 2048 on a GPU (a `cuda` device, or
     `auto` where there is one), the cpu profile otherwise."""
     if device == "auto":
         device = devices.resolve(device)
     return "paper" if devices.is_cuda(device) else "cpu"
 
+
+MAX_WARMUP_UPDATES = 10_000_000
+"""Most warm-up updates a reset may ask the replay for: more than days of training on a GPU, so a
+larger number is a mistake that would pause the actors for good (the replay refuses it too)."""
 
 SECTIONS = ("common", "replay", "actor", "learner", "train")
 RECORDS = ("provenance",)
@@ -104,8 +107,8 @@ class ServiceConfig(TransportSettings):
 
     run: str = "default"
     """Run name: the `<run>` chunk of every key expression."""
-    profile: Profile = "paper"
-    """Preset: `paper` (the paper's settings) or `cpu` (batch 256, sized for a CPU)."""
+    profile: ProfileChoice = "auto"
+    """Preset: `paper` (the paper's settings), `cpu` (the learner's batch 256, sized for a CPU) or `auto` (`paper` on a CUDA device, else `cpu`)."""
     config: Path | None = None
     """TOML or YAML file of settings; command-line flags override it."""
     log_level: LogLevel = "info"
@@ -175,9 +178,15 @@ class SwitchSettings:
     switch_epoch: int = 150
     """Epoch after which the switching methods switch (0: only on `d2sr switch`); the plateau trigger's backstop."""
     switch_trigger: SwitchTrigger = "epoch"
-    """When to switch: `epoch` at --switch-epoch (the paper), `plateau` when the dense phase stops improving, `command` only on `d2sr switch`."""
+    """When to switch: `epoch` at --switch-epoch (the paper), `plateau` when the dense phase stops improving, `samples` once the buffer holds --switch-samples useful episodes, `command` only on `d2sr switch`."""
     min_switch_epoch: int = 0
-    """Fewest epochs before the plateau trigger may switch."""
+    """Fewest epochs before the plateau or samples trigger may switch."""
+    switch_samples: int = DEFAULT_SWITCH_SAMPLES
+    """Samples trigger: switch once the dense phase has stored this many episodes of --switch-samples-kind (default: from push-120's dense prefixes, docs/design.md)."""
+    switch_samples_kind: SamplesKind = "moved"
+    """Samples trigger: count episodes that `moved` the object (not FetchReach) or `reached` the goal."""
+    plateau_smooth: int = 1
+    """Plateau: judge the moving mean of the indicator over this many epochs (1: each epoch's own value)."""
     plateau_epochs: int = 10
     """Plateau: this many epochs without a gain of more than --plateau-delta over the best before them."""
     plateau_delta: float = 0.02
@@ -188,12 +197,30 @@ class SwitchSettings:
     """Most network resets in all (paper: 1, at the switch); more reset again whenever the sparse phase plateaus."""
     reset_plateau_epochs: int = 0
     """Plateau window of those later resets (0: --plateau-epochs); the sparse phase may take far longer to show progress."""
+    reset_warmup_updates: int = 0
+    """After each network reset, train this many updates on the kept buffer with the actors paused (paper: 0)."""
     target_clip: TargetClipMode = "reward"
     """TD target clip: `reward` each transition's own reward's return range, `sparse` all to [-1/(1-gamma), 0] (the authors' code), `none`."""
 
     def validate_switch(self) -> None:
-        _positive(self, "epochs", "plateau_epochs")
-        _non_negative(self, "switch_epoch", "min_switch_epoch", "plateau_delta", "resets", "reset_plateau_epochs")
+        _positive(self, "epochs", "plateau_epochs", "switch_samples", "plateau_smooth")
+        _non_negative(
+            self,
+            "switch_epoch",
+            "min_switch_epoch",
+            "plateau_delta",
+            "resets",
+            "reset_plateau_epochs",
+            "reset_warmup_updates",
+        )
+        if self.reset_warmup_updates > MAX_WARMUP_UPDATES:
+            raise ConfigError(
+                f"reset_warmup_updates must be at most {MAX_WARMUP_UPDATES:,}, got {self.reset_warmup_updates:,}"
+            )
+        env = getattr(self, "env", None)
+        moves = self.switch_trigger == "samples" and self.switch_samples_kind == "moved"
+        if moves and env in ENVS and not env_spec(env).has_object:
+            raise ConfigError(f"switch_samples_kind 'moved' needs an object to move; {env} has none (use 'reached')")
         if 0 < self.reset_plateau_epochs < self.plateau_epochs:
             # A shorter window would reset within --plateau-epochs of the last switch or reset.
             raise ConfigError(
@@ -235,12 +262,10 @@ class ReplayConfig(ServiceConfig, MethodSettings, RateSettings, StreamSettings):
     """HER 'future' ratio k: a goal is relabelled with probability 1 - 1/(1+k)."""
     reward_noise: float = 0.0
     """Noise experiment: uniform noise in [-x, x] added to every reward read."""
-    batch_size: int = 2048
-    """The learner's batch size (the limiter counts sampled transitions: updates_per_episode * batch_size per episode)."""
     min_size_to_sample: int = 1000
     """Stored transitions before the first sample is served."""
     error_buffer: float | None = None
-    """Rate limiter slack, in sampled transitions (default: 4 episodes' worth plus a batch)."""
+    """Rate limiter slack, in learner updates (default: 4 episodes' worth plus one)."""
     rate_limit: bool = True
     """Apply the samples-per-insert limiter (off: sample whenever min size is met)."""
     max_batch_size: int = 8192
@@ -259,12 +284,10 @@ class ReplayConfig(ServiceConfig, MethodSettings, RateSettings, StreamSettings):
     def validate(self) -> None:
         super().validate()
         _check_env(self.env)
-        _positive(self, "capacity", "max_batch_size", "max_payload_bytes", "batch_size")
+        _positive(self, "capacity", "max_batch_size", "max_payload_bytes")
         self.validate_rate()
         self.validate_streams()
         _non_negative(self, "her_k", "reward_noise", "min_size_to_sample")
-        if self.batch_size > self.max_batch_size:
-            raise ConfigError(f"batch_size {self.batch_size} exceeds max_batch_size {self.max_batch_size}")
         for path in self.load:
             if not Path(path).is_file():
                 raise ConfigError(f"--load: no such MCAP file: {path}")
@@ -272,10 +295,6 @@ class ReplayConfig(ServiceConfig, MethodSettings, RateSettings, StreamSettings):
             check_chunk(self.id, "replay id")
         except KeyNameError as err:
             raise ConfigError(str(err)) from None
-
-    def samples_per_insert(self, episode_steps: int) -> float:
-        """The limiter's target in sampled transitions per inserted transition."""
-        return self.updates_per_episode * self.batch_size / episode_steps
 
 
 @dataclass
@@ -438,16 +457,24 @@ def migrate(data: dict[str, Any], source: str) -> dict[str, Any]:
     - The replay's `samples_per_insert` (sampled transitions per inserted transition) became
       `updates_per_episode`, the same rate counted in the learner's batches: updates_per_episode
       = samples_per_insert * episode_steps / batch_size. The train table, which had no rate,
-      gets it too. ConfigError naming the setting where it cannot be worked out."""
+      gets it too. ConfigError naming the setting where it cannot be worked out.
+    - The replay's `batch_size` (its limiter counted sampled transitions) went: the limiter
+      counts batches. An `error_buffer` given then was in transitions and becomes
+      error_buffer / batch_size updates."""
     data = _renamed_multicast(data)
     replay = data.get("replay")
-    if not isinstance(replay, dict) or "samples_per_insert" not in replay:
+    if not isinstance(replay, dict) or not {"samples_per_insert", "batch_size"} & replay.keys():
         return data
     replay = dict(replay)
-    old = replay.pop("samples_per_insert")
     learner = data.get("learner") if isinstance(data.get("learner"), dict) else {}
     train = data.get("train") if isinstance(data.get("train"), dict) else {}
-    batch = replay.get("batch_size") or learner.get("batch_size")
+    batch = replay.pop("batch_size", None) or learner.get("batch_size")
+    migrated = {**data, "replay": replay}
+    if isinstance(replay.get("error_buffer"), int | float) and isinstance(batch, int) and batch > 0:
+        replay["error_buffer"] = replay["error_buffer"] / batch
+    if "samples_per_insert" not in replay:
+        return migrated
+    old = replay.pop("samples_per_insert")
     env = replay.get("env") or learner.get("env") or train.get("env")
     if not isinstance(old, int | float) or not isinstance(batch, int) or env not in ENVS:
         raise ConfigError(
@@ -456,8 +483,6 @@ def migrate(data: dict[str, Any], source: str) -> dict[str, Any]:
         )
     rate = round(float(old) * env_spec(env).episode_steps / batch, 6)
     replay.setdefault("updates_per_episode", rate)
-    replay.setdefault("batch_size", batch)
-    migrated = {**data, "replay": replay}
     if isinstance(data.get("train"), dict):
         migrated["train"] = {**train, "updates_per_episode": train.get("updates_per_episode", rate)}
     return migrated

@@ -60,6 +60,11 @@ class Keys:
         return f"{self.root}/replay/phase"
 
     @property
+    def replay_warmup(self) -> str:
+        """Where a learner that reset asks for warm-up updates beyond the ratio (Warmup)."""
+        return f"{self.root}/replay/warmup"
+
+    @property
     def replay_flow(self) -> str:
         """The rate limiter's pause signal to actors (FlowControl)."""
         return f"{self.root}/replay/flow"

@@ -135,10 +135,19 @@ class Curve:
     """The prefix run directory those rows came from."""
     trigger: tuple[str, ...] = ()
     """Per row: why the run switched or reset at that epoch's end ('' if it did not; empty if the CSV has no column)."""
+    moved: np.ndarray | None = None
+    """Per row: the replay's episodes so far that moved the object (NaN where not recorded or no object)."""
+    reached: np.ndarray | None = None
+    """Per row: the replay's episodes so far that reached the goal (NaN where not recorded)."""
 
     def resets_after(self) -> list[int]:
         """Row indices at whose end a repeated reset (not the switch) happened."""
         return [i for i, text in enumerate(self.trigger) if text.startswith("reset")]
+
+    @property
+    def has_quality(self) -> bool:
+        """Whether any row has the sample-quality indicators (runs before them have none)."""
+        return self.reached is not None and bool(np.isfinite(self.reached).any())
 
 
 def _float(text: str | None) -> float:
@@ -165,6 +174,8 @@ def read_curve(metrics_csv: Path) -> Curve:
         switch_epoch=first,
         wall_time_s=np.array([_float(r.get("wall_time_s")) for r in rows]),
         trigger=tuple(r.get("trigger") or "" for r in rows),
+        moved=np.array([_float(r.get("moved_episodes")) for r in rows]),
+        reached=np.array([_float(r.get("reached_episodes")) for r in rows]),
     )
 
 
@@ -214,7 +225,13 @@ def read_run_curve(run_dir: Path, _seen: frozenset[Path] = frozenset()) -> Curve
         prefix_rows=n,
         prefix=prefix_dir,
         trigger=(*_triggers(prefix)[:n], *_triggers(own)),
+        moved=np.concatenate([_column(prefix.moved, prefix)[keep], _column(own.moved, own)]),
+        reached=np.concatenate([_column(prefix.reached, prefix)[keep], _column(own.reached, own)]),
     )
+
+
+def _column(values: np.ndarray | None, curve: Curve) -> np.ndarray:
+    return values if values is not None else np.full(len(curve.epoch), np.nan)
 
 
 def _triggers(curve: Curve) -> tuple[str, ...]:

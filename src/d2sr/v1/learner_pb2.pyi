@@ -112,7 +112,7 @@ class EvalResult(_message.Message):
     def __init__(self, weights_version: _Optional[int] = ..., episodes: _Optional[int] = ..., success_rate: _Optional[float] = ..., mean_final_distance: _Optional[float] = ..., actor_id: _Optional[str] = ..., request_id: _Optional[int] = ..., epoch: _Optional[int] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ...) -> None: ...
 
 class LearnerMetrics(_message.Message):
-    __slots__ = ("epoch", "env_steps", "episodes", "updates", "test_success", "critic_loss", "actor_loss", "mean_q", "phase", "wait_share", "wall_time_s", "weights_version", "updates_per_s", "switched", "method", "run", "test_final_distance", "resets", "trigger", "updates_per_episode")
+    __slots__ = ("epoch", "env_steps", "episodes", "updates", "test_success", "critic_loss", "actor_loss", "mean_q", "phase", "wait_share", "wall_time_s", "weights_version", "updates_per_s", "switched", "method", "run", "test_final_distance", "resets", "trigger", "updates_per_episode", "moved_episodes", "reached_episodes", "epoch_moved", "epoch_reached", "warmup_updates")
     EPOCH_FIELD_NUMBER: _ClassVar[int]
     ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
     EPISODES_FIELD_NUMBER: _ClassVar[int]
@@ -133,6 +133,11 @@ class LearnerMetrics(_message.Message):
     RESETS_FIELD_NUMBER: _ClassVar[int]
     TRIGGER_FIELD_NUMBER: _ClassVar[int]
     UPDATES_PER_EPISODE_FIELD_NUMBER: _ClassVar[int]
+    MOVED_EPISODES_FIELD_NUMBER: _ClassVar[int]
+    REACHED_EPISODES_FIELD_NUMBER: _ClassVar[int]
+    EPOCH_MOVED_FIELD_NUMBER: _ClassVar[int]
+    EPOCH_REACHED_FIELD_NUMBER: _ClassVar[int]
+    WARMUP_UPDATES_FIELD_NUMBER: _ClassVar[int]
     epoch: int
     env_steps: int
     episodes: int
@@ -153,7 +158,12 @@ class LearnerMetrics(_message.Message):
     resets: int
     trigger: str
     updates_per_episode: float
-    def __init__(self, epoch: _Optional[int] = ..., env_steps: _Optional[int] = ..., episodes: _Optional[int] = ..., updates: _Optional[int] = ..., test_success: _Optional[float] = ..., critic_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., mean_q: _Optional[float] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., wait_share: _Optional[float] = ..., wall_time_s: _Optional[float] = ..., weights_version: _Optional[int] = ..., updates_per_s: _Optional[float] = ..., switched: _Optional[bool] = ..., method: _Optional[str] = ..., run: _Optional[str] = ..., test_final_distance: _Optional[float] = ..., resets: _Optional[int] = ..., trigger: _Optional[str] = ..., updates_per_episode: _Optional[float] = ...) -> None: ...
+    moved_episodes: int
+    reached_episodes: int
+    epoch_moved: int
+    epoch_reached: int
+    warmup_updates: int
+    def __init__(self, epoch: _Optional[int] = ..., env_steps: _Optional[int] = ..., episodes: _Optional[int] = ..., updates: _Optional[int] = ..., test_success: _Optional[float] = ..., critic_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., mean_q: _Optional[float] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., wait_share: _Optional[float] = ..., wall_time_s: _Optional[float] = ..., weights_version: _Optional[int] = ..., updates_per_s: _Optional[float] = ..., switched: _Optional[bool] = ..., method: _Optional[str] = ..., run: _Optional[str] = ..., test_final_distance: _Optional[float] = ..., resets: _Optional[int] = ..., trigger: _Optional[str] = ..., updates_per_episode: _Optional[float] = ..., moved_episodes: _Optional[int] = ..., reached_episodes: _Optional[int] = ..., epoch_moved: _Optional[int] = ..., epoch_reached: _Optional[int] = ..., warmup_updates: _Optional[int] = ...) -> None: ...
 
 class ActorStatus(_message.Message):
     __slots__ = ("actor_id", "env_id", "episodes", "env_steps", "steps_per_s", "weights_version", "restarts", "paused", "rejected", "pid")

@@ -11,7 +11,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from d2sr.cli.experiment.plans import ExperimentName
+from d2sr.cli.experiment.plans import EXPERIMENTS, ExperimentName
 from d2sr.cli.train import TrainConfig, service_configs
 from d2sr.core import devices
 from d2sr.core.config import ConfigError, LearnerConfig, ServiceConfig
@@ -47,7 +47,8 @@ class ExperimentConfig(TrainConfig):
     D2S + Reset Net, D2SR. dense-rewards (Fig. 4): D2SR with r1..r4, and Sparse. noise (Fig. 5,
     r2): Dense, D2S, D2SR with noise 0.01 on states and rewards, and Dense without noise.
     adaptive (beyond the paper): D2SR at the fixed epoch, D2SR switching when the dense phase
-    plateaus, the same with up to 3 resets, and Sparse.
+    plateaus, the same with up to 3 resets, Sparse, D2SR switching on the replay's sample-quality
+    counts and D2SR warming up after the reset (these two on 3 seeds).
     Runs land in <root>/<variant>-s<seed> (root: runs/<experiment>); switching methods branch
     from one dense prefix per seed. Finished runs are kept and stopped ones resumed: run the
     same command again after a stop. The experiment sets method, dense reward, noise and seed.
@@ -89,6 +90,8 @@ class ExperimentConfig(TrainConfig):
     """After each run finishes (prefixes aside), `d2sr evaluate RUN --episodes N --ship`: evaluation.json and policy.pt (0: none)."""
     devices: tuple[str, ...] = ()
     """Spread the runs' learners over these devices, round robin in launch order (e.g. cuda:0 cuda:1); default: --device for all."""
+    variants: tuple[str, ...] = ()
+    """Only these variants' runs (and the prefixes they branch from), e.g. --variants d2sr-samples d2sr-warmup; default: all."""
     sweep: Annotated[tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="TABLE.KEY=V1,V2")] = ()
     """Cross the plan with a grid, one --sweep per setting, e.g. --sweep learner.polyak=0.95,0.99 --sweep learner.batch_size=256,512; run names carry the values."""
 
@@ -146,6 +149,10 @@ class ExperimentConfig(TrainConfig):
             except ConfigError as err:
                 swept = next((i.partition("=")[0] for i in point if f"--set {i.partition('=')[0]}" in str(err)), None)
                 raise (ConfigError(str(err).replace("--set", "--sweep", 1)) if swept else err) from None
+        labels = [v.label for v in EXPERIMENTS[self.experiment].variants]
+        unknown = [v for v in self.variants if v not in labels]
+        if unknown:
+            raise ConfigError(f"--variants {' '.join(unknown)}: {self.experiment} has {', '.join(labels)}")
         if self.dry_run and self.status:
             raise ConfigError("--dry-run and --status: give one of them")
         if self.seeds <= 0:

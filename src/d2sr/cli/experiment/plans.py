@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 from d2sr.core import devices
+from d2sr.core.envs import env_spec
 from d2sr.core.methods import DENSE, method
 
 if TYPE_CHECKING:
@@ -30,6 +31,11 @@ class Variant:
     resets: int = 1
     seeds: int | None = None
     """At most this many seeds, the first ones (None: every seed of the experiment)."""
+    settings: tuple[str, ...] = ()
+    """`TABLE.KEY=VALUE` settings of this variant's runs alone (over the grid point's); a prefix it
+    branches from is shared and does not get them, so they must not act before the switch."""
+    backstop: int = 1
+    """Its switch epoch, the backstop of its trigger, is this many times the experiment's."""
 
 
 @dataclass(frozen=True)
@@ -54,10 +60,15 @@ EXPERIMENTS: dict[str, Experiment] = {
         Variant("dense", "dense", "r2", PAPER_NOISE), Variant("d2s", "d2s", "r2", PAPER_NOISE),
         Variant("d2sr", "d2sr", "r2", PAPER_NOISE), Variant("no-noise", "dense", "r2", 0.0),
     )),
-    # Beyond the paper: switch when the dense phase plateaus, and reset again when the sparse one does.
+    # Beyond the paper: switch when the dense phase plateaus, and reset again when the sparse one
+    # does; switch on the replay's sample-quality counts (from scratch: the switch epoch is not
+    # known in advance; backstop twice the switch epoch, so a slow dense phase may switch later
+    # as well as earlier); warm up after the reset, 20,000 updates (10 epochs' worth).
     "adaptive": Experiment("beyond the paper", (
         Variant("d2sr", "d2sr"), Variant("d2sr-plateau", "d2sr", switch_trigger="plateau"),
         Variant("d2sr-plateau-resets", "d2sr", switch_trigger="plateau", resets=3), Variant("sparse", "sparse"),
+        Variant("d2sr-samples", "d2sr", switch_trigger="samples", seeds=3, backstop=2),
+        Variant("d2sr-warmup", "d2sr", seeds=3, settings=("train.reset_warmup_updates=20000",)),
     )),
     # The comparison that decides (docs/results.md, push-120): D2SR and Sparse on every seed,
     # Dense and D2S on the first three, seed after seed.
@@ -141,14 +152,29 @@ def _plan_point(cfg: ExperimentConfig, point: tuple[str, ...], suffix: str) -> l
         for v in variants:
             shares = method(v.method).initial_phase == DENSE and v.switch_trigger == "epoch"
             prefix = names.get((v.dense_reward, v.noise)) if shares else None
+            own = (f"train.switch_epoch={cfg.switch_epoch * v.backstop}",) if v.backstop != 1 else ()
+            if v.switch_trigger == "samples" and not env_spec(cfg.env).has_object:
+                own += ("train.switch_samples_kind=reached",)  # nothing to move (FetchReach): said, not hidden
             runs.append(
                 PlannedRun(
                     f"{v.label}{suffix}-s{seed}", v.method, v.dense_reward, v.noise, seed, cfg.epochs, prefix,
-                    v.switch_trigger, v.resets, settings=point,
+                    v.switch_trigger, v.resets, settings=(*point, *v.settings, *own),
                 )
             )  # fmt: skip
         by_seed += prefixes[seed_prefixes:] + runs[seed_runs:]
-    return by_seed if experiment.by_seed else prefixes + runs
+    planned = by_seed if experiment.by_seed else prefixes + runs
+    return _selected(planned, cfg.variants, suffix)
+
+
+def _selected(planned: list[PlannedRun], variants: tuple[str, ...], suffix: str) -> list[PlannedRun]:
+    """Only the runs of `variants` (all without), and the prefixes they branch from: prefixes are
+    planned from every variant, so a subset branches from the same ones the whole would."""
+    if not variants:
+        return planned
+    names = re.compile(rf"({'|'.join(re.escape(v) for v in variants)}){re.escape(suffix)}-s\d+")
+    chosen = [r for r in planned if names.fullmatch(r.name)]
+    needed = {r.branch_from for r in chosen}
+    return [r for r in planned if r in chosen or r.name in needed]
 
 
 def _prefix_name(key: tuple[str, float], seed: int, suffix: str, *, several: bool) -> str:

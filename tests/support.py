@@ -357,6 +357,20 @@ def make_episode(
     return ep
 
 
+def pushed_episode(
+    start: tuple[float, float, float], end: tuple[float, float, float], goal: tuple[float, float, float]
+) -> Episode:
+    """A FetchPush episode whose object goes from `start` to `end` in a straight line, its goal
+    at `goal` (is_success where the object is within 5 cm of it)."""
+    arrays = random_arrays(np.random.default_rng(0))
+    t = env_spec("FetchPush-v4").episode_steps
+    path = np.linspace(start, end, t + 1).astype(np.float32)
+    arrays["achieved_goal"] = path
+    arrays["desired_goal"] = np.repeat(np.float32([goal]), t, axis=0)
+    arrays["is_success"] = (np.linalg.norm(path[1:] - np.float32(goal), axis=-1) < 0.05).astype(np.float32)
+    return make_episode(arrays)
+
+
 def decode_batch(batch: SampleBatch) -> dict[str, np.ndarray]:
     """Every field of a replay SampleBatch as an array."""
     names = (

@@ -111,6 +111,24 @@ def test_inspect_refuses_a_file_that_is_not_mcap(tmp_path: Path) -> None:
     assert result.returncode == 2 and f"{metrics}: not an MCAP file" in result.stderr, result.stderr
 
 
+def test_inspect_counts_the_sample_quality_indicators(tmp_path: Path) -> None:
+    """The replay's indicators of a log's episodes, as `d2sr inspect` counts them: how push-120's
+    prefixes were measured for the samples trigger's default (docs/design.md)."""
+    from support import pushed_episode
+
+    from d2sr.core.episode_log import EpisodeLog
+
+    log = EpisodeLog(tmp_path / "episodes.mcap")
+    for i, (start, end) in enumerate([((1.3, 0.7, 0.42), (1.3, 0.7, 0.42)), ((1.3, 0.7, 0.42), (1.4, 0.79, 0.42))]):
+        episode = pushed_episode(start, end, goal=(1.4, 0.8, 0.42))
+        episode.episode_index = i
+        log.write("d2sr/x/episodes/a-0", episode)
+    log.close()
+    result = run(str(BIN / "d2sr"), "inspect", str(log.path))
+    assert result.returncode == 0, result.stderr
+    assert "sample quality: 1 reached the goal, 1 of 2 moved the object (0.500)" in result.stdout
+
+
 def test_report_out_leaves_the_experiment_folder_as_it_was(tmp_path: Path) -> None:
     import shutil
 

@@ -22,6 +22,7 @@ from support import (
     decode_batch,
     independent_reward,
     make_episode,
+    pushed_episode,
     random_arrays,
 )
 
@@ -372,19 +373,6 @@ def test_a_warmup_grant_serves_beyond_the_ratio_with_actors_paused() -> None:
     assert empty.can_insert(stored=50) and not empty.can_sample(stored=50)
     with pytest.raises(ValueError, match="warm-up"):
         lim.grant_warmup(-1)
-
-
-def pushed_episode(
-    start: tuple[float, float, float], end: tuple[float, float, float], goal: tuple[float, float, float]
-) -> Episode:
-    """A FetchPush episode whose object goes from `start` to `end` in a straight line."""
-    arrays = random_arrays(np.random.default_rng(0))
-    t = env_spec("FetchPush-v4").episode_steps
-    path = np.linspace(start, end, t + 1).astype(np.float32)
-    arrays["achieved_goal"] = path
-    arrays["desired_goal"] = np.repeat(np.float32([goal]), t, axis=0)
-    arrays["is_success"] = (np.linalg.norm(path[1:] - np.float32(goal), axis=-1) < 0.05).astype(np.float32)
-    return make_episode(arrays)
 
 
 def test_sample_quality_indicators_on_hand_made_episodes() -> None:

@@ -15,11 +15,13 @@ from mcap.writer import MCAP0_MAGIC
 
 from d2sr.core.codec import CodecError, decode, parse
 from d2sr.core.config import ConfigError, ServiceConfig, parse_args, parse_command
+from d2sr.core.envs import UnknownEnvError, env_spec
 from d2sr.core.episode_log import LoadResult, read_episodes
 from d2sr.core.keys import Keys
 from d2sr.core.logs import setup_logging
 from d2sr.core.methods import phase_name
 from d2sr.core.transport import LOCAL_HUB, TransportError, alive, open_session, reliable_publisher
+from d2sr.replay.quality import episode_quality
 from d2sr.v1.episode_pb2 import Episode
 
 
@@ -36,7 +38,8 @@ def check_mcap_files(files: tuple[Path, ...]) -> None:
 
 @dataclass
 class InspectConfig:
-    """Summarise MCAP episode logs: episodes, envs, actors, phases, success rate, time span.
+    """Summarise MCAP episode logs: episodes, envs, actors, phases, success rate, the replay's
+    sample-quality indicators (episodes that moved the object, that reached the goal), time span.
 
     Examples:
       d2sr inspect runs/default/episodes.mcap
@@ -58,7 +61,7 @@ def inspect(files: list[Path]) -> str:
         actors: Counter[str] = Counter()
         phases: Counter[str] = Counter()
         stored: Counter[str] = Counter()
-        successes, steps, bad = 0, 0, 0
+        successes, steps, bad, moved, movable = 0, 0, 0, 0, 0
         first_ns = last_ns = None
         for message in read_episodes(path, result):
             try:
@@ -73,6 +76,16 @@ def inspect(files: list[Path]) -> str:
             stored[phase_name(episode.stored_phase)] += 1
             successes += int(success.size > 0 and success[-1] > 0.5)
             steps += success.size
+            try:
+                spec = env_spec(episode.env_id)
+                if spec.has_object and success.size:
+                    goals = decode(
+                        episode.achieved_goal, "achieved_goal", dtype=np.float32, shape=(None, spec.goal_dim)
+                    )
+                    moved += int(bool(episode_quality(goals, success, spec).moved))
+                    movable += 1
+            except (UnknownEnvError, CodecError):
+                pass  # counted by env above; its indicators are unknown
             first_ns = message.log_time_ns if first_ns is None else min(first_ns, message.log_time_ns)
             last_ns = message.log_time_ns if last_ns is None else max(last_ns, message.log_time_ns)
         n = sum(envs.values())
@@ -86,6 +99,8 @@ def inspect(files: list[Path]) -> str:
                 "  phase of the collecting policy: " + ", ".join(f"{k} ({v})" for k, v in phases.most_common()),
                 "  phase stored with:              " + ", ".join(f"{k} ({v})" for k, v in stored.most_common()),
                 f"  success rate (last step): {successes / n:.3f}",
+                f"  sample quality: {successes:,} reached the goal"
+                + (f", {moved:,} of {movable:,} moved the object ({moved / movable:.3f})" if movable else ""),
                 f"  time span: {span:,.1f} s from {start} UTC",
             ]
         if result.truncated:

@@ -73,6 +73,19 @@ def test_every_command_defaults_to_the_profile_of_its_device() -> None:
     assert parse_args(LearnerConfig, [], prog="t").batch_size == 256
 
 
+def test_auto_reads_the_device_the_config_file_gives(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`d2sr-learner --config gpu.toml` with the device in the file: `auto` is judged on that
+    device, not on the flag's default."""
+    seen: list[str] = []
+    monkeypatch.setattr(config, "auto_profile", lambda device: seen.append(device) or "cpu")
+    toml = tmp_path / "gpu.toml"
+    toml.write_text('[learner]\ndevice = "cuda"\n')
+    parse_args(LearnerConfig, ["--config", str(toml), "--device", "cpu"], prog="t")  # the flag wins
+    with pytest.raises(SystemExit):  # no CUDA on this machine: refused, after the profile is chosen
+        parse_args(LearnerConfig, ["--config", str(toml)], prog="t")
+    assert seen == ["cpu", "cuda"]
+
+
 def test_train_profile_follows_the_device() -> None:
     from d2sr.cli.train import TrainConfig
 

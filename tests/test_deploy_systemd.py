@@ -122,7 +122,7 @@ def test_unit_commands_train_through_the_router_and_the_learner_resumes(tmp_path
                 f"D2SR_ROUTER_CONFIG={router_config}",
                 "D2SR_ENV=FetchReach-v4",
                 "D2SR_ACTORS=1",
-                "D2SR_REPLAY_ARGS=--profile cpu --min-size-to-sample 200 --updates-per-episode 39.0625",
+                "D2SR_REPLAY_ARGS=--profile cpu --min-size-to-sample 200 --updates-per-episode 40",
                 "D2SR_LEARNER_ARGS=--profile cpu --hidden-sizes 32 32 --batch-size 64 --episodes-per-epoch 4 "
                 "--eval-episodes 2 --epochs 1000 --switch-epoch 0",
                 "D2SR_ACTOR_ARGS=--seed 3 --id-prefix unit",

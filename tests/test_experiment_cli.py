@@ -137,10 +137,17 @@ def test_adaptive_gains_the_samples_and_warmup_variants_and_variants_picks_some(
     assert whole["d2sr-warmup-s1"] == warmup and "d2sr-plateau-s3" in whole and "d2sr-warmup-s3" not in whole
     # FetchReach has no object to move: its samples trigger counts goal-reaching episodes, and says so.
     reach = plan(parse_args(ExperimentConfig, [*args, "--env", "FetchReach-v4"], prog="t"))
-    assert next(r for r in reach if r.name == "d2sr-samples-s0").settings == (
-        "train.switch_epoch=80",
+    assert next(r for r in reach if r.name == "d2sr-samples-s0").variant_settings == (
         "train.switch_samples_kind=reached",
     )
+    # A variant's own settings go over --set and --sweep instead of clashing with them; the
+    # backstop doubles the switch epoch --set gives.
+    given = ["--set", "train.switch_epoch=50", "--sweep", "train.reset_warmup_updates=0,500"]
+    swept = parse_args(ExperimentConfig, [*args, *given], prog="t")
+    runs = {r.name: r for r in plan(swept)}
+    samples, warmup = runs["d2sr-samples-reset_warmup_updates500-s0"], runs["d2sr-warmup-reset_warmup_updates500-s0"]
+    assert planned_settings(swept, samples)["train"]["switch_epoch"] == 100
+    assert planned_settings(swept, warmup)["train"]["reset_warmup_updates"] == 20_000
 
 
 @pytest.mark.parametrize(

@@ -86,9 +86,10 @@ def test_plateau_smoothing_looks_past_one_lucky_epoch() -> None:
     values = [0.0, 0.0, 0.4, 0.0, 0.1, 0.1, 0.2, 0.2, 0.3, 0.3, 0.4, 0.4, 0.5, 0.5, 0.6, 0.6]
     assert first_switch(values, PlateauRule(0.02, 4)) == 7
     assert first_switch(values, PlateauRule(0.02, 4, smooth=3)) is None
-    assert smoothed([0.0, math.nan, 0.3, 0.6], 2) == [0.0, 0.0, 0.3, pytest.approx(0.45)]
+    means = smoothed([0.0, math.nan, 0.3, 0.6], 2)
+    assert math.isnan(means[0]) and means[1:] == [0.0, 0.3, pytest.approx(0.45)]  # a full window from epoch 2
     assert math.isnan(smoothed([math.nan, math.nan], 2)[1])
-    reason = switch_reason("plateau", 11, [0.2] * 11, PlateauRule(0.02, 10, smooth=3), min_epoch=0, switch_epoch=0)
+    reason = switch_reason("plateau", 13, [0.2] * 13, PlateauRule(0.02, 10, smooth=3), min_epoch=0, switch_epoch=0)
     assert reason is not None and "(3-epoch mean)" in reason
 
 

@@ -74,6 +74,8 @@ class Learner:
         self._session_start = time.monotonic()
         self._last_reassert = -math.inf
         self._last_auto_switch_try = -math.inf
+        self._samples_at_epoch_end: int | None = None
+        """The samples trigger's count at the last epoch's end: it is judged there, as the others are."""
 
     # --- start-up ------------------------------------------------------------------------
 
@@ -238,7 +240,7 @@ class Learner:
         metrics = self.td3.update(batch)
         self.progress.updates += 1
         self.progress.warmup_updates += int(raw.warmup)
-        self.epoch_stats.add(metrics)
+        self.epoch_stats.add(metrics, warmup=raw.warmup)
         if self.progress.updates % self.cfg.weights_every == 0:
             self.publish_weights()
 
@@ -282,9 +284,10 @@ class Learner:
         p.distance_history.append(outcome.final_distance)
         # The row describes the epoch as trained; `trigger` says what fired at its end.
         phase, switched, resets = p.phase, p.switched, p.resets
-        quality = p.epoch_quality()
+        quality: dict[str, int | str] = {**p.epoch_quality()}
         if not self.spec.has_object:  # nothing to move: left out, not counted as 0
             quality.update(moved_episodes="", epoch_moved="")
+        self._samples_at_epoch_end = p.quality.count(self.samples.kind, DENSE)
         trigger = self._fire_triggers()
         self.reporter.epoch(
             {
@@ -359,7 +362,7 @@ class Learner:
             min_epoch=cfg.min_switch_epoch,
             switch_epoch=cfg.switch_epoch,
             samples=self.samples,
-            stored=p.quality.count(self.samples.kind, DENSE),
+            stored=self._samples_at_epoch_end,
         )
 
     def _fire_triggers(self) -> str:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -100,7 +100,7 @@ class Progress:
             )
             self.rebase(inserted_episodes, inserted_transitions)
 
-    def observe_quality(self, entries: Iterable[PhaseQuality]) -> None:
+    def observe_quality(self, entries: Sequence[PhaseQuality]) -> None:
         """The replay's sample-quality counts, from a batch or its stats; the first ones seen
         are where the epoch counts start (a fresh run or a branch)."""
         if entries:

@@ -71,13 +71,16 @@ class EpochStats:
         self.start_wait_s = wait_s
         self.start_episodes = episodes
         self.updates = 0
+        self.warmup_updates = 0
+        """Of `updates`, those of a warm-up: beyond the rate, so not in updates_per_episode."""
         self.critic_loss = 0.0
         self.actor_loss = 0.0
         self.actor_updates = 0
         self.mean_q = 0.0
 
-    def add(self, metrics: dict[str, float]) -> None:
+    def add(self, metrics: dict[str, float], *, warmup: bool = False) -> None:
         self.updates += 1
+        self.warmup_updates += int(warmup)
         self.critic_loss += metrics["critic_loss"]
         self.mean_q += metrics["mean_q"]
         if not math.isnan(metrics["actor_loss"]):
@@ -89,7 +92,7 @@ class EpochStats:
         elapsed = max(time.monotonic() - self.start, 1e-9)
         new_episodes = episodes - self.start_episodes
         return {
-            "updates_per_episode": self.updates / new_episodes if new_episodes > 0 else math.nan,
+            "updates_per_episode": (self.updates - self.warmup_updates) / new_episodes if new_episodes > 0 else math.nan,
             "critic_loss": self.critic_loss / self.updates if self.updates else math.nan,
             "actor_loss": self.actor_loss / self.actor_updates if self.actor_updates else math.nan,
             "mean_q": self.mean_q / self.updates if self.updates else math.nan,

@@ -101,6 +101,9 @@ class ReplayCore:
         self.ledger = ActorLedger()
         """Wire episodes and gaps per actor: a lost episode shows in the stats, not only as a shortfall."""
         self.sample_requests = 0
+        self.sampled_batches = 0
+        """Batches served since this replay started (the limiter's count also holds the ones a
+        --load restores as if sampled)."""
         self.sampled_transitions = 0
         self.started = time.monotonic()
         self.bad_input = RateLimitedLog(log)
@@ -244,6 +247,7 @@ class ReplayCore:
         assert self.storage is not None
         batch = self.sampler.sample(self.storage, batch_size)
         warmup = self.limiter.sample()
+        self.sampled_batches += 1
         self.sampled_transitions += batch_size
         out = SampleBatch(
             phase=self.phase,  # type: ignore[arg-type]
@@ -266,14 +270,10 @@ class ReplayCore:
     def update_pause(self) -> bool:
         return self.limiter.update_pause(self.stored_transitions)
 
-    def served_batches(self) -> int:
-        """Batches served at the ratio and by warm-up grants."""
-        return self.limiter.sampled_batches + self.limiter.warmup_batches
-
     def samples_per_insert_equivalent(self) -> float:
         """The target in sampled transitions per inserted transition at the batch sizes served so
         far (0 before the first batch), for the deprecated wire fields `samples_per_insert`."""
-        batches = self.served_batches()
+        batches = self.sampled_batches
         if not batches:
             return 0.0
         steps = self.storage.shapes.steps if self.storage else self.limiter.steps
@@ -289,7 +289,7 @@ class ReplayCore:
             samples_per_insert=self.samples_per_insert_equivalent(),
             updates_per_episode=self.limiter.updates_per_episode,
             inserted_episodes=inserted,
-            sampled_batches=self.served_batches(),
+            sampled_batches=self.sampled_batches,
         )
 
     def grant_warmup(self, payload: bytes) -> ReplayStats:
@@ -304,7 +304,10 @@ class ReplayCore:
             self.reject("warmup_too_many", "warm-up request: %s", details)
             raise RequestError("too_many", details)
         self.limiter.grant_warmup(int(request.updates))
-        log.info("warm-up: %d updates beyond the ratio, actors paused until they are served", request.updates)
+        if request.updates:
+            log.info("warm-up: %d updates beyond the ratio, actors paused until they are served", request.updates)
+        else:
+            log.info("warm-up: none (what was left of an earlier grant is dropped)")
         return self.stats()
 
     # -- phases --------------------------------------------------------------------------
@@ -363,7 +366,7 @@ class ReplayCore:
             insert_pauses=limiter.stats.insert_pauses,
             samples_per_insert=self.samples_per_insert_equivalent(),
             updates_per_episode=limiter.updates_per_episode,
-            sampled_batches=self.served_batches(),
+            sampled_batches=self.sampled_batches,
             warmup_batches=limiter.warmup_batches,
             warmup_left=limiter.warmup_left,
             min_size_to_sample=limiter.min_size_to_sample,

@@ -156,9 +156,12 @@ def status(cfg: OperatorConfig) -> int:
             lines.append(
                 f"replay   {b.transitions:,}/{b.capacity_transitions:,} transitions ({b.episodes:,} episodes), "
                 f"{(b.inserted_transitions - a.inserted_transitions) / dt:,.0f} inserted/s, "
-                f"{(b.sampled_transitions - a.sampled_transitions) / dt:,.0f} sampled/s, "
+                f"{(b.sampled_transitions - a.sampled_transitions) / dt:,.0f} sampled/s "
+                f"({(b.sampled_batches - a.sampled_batches) / dt:,.1f} batches/s, target "
+                f"{b.updates_per_episode:g} an episode), "
                 f"phase {phase_name(b.phase)} (epoch {b.phase_epoch}), method {b.method}/{b.dense_reward}, "
                 f"{rejected:,} rejected{', inserts paused' if b.inserts_paused else ''}"
+                + (f" (warm-up: {b.warmup_left:,} updates left)" if b.warmup_left else "")
             )
             lines.extend(received_lines(b))
         elif "replay" in roles:

@@ -94,9 +94,10 @@ def _figure(width: float, height: float, quality: bool) -> tuple[Figure, Any, An
     return fig, ax, qax
 
 
-def _finish_quality(qax: Any, xlabel: str) -> None:
+def _finish_quality(qax: Any, xlabel: str, *, moved: bool) -> None:
     qax.plot([], [], color="black", linewidth=1.2, label="reached the goal")
-    qax.plot([], [], color="black", linewidth=1.2, linestyle="--", label="moved the object")
+    if moved:  # FetchReach has no object: no line, no legend entry
+        qax.plot([], [], color="black", linewidth=1.2, linestyle="--", label="moved the object")
     qax.set(xlabel=xlabel, ylabel="episodes so far")
     qax.grid(alpha=0.3)
     qax.legend(loc="upper left", fontsize=7)
@@ -152,7 +153,7 @@ def _draw_curve(curve: Curve, out: Path, title: str) -> None:
         qax.plot(curve.env_steps, curve.moved, color="tab:purple", linewidth=1.2, linestyle="--")
         if at is not None:
             qax.axvline(at, color="tab:red", linestyle="--", linewidth=1)
-        _finish_quality(qax, "env steps")
+        _finish_quality(qax, "env steps", moved=bool(np.isfinite(curve.moved).any()))
     fig.tight_layout()
     _save(fig, out)
 
@@ -330,7 +331,8 @@ def plot_runs(
     if qax is not None:
         for at in sorted(switches):
             qax.axvline(at, color="grey", linestyle="--", linewidth=0.8)
-        _finish_quality(qax, xlabel)
+        moved = any(c.moved is not None and np.isfinite(c.moved).any() for cs in groups.values() for c in cs)
+        _finish_quality(qax, xlabel, moved=moved)
     if reference is not None:
         _draw_reference(ax, reference)
     ax.grid(alpha=0.3)

@@ -267,7 +267,7 @@ class ReplayConfig(ServiceConfig, MethodSettings, RateSettings, StreamSettings):
     error_buffer: float | None = None
     """Rate limiter slack, in learner updates (default: 4 episodes' worth plus one)."""
     rate_limit: bool = True
-    """Apply the samples-per-insert limiter (off: sample whenever min size is met)."""
+    """Apply the rate limiter, updates_per_episode batches per inserted episode (off: sample whenever min size is met)."""
     max_batch_size: int = 8192
     """Largest batch a sample request may ask for."""
     max_payload_bytes: int = 16 * 1024 * 1024
@@ -657,9 +657,13 @@ def parse_args(cls: type[C], argv: Sequence[str] | None = None, *, prog: str, de
     description = description or cls.__doc__
     first = tyro.cli(cls, args=argv, prog=prog, description=description)
     profile = first.profile
-    if profile == "auto":
-        profile = auto_profile(str(getattr(first, "device", "cpu")))
     try:
+        if profile == "auto":  # the device the file and the flags give, not the default's
+            given = resolve(cls, profile="paper", config_file=first.config, overrides=first.override_tables())
+            device = getattr(
+                tyro.cli(cls, default=given, args=argv, prog=prog, description=description), "device", "cpu"
+            )
+            profile = auto_profile(str(device))
         defaults = resolve(cls, profile=profile, config_file=first.config, overrides=first.override_tables())
         cfg = tyro.cli(cls, default=defaults, args=argv, prog=prog, description=description)
         cfg = dataclasses.replace(cfg, profile=profile)  # an explicit `--profile auto` too: the one it stands for

@@ -71,13 +71,14 @@ class SamplesRule:
 
 
 def smoothed(values: Sequence[float], k: int) -> list[float]:
-    """The trailing moving mean over k epochs, NaN epochs left out (NaN where all k are)."""
+    """The trailing moving mean over k epochs, NaN epochs left out: NaN where all k are, and for
+    the first k - 1 epochs (a shorter window would let one early outlier set the best)."""
     if k <= 1:
         return list(values)
     out = []
     for i in range(len(values)):
         window = [v for v in values[max(0, i - k + 1) : i + 1] if not math.isnan(v)]
-        out.append(sum(window) / len(window) if window else math.nan)
+        out.append(sum(window) / len(window) if window and i >= k - 1 else math.nan)
     return out
 
 

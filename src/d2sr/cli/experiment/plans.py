@@ -95,6 +95,10 @@ class PlannedRun:
     """The learner's device when the experiment spreads its runs over --devices (None: --device)."""
     settings: tuple[str, ...] = ()
     """Its grid point of the experiment's --sweep: `TABLE.KEY=VALUE` settings over --set's."""
+    variant_settings: tuple[str, ...] = ()
+    """Its variant's own `TABLE.KEY=VALUE` settings, over the grid point's and --set's."""
+    backstop: int = 1
+    """Its switch epoch is this many times the experiment's (Variant.backstop)."""
 
     def line(self, root: Path) -> str:
         text = (
@@ -104,7 +108,9 @@ class PlannedRun:
         if (self.switch_trigger, self.resets) != ("epoch", 1):
             text += f" switch_trigger={self.switch_trigger} resets={self.resets}"
         text += f" branch_from={root / self.branch_from}" if self.branch_from else ""
-        text += f" set={','.join(self.settings)}" if self.settings else ""
+        given = (*self.settings, *self.variant_settings)
+        text += f" set={','.join(given)}" if given else ""
+        text += f" backstop=x{self.backstop}" if self.backstop != 1 else ""
         return text + (f" device={self.device}" if self.device else "")
 
 
@@ -152,13 +158,13 @@ def _plan_point(cfg: ExperimentConfig, point: tuple[str, ...], suffix: str) -> l
         for v in variants:
             shares = method(v.method).initial_phase == DENSE and v.switch_trigger == "epoch"
             prefix = names.get((v.dense_reward, v.noise)) if shares else None
-            own = (f"train.switch_epoch={cfg.switch_epoch * v.backstop}",) if v.backstop != 1 else ()
+            own = v.settings
             if v.switch_trigger == "samples" and not env_spec(cfg.env).has_object:
                 own += ("train.switch_samples_kind=reached",)  # nothing to move (FetchReach): said, not hidden
             runs.append(
                 PlannedRun(
                     f"{v.label}{suffix}-s{seed}", v.method, v.dense_reward, v.noise, seed, cfg.epochs, prefix,
-                    v.switch_trigger, v.resets, settings=(*point, *v.settings, *own),
+                    v.switch_trigger, v.resets, settings=point, variant_settings=own, backstop=v.backstop,
                 )
             )  # fmt: skip
         by_seed += prefixes[seed_prefixes:] + runs[seed_runs:]

@@ -33,6 +33,8 @@ def planned_settings(cfg: ExperimentConfig, run: PlannedRun, threads: int | None
     if data and not any(isinstance(v, dict) for v in data.values()):
         data = {"train": data}  # a flat file holds train settings
     overrides = cfg.parse(*cfg.overrides, *run.settings)  # the run's grid point over --set
+    for table, values in cfg.parse(*run.variant_settings).items():  # and its variant's own over both
+        overrides[table] = {**overrides.get(table, {}), **values}
     for table, values in overrides.items():
         if table != "train":
             data[table] = {**(data.get(table) or {}), **{k: plain(v) for k, v in values.items()}}
@@ -40,6 +42,7 @@ def planned_settings(cfg: ExperimentConfig, run: PlannedRun, threads: int | None
     own.update(method=run.method, dense_reward=run.dense_reward, noise=run.noise, seed=run.seed, epochs=run.epochs)
     own.update(switch_trigger=run.switch_trigger, resets=run.resets)
     own.update({k: plain(v) for k, v in overrides.get("train", {}).items()})  # swept train settings
+    own["switch_epoch"] = own["switch_epoch"] * run.backstop  # as --set or the file left it
     own["torch_threads"] = cfg.torch_threads or threads
     if run.device is not None:
         own["device"] = run.device

@@ -194,7 +194,7 @@ def test_prefix_is_found_beside_the_branch_else_as_given(tmp_path: Path) -> None
 
 def test_prefix_runs_are_not_plotted_as_their_own_label(exp: Path, tmp_path: Path) -> None:
     all_runs = sorted(p for p in exp.iterdir() if p.is_dir())
-    for x in ("epoch", "env_steps"):
+    for x in ("epoch", "env_steps", "updates"):
         out = tmp_path / f"all-{x}.png"
         assert plot_runs(all_runs, out, x=x) == {"D2S": 1, "D2SR": 1, "Sparse": 2}
         assert out.read_bytes()[:4] == b"\x89PNG"
@@ -210,6 +210,15 @@ def test_one_run_curves_are_written(exp: Path, tmp_path: Path) -> None:
     for name in ("branch.png", "own.png"):
         assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
     assert sorted(p.name for p in tmp_path.iterdir() if p.suffix == ".png") == ["branch.png", "own.png"]  # no tmp left
+
+
+def test_the_updates_axis_is_the_learners_count_joined_to_the_prefix(exp: Path) -> None:
+    """`--x updates`: a warm-up's compute shows on it, where env steps stand still."""
+    from d2sr.cli.plot import x_values
+
+    curve = read_run_curve(exp / "d2sr-s0")
+    want = [float(r["updates"]) for r in joined(exp / "d2sr-s0")]
+    assert list(x_values(curve, "updates")) == want and list(x_values(curve, "epoch")) == list(curve.epoch)
 
 
 def png_height(path: Path) -> int:

@@ -39,7 +39,20 @@ from d2sr.core.run_dir import (
 log = logging.getLogger("d2sr.plot")
 
 
-XAxis = Literal["epoch", "env_steps"]
+XAxis = Literal["epoch", "env_steps", "updates"]
+X_LABELS = {"epoch": "epoch", "env_steps": "env steps", "updates": "learner updates"}
+
+
+def x_values(curve: Curve, x: XAxis) -> np.ndarray:
+    """A curve's x coordinates: its epochs, env steps or updates (a warm-up's compute shows on
+    the last, not on the others)."""
+    if x == "epoch":
+        return curve.epoch
+    if x == "updates":
+        return curve.updates if curve.updates is not None else np.full(len(curve.epoch), np.nan)
+    return curve.env_steps
+
+
 LabelBy = Literal["label", "method", "dense_reward", "noise"]
 
 _RUN_NAME = re.compile(r"^(?P<label>.+)-s(?P<seed>\d+)$")
@@ -79,7 +92,7 @@ def _switch_at(curve: Curve, x: XAxis) -> float | None:
     if x == "epoch":
         return float(curve.switch_epoch - 1)
     first = int(np.argmax(curve.epoch == curve.switch_epoch))
-    return float(curve.env_steps[first - 1]) if first > 0 else 0.0
+    return float(x_values(curve, x)[first - 1]) if first > 0 else 0.0
 
 
 def _figure(width: float, height: float, quality: bool) -> tuple[Figure, Any, Any]:
@@ -250,8 +263,8 @@ def plot_runs(
     several variants of one seed, e.g. --label-by method over an experiment of dense rewards)."""
     if label_by not in ("label", "method", "dense_reward", "noise"):
         raise ValueError(f"label_by must be label, method, dense_reward or noise, got {label_by!r}")
-    if x not in ("epoch", "env_steps"):
-        raise ValueError(f"x must be epoch or env_steps, got {x!r}")
+    if x not in X_LABELS:
+        raise ValueError(f"x must be one of {', '.join(X_LABELS)}, got {x!r}")
     prefixes = prefix_runs(run_dirs)
     groups: dict[str, list[Curve]] = defaultdict(list)
     seeds: dict[str, set[object]] = defaultdict(set)
@@ -269,7 +282,7 @@ def plot_runs(
         index = [{int(e): i for i, e in enumerate(c.epoch)} for c in curves]
         rows = [[at[int(e)] for e in epochs] for at in index]
         success = np.stack([c.test_success[r] for c, r in zip(curves, rows, strict=True)])
-        xs = epochs if x == "epoch" else np.mean([c.env_steps[r] for c, r in zip(curves, rows, strict=True)], axis=0)
+        xs = epochs if x == "epoch" else np.mean([x_values(c, x)[r] for c, r in zip(curves, rows, strict=True)], axis=0)
         with warnings.catch_warnings():  # an epoch no seed tested is NaN, not a warning
             warnings.simplefilter("ignore", RuntimeWarning)
             mean, std = np.nanmean(success, axis=0), np.nanstd(success, axis=0)
@@ -301,7 +314,7 @@ def plot_runs(
                         )
         if seed_lines:
             for c in curves:
-                ax.plot(c.env_steps if x == "env_steps" else c.epoch, c.test_success, color=line.get_color(),
+                ax.plot(x_values(c, x), c.test_success, color=line.get_color(),
                         linewidth=0.5, alpha=0.45)  # fmt: skip
         switches |= {at for c in curves if (at := _switch_at(c, x)) is not None}
         # Each seed's own switch and later resets, on its group's mean line: a plateau trigger
@@ -326,7 +339,7 @@ def plot_runs(
     for marker, text in (("v", "a seed's switch"), ("^", "a seed's reset again (plateau)")):
         if marker in used:
             ax.plot([], [], marker, color="white", markeredgecolor="black", label=text)
-    xlabel = "epoch" if x == "epoch" else "env steps"
+    xlabel = X_LABELS[x]
     ax.set(xlabel=xlabel if qax is None else "", ylabel="test success rate", ylim=(-0.02, 1.02), title=title)
     if qax is not None:
         for at in sorted(switches):
@@ -368,7 +381,7 @@ class PlotConfig:
     label_by: LabelBy = "label"
     """Group runs by: label (the run directory's name without -s<seed>), method, dense_reward or noise."""
     x: XAxis = "epoch"
-    """x axis: epoch or env_steps."""
+    """x axis: epoch, env_steps or updates (the learner's, warm-ups included)."""
 
     def validate(self) -> None:
         # A shell glob over an experiment folder (runs/baselines/*) also matches its figure and

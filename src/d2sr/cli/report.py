@@ -21,6 +21,7 @@ import numpy as np
 import tyro
 
 from d2sr.cli.plot import (
+    X_LABELS,
     Reference,
     XAxis,
     display_name,
@@ -405,9 +406,7 @@ def caption(experiment: Experiment, x: XAxis, seed_lines: bool) -> str:
         rates.add((run.train.get("updates_per_episode"), batch))
     rate = "; ".join(f"{u:g} updates of batch {b} per episode" for u, b in sorted(rates, key=str) if u and b)
     seeds = "; thin lines: each seed" if seed_lines else ""
-    return f"Test success, mean ± std over seeds{seeds}, against {x.replace('_', ' ')}" + (
-        f"; {rate}." if rate else "."
-    )
+    return f"Test success, mean ± std over seeds{seeds}, against {X_LABELS[x]}" + (f"; {rate}." if rate else ".")
 
 
 def render(
@@ -524,7 +523,7 @@ class ReportConfig:
     epochs: str = ""
     """Comma-separated epochs for the variant table, e.g. 20,25,60 (default: before, soon after the switch, final)."""
     x: XAxis = "epoch"
-    """x axis of the figure: epoch or env_steps."""
+    """x axis of the figure: epoch, env_steps or updates (the learner's, warm-ups included)."""
     seed_lines: bool = False
     """Draw each seed's curve too, thin, beside its method's mean ± std."""
     reference: str = ""

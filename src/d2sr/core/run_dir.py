@@ -139,6 +139,8 @@ class Curve:
     """Per row: the replay's episodes so far that moved the object (NaN where not recorded or no object)."""
     reached: np.ndarray | None = None
     """Per row: the replay's episodes so far that reached the goal (NaN where not recorded)."""
+    updates: np.ndarray | None = None
+    """Per row: the learner's updates so far (warm-ups included; NaN where not recorded)."""
 
     def resets_after(self) -> list[int]:
         """Row indices at whose end a repeated reset (not the switch) happened."""
@@ -176,6 +178,7 @@ def read_curve(metrics_csv: Path) -> Curve:
         trigger=tuple(r.get("trigger") or "" for r in rows),
         moved=np.array([_float(r.get("moved_episodes")) for r in rows]),
         reached=np.array([_float(r.get("reached_episodes")) for r in rows]),
+        updates=np.array([_float(r.get("updates")) for r in rows]),
     )
 
 
@@ -227,6 +230,7 @@ def read_run_curve(run_dir: Path, _seen: frozenset[Path] = frozenset()) -> Curve
         trigger=(*_triggers(prefix)[:n], *_triggers(own)),
         moved=np.concatenate([_column(prefix.moved, prefix)[keep], _column(own.moved, own)]),
         reached=np.concatenate([_column(prefix.reached, prefix)[keep], _column(own.reached, own)]),
+        updates=np.concatenate([_column(prefix.updates, prefix)[keep], _column(own.updates, own)]),
     )
 
 

@@ -91,8 +91,9 @@ class EpochStats:
         """The epoch's columns of a metrics row (losses, mean Q, wait share, rates)."""
         elapsed = max(time.monotonic() - self.start, 1e-9)
         new_episodes = episodes - self.start_episodes
+        at_the_rate = self.updates - self.warmup_updates
         return {
-            "updates_per_episode": (self.updates - self.warmup_updates) / new_episodes if new_episodes > 0 else math.nan,
+            "updates_per_episode": at_the_rate / new_episodes if new_episodes > 0 else math.nan,
             "critic_loss": self.critic_loss / self.updates if self.updates else math.nan,
             "actor_loss": self.actor_loss / self.actor_updates if self.actor_updates else math.nan,
             "mean_q": self.mean_q / self.updates if self.updates else math.nan,

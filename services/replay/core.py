@@ -9,6 +9,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -31,6 +32,7 @@ from d2sr.v1.replay_pb2 import FlowControl, ReplayStats, SampleBatch, SampleRequ
 log = logging.getLogger("d2sr.replay")
 
 MAX_REQUEST_BYTES = 4096
+R = TypeVar("R", SampleRequest, SetPhase, Warmup)
 """Sample and phase requests are a few bytes; anything larger is hostile."""
 
 
@@ -223,11 +225,7 @@ class ReplayCore:
     def parse_sample_request(self, payload: bytes) -> int:
         """The batch size of a sample request, or RequestError (counted)."""
         self.sample_requests += 1
-        try:
-            request = parse(SampleRequest, payload, max_bytes=MAX_REQUEST_BYTES)
-        except CodecError as err:
-            self.reject(f"sample_{err.reason}", "sample request: %s", err)
-            raise RequestError(err.reason, str(err)) from None
+        request = self._request(SampleRequest, payload, "sample")
         size = int(request.batch_size)
         if not 1 <= size <= self.cfg.max_batch_size:
             details = f"batch_size {size} outside [1, {self.cfg.max_batch_size}]"
@@ -294,11 +292,7 @@ class ReplayCore:
 
     def grant_warmup(self, payload: bytes) -> ReplayStats:
         """A Warmup request: serve its updates beyond the ratio, actors paused meanwhile."""
-        try:
-            request = parse(Warmup, payload, max_bytes=MAX_REQUEST_BYTES)
-        except CodecError as err:
-            self.reject(f"warmup_{err.reason}", "warm-up request: %s", err)
-            raise RequestError(err.reason, str(err)) from None
+        request = self._request(Warmup, payload, "warmup")
         if request.updates > MAX_WARMUP_UPDATES:
             details = f"{request.updates} warm-up updates, more than {MAX_WARMUP_UPDATES:,}"
             self.reject("warmup_too_many", "warm-up request: %s", details)
@@ -313,11 +307,7 @@ class ReplayCore:
     # -- phases --------------------------------------------------------------------------
 
     def set_phase(self, payload: bytes) -> ReplayStats:
-        try:
-            request = parse(SetPhase, payload, max_bytes=MAX_REQUEST_BYTES)
-        except CodecError as err:
-            self.reject(f"phase_{err.reason}", "phase request: %s", err)
-            raise RequestError(err.reason, str(err)) from None
+        request = self._request(SetPhase, payload, "phase")
         new = int(request.phase)
         if new not in (DENSE, SPARSE):
             self.reject("phase_bad_phase", "phase request for %s", phase_name(new) if new in (0, 1, 2) else new)
@@ -341,6 +331,14 @@ class ReplayCore:
                 relabeled,
             )
         return self.stats()
+
+    def _request(self, message: type[R], payload: bytes, what: str) -> R:
+        """A request payload parsed, or RequestError; a bad one is counted as `<what>_<reason>`."""
+        try:
+            return parse(message, payload, max_bytes=MAX_REQUEST_BYTES)
+        except CodecError as err:
+            self.reject(f"{what}_{err.reason}", "%s request: %s", what, err)
+            raise RequestError(err.reason, str(err)) from None
 
     # -- statistics ----------------------------------------------------------------------
 

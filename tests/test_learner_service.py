@@ -83,6 +83,13 @@ def start_learner(
     return proc
 
 
+def metrics_queue(hub: zenoh.Session, run: str) -> tuple[queue.Queue[LearnerMetrics], zenoh.Subscriber]:
+    """The learner's LearnerMetrics as they arrive on the bus, and the subscriber to undeclare."""
+    got: queue.Queue[LearnerMetrics] = queue.Queue()
+    sub = subscribe(hub, Keys(run).metrics, lambda s: got.put(codec.parse(LearnerMetrics, s.payload.to_bytes())))
+    return got, sub
+
+
 def latest_weights(session: zenoh.Session, run: str) -> PolicyWeights:
     payload = wait_until(lambda: fetch_latest(session, Keys(run).weights), 10, "the learner's weights")
     return codec.parse(PolicyWeights, payload)  # type: ignore[arg-type]
@@ -237,8 +244,7 @@ def test_learner_survives_a_replay_restart_and_restores_its_phase(
 def test_automatic_switch_then_finish_after_the_epochs_with_logs_and_no_actor(
     service: Callable[..., ServiceProcess], hub: zenoh.Session, connect_args: list[str], run_name: str, tmp_path: Path
 ) -> None:
-    got: queue.Queue[LearnerMetrics] = queue.Queue()
-    sub = subscribe(hub, Keys(run_name).metrics, lambda s: got.put(codec.parse(LearnerMetrics, s.payload.to_bytes())))
+    got, sub = metrics_queue(hub, run_name)
     start_replay(service, run_name, connect_args, "d2sr", "--no-rate-limit", "--min-size-to-sample", "100", hub=hub)
     out = tmp_path / "run"
     learner = start_learner(
@@ -273,8 +279,7 @@ def test_the_samples_trigger_switches_on_the_replays_counts_which_metrics_show_p
 ) -> None:
     """Episodes published by hand, so the counts are known: 1 goal-reaching episode in epoch 1
     (below N = 2), 2 in epoch 2 (3 in all): the switch comes at the end of epoch 2, by samples."""
-    got: queue.Queue[LearnerMetrics] = queue.Queue()
-    sub = subscribe(hub, Keys(run_name).metrics, lambda s: got.put(codec.parse(LearnerMetrics, s.payload.to_bytes())))
+    got, sub = metrics_queue(hub, run_name)
     start_replay(service, run_name, connect_args, "d2sr", "--no-rate-limit", "--min-size-to-sample", "100", hub=hub)
     out = tmp_path / "run"
     trigger = ("--switch-trigger", "samples", "--switch-samples", "2", "--switch-samples-kind", "reached")

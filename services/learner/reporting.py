@@ -24,6 +24,8 @@ from d2sr.v1.learner_pb2 import LearnerMetrics
 log = logging.getLogger("d2sr.learner")
 
 METRICS_FILE = "metrics.csv"
+QUALITY_FIELDS = ("moved_episodes", "reached_episodes", "epoch_moved", "epoch_reached")
+"""The replay's sample-quality indicators (empty moved columns where the env has no object)."""
 CSV_FIELDS = (
     "epoch",
     "env_steps",
@@ -44,14 +46,9 @@ CSV_FIELDS = (
     "wall_time_s",
     "test_s",
     "weights_version",
-    "moved_episodes",
-    "reached_episodes",
-    "epoch_moved",
-    "epoch_reached",
+    *QUALITY_FIELDS,
     "warmup_updates",
 )
-QUALITY_FIELDS = ("moved_episodes", "reached_episodes", "epoch_moved", "epoch_reached")
-"""The replay's sample-quality indicators (empty moved columns where the env has no object)."""
 TB_SCALARS = (
     "test_success",
     "test_final_distance",

@@ -143,24 +143,26 @@ def check_replay(cfg: LearnerConfig, stats: ReplayStats) -> None:
 def set_phase(session: zenoh.Session, key: str, phase: int, recompute: bool) -> ReplayStats:
     """SetPhase to the replay and its acknowledgement, retried; TransportError if it never comes."""
     payload = SetPhase(phase=phase, recompute=recompute).SerializeToString()  # type: ignore[arg-type]
-    last: Exception | None = None
-    for attempt in range(1, SET_PHASE_ATTEMPTS + 1):
-        try:
-            return codec.parse(ReplayStats, query_one(session, key, payload, SET_PHASE_TIMEOUT_S))
-        except (TransportError, codec.CodecError) as err:
-            last = err
-            log.warning("SetPhase(%s) attempt %d/%d failed: %s", phase_name(phase), attempt, SET_PHASE_ATTEMPTS, err)
-    raise TransportError(str(last))
+    return _acknowledged(session, key, payload, f"SetPhase({phase_name(phase)})", SET_PHASE_ATTEMPTS)
 
 
 def request_warmup(session: zenoh.Session, key: str, updates: int) -> ReplayStats:
     """Warmup(updates) to the replay and its acknowledgement; TransportError if it never comes
     (a warm-up is not retried: one given late would pause actors in the middle of the phase)."""
-    payload = Warmup(updates=updates).SerializeToString()
-    try:
-        return codec.parse(ReplayStats, query_one(session, key, payload, SET_PHASE_TIMEOUT_S))
-    except codec.CodecError as err:
-        raise TransportError(str(err)) from None
+    return _acknowledged(session, key, Warmup(updates=updates).SerializeToString(), f"Warmup({updates})", 1)
+
+
+def _acknowledged(session: zenoh.Session, key: str, payload: bytes, what: str, attempts: int) -> ReplayStats:
+    """A request to the replay and its ReplayStats acknowledgement, tried `attempts` times;
+    TransportError if none comes."""
+    last: Exception | None = None
+    for attempt in range(1, attempts + 1):
+        try:
+            return codec.parse(ReplayStats, query_one(session, key, payload, SET_PHASE_TIMEOUT_S))
+        except (TransportError, codec.CodecError) as err:
+            last = err
+            log.warning("%s attempt %d/%d failed: %s", what, attempt, attempts, err)
+    raise TransportError(str(last))
 
 
 def agree_on_phase(

@@ -54,10 +54,12 @@ def joined(run_dir: Path) -> list[dict[str, str]]:
     return [r for r in prefix if int(r["epoch"]) < int(own[0]["epoch"])] + own
 
 
-def table(markdown: str, first_header: str) -> list[dict[str, str]]:
-    """The markdown table whose header starts with `first_header`, as dicts by column."""
+def table(markdown: str, first_header: str, having: str = "") -> list[dict[str, str]]:
+    """The markdown table whose header starts with `first_header` (and names `having`), as dicts by column."""
     lines = markdown.splitlines()
-    start = next(i for i, line in enumerate(lines) if line.startswith(f"| {first_header} |"))
+    start = next(
+        i for i, line in enumerate(lines) if line.startswith(f"| {first_header} |") and f"| {having}" in line
+    )
     header = [c.strip() for c in lines[start].strip("|").split("|")]
     out = []
     for line in lines[start + 2 :]:
@@ -443,3 +445,59 @@ def test_one_seed_has_no_interval_over_seeds() -> None:
     assert not any(math.isnan(v) for v in (*two.mean_ci, *two.iqm_ci)) and two.mean_ci[0] < two.mean_ci[1]
     against = versus("D2SR", [0.95], "Sparse", [0.2, 0.4])
     assert against.probability_of_improvement == 1.0 and all(math.isnan(v) for v in against.poi_ci)
+
+
+def _first_recovered(success: list[float], after_row: int, threshold: float = 0.5) -> int | None:
+    """The test's own search: the first row past the switch whose five-epoch trailing mean is >= threshold."""
+    for i in range(max(4, after_row + 1), len(success)):
+        if statistics.mean(success[i - 4 : i + 1]) >= threshold - 1e-12:
+            return i
+    return None
+
+
+def test_the_recovery_after_the_switch_matches_the_csvs(tmp_path: Path) -> None:
+    exp = Path(shutil.copytree(COMPARISON, tmp_path / "cmp"))
+    # One run with the learner's update counts and a warm-up of 1,000 updates at its reset.
+    warm = exp / "d2sr-s1" / "metrics.csv"
+    csv_rows = rows(exp / "d2sr-s1")
+    for r in csv_rows:
+        epoch = int(r["epoch"])
+        r["warmup_updates"] = "0" if epoch <= 4 else "1000"
+        r["updates"] = str(2000 * epoch + (1000 if epoch > 4 else 0))
+    with open(warm, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(csv_rows[0]))
+        writer.writeheader()
+        writer.writerows(csv_rows)
+
+    text = report(exp)
+    after = {r["run directory"]: r for r in table(text, "run directory", "epochs to 0.5")}
+    assert set(after) == {p.name for p in exp.iterdir() if p.is_dir()}
+    recovered: dict[str, list[int]] = {}
+    for run_dir in sorted(p for p in exp.iterdir() if p.is_dir()):
+        curve = rows(run_dir)
+        switched = [i for i, r in enumerate(curve) if r["switched"] == "1"]
+        base = switched[0] - 1 if switched else 3  # a run that never switched counts from the experiment's (epoch 4)
+        row = after[run_dir.name]
+        assert row["switched after"] == (curve[base]["epoch"] if switched else "— (counted from 4)")
+        first = _first_recovered([float(r["test_success"]) for r in curve], base)
+        if first is None:
+            assert row["epochs to 0.5"] == f"not in {len(curve) - 1 - base}" and row["env steps"] == "—"
+            continue
+        recovered.setdefault(run_dir.name.split("-s")[0], []).append(first - base)
+        assert row["epochs to 0.5"] == str(first - base)
+        assert row["env steps"] == f"{int(curve[first]['env_steps']) - int(curve[base]['env_steps']):,}"
+        if "updates" in curve[0]:
+            assert row["updates"] == f"{int(curve[first]['updates']) - int(curve[base]['updates']):,}"
+            assert row["warm-up updates"] == "1,000"
+        else:
+            assert row["updates"] == "—" and row["warm-up updates"] == "—"
+    assert recovered["d2sr"] and "sparse" not in recovered  # the fixture is built so
+    assert after["d2sr-s1"]["updates"] != "—"
+
+    methods = {r["method"]: r for r in table(text, "method", "band after the switch")}
+    for name, label, seeds in (("D2SR", "d2sr", 3), ("Sparse", "sparse", 3), ("Dense", "dense", 2)):
+        successes = [[float(r["test_success"]) for r in rows(exp / f"{label}-s{s}")][4:] for s in range(seeds)]
+        band = statistics.mean(statistics.pstdev(at) for at in zip(*successes, strict=True))
+        assert float(methods[name]["band after the switch"]) == pytest.approx(band, abs=5e-4)
+        assert methods[name]["recovered"] == f"{len(recovered.get(label, []))} of {seeds}"
+        assert methods[name]["epochs to recover"] == (", ".join(map(str, sorted(recovered.get(label, [])))) or "—")

@@ -8,7 +8,8 @@ here cover the seed-to-seed variance, which the per-run Wilson intervals (episod
 - D2SR against each other method: a one-sided Welch t-test, an exact permutation test of the
   difference in means, and that difference with its 95 % Welch interval (scipy.stats);
 - per seed: the env steps at which the 5-epoch moving mean of test success first reaches a
-  threshold.
+  threshold, and how long after the switch it first reached one;
+- per method: the mean width of its band over seeds after the switch (the paper's "shadow").
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import math
 import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from functools import reduce
 
 import numpy as np
 
@@ -176,11 +178,37 @@ def moving_mean(values: np.ndarray, window: int = MOVING_MEAN_EPOCHS) -> np.ndar
     return out
 
 
+def first_reaching_row(success: np.ndarray, threshold: float, start: int = 0) -> int | None:
+    """Index of the first row at or after `start` whose 5-epoch moving mean of test success is
+    >= threshold (None if none), counting only full windows so one lucky first epoch does not
+    count. A window may reach back before `start`: after a switch, the dense epochs it holds
+    only make the mean harder to reach."""
+    smoothed = moving_mean(success)
+    for i in range(max(MOVING_MEAN_EPOCHS - 1, start), len(smoothed)):
+        if smoothed[i] >= threshold:
+            return i
+    return None
+
+
 def first_reaching(env_steps: np.ndarray, success: np.ndarray, threshold: float) -> float | None:
     """Env steps at the first epoch whose 5-epoch moving mean of test success is >= threshold
-    (None if none), counting only full windows so one lucky first epoch does not count."""
-    smoothed = moving_mean(success)
-    for i in range(MOVING_MEAN_EPOCHS - 1, len(smoothed)):
-        if smoothed[i] >= threshold:
-            return float(env_steps[i])
-    return None
+    (None if none; full windows only, as first_reaching_row)."""
+    row = first_reaching_row(success, threshold)
+    return None if row is None else float(env_steps[row])
+
+
+def band_width(curves: Sequence[tuple[np.ndarray, np.ndarray]], after_epoch: int) -> float:
+    """The mean width of a method's band after `after_epoch`: at each later epoch that every
+    seed has, the std over seeds (population std, as the figure's band) of test success, then
+    their mean. `curves` are (epochs, test success) per seed; NaN with fewer than two seeds or
+    no common epoch after it. The paper's "shadow area" after the switch, per epoch."""
+    if len(curves) < 2:
+        return math.nan
+    common = reduce(np.intersect1d, [epochs[epochs > after_epoch] for epochs, _ in curves])
+    if not len(common):
+        return math.nan
+    at = np.stack([success[np.searchsorted(epochs, common)] for epochs, success in curves])
+    with warnings.catch_warnings():  # an epoch no seed tested is NaN, and left out of the mean
+        warnings.simplefilter("ignore", RuntimeWarning)
+        widths = np.nanstd(at, axis=0)
+    return float(np.nanmean(widths)) if np.isfinite(widths).any() else math.nan

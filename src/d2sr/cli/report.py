@@ -397,6 +397,132 @@ def comparison_section(experiment: Experiment) -> list[str]:
     ]
 
 
+RECOVERY_THRESHOLD = 0.5
+"""The test success whose 5-epoch moving mean marks a run as recovered after the switch."""
+
+
+@dataclass(frozen=True)
+class Recovery:
+    """How long after its switch a run's 5-epoch mean test success first reached RECOVERY_THRESHOLD."""
+
+    after_epoch: int
+    """The run's own switch (the epoch after which it switched), or, for a run that never
+    switched, the experiment's: the same clock for every method."""
+    switched: bool
+    epochs: int | None
+    """Epochs after `after_epoch` until then; None if it has not."""
+    env_steps: float | None
+    updates: float | None
+    """Learner updates after `after_epoch` until then, warm-ups included (None if not recorded)."""
+    warmup_updates: float | None
+    """Warm-up updates the run did in all (None if not recorded)."""
+    epochs_left: int
+    """Epochs after `after_epoch` the run has."""
+
+
+def recovery(run: Run, experiment_switch: int | None) -> Recovery | None:
+    """A run's Recovery; None when neither it nor the experiment switched, or the run ends before."""
+    c = run.curve
+    after = c.switch_epoch - 1 if c.switch_epoch is not None else experiment_switch
+    if after is None or not (c.epoch == after).any() or int(c.epoch[-1]) <= after:
+        return None
+    from d2sr.cli.comparison import first_reaching_row
+
+    base = int(np.flatnonzero(c.epoch == after)[-1])
+    row = first_reaching_row(c.test_success, RECOVERY_THRESHOLD, start=base + 1)
+    updates = None
+    if row is not None and c.updates is not None and np.isfinite(c.updates[[base, row]]).all():
+        updates = float(c.updates[row] - c.updates[base])
+    warmups = c.warmup_updates[np.isfinite(c.warmup_updates)] if c.warmup_updates is not None else np.array([])
+    return Recovery(
+        after_epoch=after,
+        switched=c.switch_epoch is not None,
+        epochs=None if row is None else int(c.epoch[row]) - after,
+        env_steps=None if row is None else float(c.env_steps[row] - c.env_steps[base]),
+        updates=updates,
+        warmup_updates=float(warmups[-1]) if len(warmups) else None,
+        epochs_left=int(c.epoch[-1]) - after,
+    )
+
+
+def _count(value: float | None) -> str:
+    return "—" if value is None else f"{value:,.0f}"
+
+
+def after_switch_section(experiment: Experiment) -> list[str]:
+    """Per run, how long after the switch it recovered; per method, the seeds' recoveries and
+    the width of its band after the switch. [] when no run has a switch to count from."""
+    from d2sr.cli.comparison import band_width
+
+    switch = last_dense_epoch(experiment)
+    run_rows, method_rows = [], []
+    for label, runs in experiment.variants.items():
+        found = [(run, r) for run in runs if (r := recovery(run, switch)) is not None]
+        for run, r in found:
+            run_rows.append(
+                [
+                    run.name,
+                    display_name(label),
+                    str(run.train.get("seed", "—")),
+                    str(r.after_epoch) if r.switched else f"— (counted from {r.after_epoch})",
+                    _count(r.warmup_updates),
+                    str(r.epochs) if r.epochs is not None else f"not in {r.epochs_left}",
+                    _count(r.env_steps),
+                    _count(r.updates),
+                    f"{run.evaluation.success_rate:.2f}" if run.evaluation else "—",
+                ]
+            )
+        if not found or switch is None:
+            continue
+        reached = [r.epochs for _, r in found if r.epochs is not None]
+        width = band_width([(run.curve.epoch, run.curve.test_success) for run in runs], switch)
+        method_rows.append(
+            [
+                display_name(label),
+                str(len(runs)),
+                f"{len(reached)} of {len(found)}",
+                ", ".join(str(e) for e in sorted(reached)) or "—",
+                "—" if math.isnan(width) else f"{width:.3f}",
+            ]
+        )
+    if not run_rows:
+        return []
+    lines = [
+        "## After the switch",
+        "",
+        f"How long after the switch each run's 5-epoch moving mean of test success first reached "
+        f"{RECOVERY_THRESHOLD} (full windows; a window may hold dense epochs, which only delay it): in epochs, "
+        "env steps (interactions) and learner updates (compute, warm-ups included). A run that never switched "
+        "counts from the experiment's switch, the same clock as the others.",
+        "",
+        *_table(
+            [
+                "run directory",
+                "method",
+                "seed",
+                "switched after",
+                "warm-up updates",
+                f"epochs to {RECOVERY_THRESHOLD}",
+                "env steps",
+                "updates",
+                "evaluate success",
+            ],
+            run_rows,
+        ),
+        "",
+    ]
+    if method_rows:
+        lines += [
+            f"Per method: the seeds that recovered, their epochs after the switch, and the band after epoch "
+            f"{switch}: the std over seeds of test success at each later epoch (the figure's shaded band, the "
+            "paper's shadow area), averaged over those epochs (— with one seed).",
+            "",
+            *_table(["method", "seeds", "recovered", "epochs to recover", "band after the switch"], method_rows),
+            "",
+        ]
+    return lines
+
+
 def caption(experiment: Experiment, x: XAxis, seed_lines: bool) -> str:
     """What the figure shows, with the update rate the runs trained at (from their configs)."""
     rates = set()
@@ -432,6 +558,7 @@ def render(
         caption(experiment, x, seed_lines),
         "",
         *comparison_section(experiment),
+        *after_switch_section(experiment),
         "## Test success by variant",
         "",
         "The learner's test success (mean ± std over seeds; population std, as the figure's band) at "

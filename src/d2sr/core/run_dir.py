@@ -141,6 +141,8 @@ class Curve:
     """Per row: the replay's episodes so far that reached the goal (NaN where not recorded)."""
     updates: np.ndarray | None = None
     """Per row: the learner's updates so far (warm-ups included; NaN where not recorded)."""
+    warmup_updates: np.ndarray | None = None
+    """Per row: of those, the warm-up updates after resets so far (NaN where not recorded)."""
 
     def resets_after(self) -> list[int]:
         """Row indices at whose end a repeated reset (not the switch) happened."""
@@ -179,6 +181,7 @@ def read_curve(metrics_csv: Path) -> Curve:
         moved=np.array([_float(r.get("moved_episodes")) for r in rows]),
         reached=np.array([_float(r.get("reached_episodes")) for r in rows]),
         updates=np.array([_float(r.get("updates")) for r in rows]),
+        warmup_updates=np.array([_float(r.get("warmup_updates")) for r in rows]),
     )
 
 
@@ -231,6 +234,9 @@ def read_run_curve(run_dir: Path, _seen: frozenset[Path] = frozenset()) -> Curve
         moved=np.concatenate([_column(prefix.moved, prefix)[keep], _column(own.moved, own)]),
         reached=np.concatenate([_column(prefix.reached, prefix)[keep], _column(own.reached, own)]),
         updates=np.concatenate([_column(prefix.updates, prefix)[keep], _column(own.updates, own)]),
+        warmup_updates=np.concatenate(
+            [_column(prefix.warmup_updates, prefix)[keep], _column(own.warmup_updates, own)]
+        ),
     )
 
 

@@ -57,9 +57,7 @@ def joined(run_dir: Path) -> list[dict[str, str]]:
 def table(markdown: str, first_header: str, having: str = "") -> list[dict[str, str]]:
     """The markdown table whose header starts with `first_header` (and names `having`), as dicts by column."""
     lines = markdown.splitlines()
-    start = next(
-        i for i, line in enumerate(lines) if line.startswith(f"| {first_header} |") and f"| {having}" in line
-    )
+    start = next(i for i, line in enumerate(lines) if line.startswith(f"| {first_header} |") and f"| {having}" in line)
     header = [c.strip() for c in lines[start].strip("|").split("|")]
     out = []
     for line in lines[start + 2 :]:

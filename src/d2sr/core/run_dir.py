@@ -234,9 +234,7 @@ def read_run_curve(run_dir: Path, _seen: frozenset[Path] = frozenset()) -> Curve
         moved=np.concatenate([_column(prefix.moved, prefix)[keep], _column(own.moved, own)]),
         reached=np.concatenate([_column(prefix.reached, prefix)[keep], _column(own.reached, own)]),
         updates=np.concatenate([_column(prefix.updates, prefix)[keep], _column(own.updates, own)]),
-        warmup_updates=np.concatenate(
-            [_column(prefix.warmup_updates, prefix)[keep], _column(own.warmup_updates, own)]
-        ),
+        warmup_updates=np.concatenate([_column(prefix.warmup_updates, prefix)[keep], _column(own.warmup_updates, own)]),
     )
 
 

@@ -356,3 +356,76 @@ def test_a_config_file_setting_no_service_has_fails_before_anything_starts(tmp_p
     out = d2sr("experiment", "baselines", "--runs-dir", str(tmp_path), "--config", str(bad))
     assert out.returncode == 2 and f"error: {bad}: unknown replay setting 'sample_ratio'" in out.stderr, out.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.toml"]
+
+
+def _stored_run(cfg: ExperimentConfig, name: str, epochs: int, *large: str) -> Path:
+    """A run directory as a fresh clone of a results folder holds it: the planned settings and
+    `epochs` rows of metrics.csv, plus only the large files named (checkpoint.pt, episodes.mcap)."""
+    from d2sr.cli.experiment import resolved_settings
+
+    run = next(r for r in plan(cfg) if r.name == name)
+    run_dir = cfg.experiment_dir / name
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.yaml").write_text(yaml.safe_dump(resolved_settings(cfg, run)))
+    rows = [f"{e},{e * 100},0.0,0,dense" for e in range(1, epochs + 1)]
+    (run_dir / "metrics.csv").write_text("\n".join(["epoch,env_steps,test_success,switched,phase", *rows]) + "\n")
+    for name_ in large:
+        (run_dir / name_).write_bytes(b"")
+    return run_dir
+
+
+def test_a_stopped_run_without_its_large_files_is_set_aside_and_starts_again(tmp_path: Path) -> None:
+    from d2sr.cli.experiment import train_argv
+    from d2sr.core.run_dir import missing_to_resume
+
+    cfg = parse_args(ExperimentConfig, ["baselines", "--seeds", "1", *tiny_args(tmp_path)], prog="t")
+    runs = {r.name: r for r in plan(cfg)}
+    root = cfg.experiment_dir
+    whole = _stored_run(cfg, "sparse-s0", 1, "checkpoint.pt", "episodes.mcap")
+    assert missing_to_resume(whole) is None
+    assert "--resume" in train_argv(cfg, runs["sparse-s0"], None)  # it goes on where it stopped
+
+    # On a new machine: its small files committed, its checkpoint and episodes left behind.
+    (whole / "checkpoint.pt").unlink()
+    assert missing_to_resume(whole) == "no checkpoint.pt there after 1 epochs"
+    argv = train_argv(cfg, runs["sparse-s0"], None)
+    assert "--resume" not in argv and not whole.exists()  # a fresh start, under its own name
+    aside = root / ".plan" / "sparse-s0.set-aside-1"
+    assert sorted(p.name for p in aside.iterdir()) == ["config.yaml", "episodes.mcap", "metrics.csv"]  # kept, not lost
+
+    # A checkpoint without the episodes would go on from an empty buffer: not the run it was.
+    _stored_run(cfg, "sparse-s0", 2, "checkpoint.pt")
+    assert missing_to_resume(whole) == "no episodes*.mcap there after 2 epochs (its replay's contents)"
+    assert "--resume" not in train_argv(cfg, runs["sparse-s0"], None)
+    assert (root / ".plan" / "sparse-s0.set-aside-2").is_dir()
+
+    # A branch stopped before its first epoch starts from its prefix's checkpoint: it resumes.
+    _stored_run(cfg, "prefix-s0", 1, "checkpoint.pt", "episodes.mcap")
+    branch = root / "d2sr-s0"
+    branch.mkdir()
+    settings = yaml.safe_load((root / "prefix-s0" / "config.yaml").read_text())
+    settings["train"]["branch_from"] = str(root / "prefix-s0")
+    (branch / "config.yaml").write_text(yaml.safe_dump(settings))
+    assert missing_to_resume(branch) is None
+
+
+def test_d2sr_train_refuses_a_resume_that_would_not_be_the_run_it_was(tmp_path: Path) -> None:
+    cfg = parse_args(ExperimentConfig, ["baselines", "--seeds", "1", *tiny_args(tmp_path)], prog="t")
+    run_dir = _stored_run(cfg, "sparse-s0", 3, "episodes.mcap")
+    out = d2sr("train", "--resume", str(run_dir))
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert f"--resume {run_dir}: no checkpoint.pt there after 3 epochs, so it cannot go on" in out.stderr
+    assert not (run_dir / "logs").exists()  # refused before anything started
+
+
+def test_branches_of_a_finished_prefix_without_its_large_files_say_so_and_train_nothing(tmp_path: Path) -> None:
+    args = ["ablation", "--seeds", "1", *tiny_args(tmp_path)]
+    cfg = parse_args(ExperimentConfig, args, prog="t")
+    _stored_run(cfg, "prefix-s0", 1, "episodes.mcap")  # finished (switch after epoch 1), no checkpoint
+    out = d2sr("experiment", *args, timeout=120)
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "prefix-s0: finished, kept" in out.stdout
+    missing = "its prefix prefix-s0 has no checkpoint.pt there; a branch starts from its checkpoint and episode logs"
+    for label in ("d2s", "d2s-recompute", "d2s-reset", "d2sr"):
+        assert f"{label}-s0: cannot start: {missing}" in out.stdout + out.stderr
+        assert not (cfg.experiment_dir / f"{label}-s0").exists()

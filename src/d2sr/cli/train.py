@@ -145,6 +145,12 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
         path = Path(self.resume) / CONFIG_FILE
         if not path.is_file():
             raise ConfigError(f"--resume {self.resume}: no {CONFIG_FILE} there (not a d2sr run directory)")
+        missing = run_files.missing_to_resume(Path(self.resume))
+        if missing is not None:
+            raise ConfigError(
+                f"--resume {self.resume}: {missing}, so it cannot go on as the run it was; "
+                "train it again under another --run (or move this folder away)"
+            )
         recorded = (read_config(Path(self.resume)).get("train") or {}).get("branch_from")
         if self.branch_from is None:
             self.branch_from = Path(recorded) if recorded else None
@@ -158,11 +164,9 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
 
 def check_prefix(prefix: Path, cfg: TrainConfig) -> None:
     """Refuse a --branch-from that this run cannot continue (ConfigError naming why)."""
-    for name in (CONFIG_FILE, "checkpoint.pt"):
-        if not (prefix / name).is_file():
-            raise ConfigError(f"--branch-from {prefix}: no {name} there (not a finished d2sr run directory)")
-    if not sorted(prefix.glob("episodes*.mcap")):
-        raise ConfigError(f"--branch-from {prefix}: no episodes*.mcap there (its replay's contents)")
+    missing = run_files.missing_to_branch_from(prefix)
+    if missing is not None:
+        raise ConfigError(f"--branch-from {prefix}: {missing}; a branch needs a finished prefix with its large files")
     if method(cfg.method).initial_phase != DENSE:
         raise ConfigError(f"--branch-from: method {cfg.method!r} does not start dense, so it shares no prefix")
     train = read_config(prefix).get("train") or {}

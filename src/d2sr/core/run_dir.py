@@ -78,6 +78,44 @@ def episode_logs(run_dir: Path) -> list[Path]:
     return sorted(Path(run_dir).glob("episodes*.mcap"))
 
 
+def trained_epochs(run_dir: Path) -> int:
+    """The last epoch in the run's own metrics.csv (0 when it has none or cannot be read)."""
+    try:
+        return int(read_curve(Path(run_dir) / METRICS_FILE).epoch[-1])
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def missing_to_branch_from(prefix_dir: Path) -> str | None:
+    """What a prefix run lacks for a branch to start from it (None: nothing): its settings, its
+    checkpoint and its episode logs (the branch's replay starts with them). The last two are
+    large files that a fresh clone of a results folder does not have."""
+    prefix_dir = Path(prefix_dir)
+    for name in (CONFIG_FILE, CHECKPOINT_FILE):
+        if not (prefix_dir / name).is_file():
+            return f"no {name} there"
+    if not episode_logs(prefix_dir):
+        return "no episodes*.mcap there (its replay's contents)"
+    return None
+
+
+def missing_to_resume(run_dir: Path) -> str | None:
+    """What a stopped run lacks to go on as the run it was (None: nothing): once it has trained
+    an epoch, its checkpoint and its episode logs (without them its replay would go on from an
+    empty buffer); before that, a run from scratch its checkpoint all the same (a branch then
+    starts from its prefix's). A prefix's files are `missing_to_branch_from`'s to judge."""
+    run_dir = Path(run_dir)
+    if not (run_dir / CONFIG_FILE).is_file():
+        return f"no {CONFIG_FILE} there (not a d2sr run directory)"
+    epochs = trained_epochs(run_dir)
+    branch = bool((read_config(run_dir).get("train") or {}).get("branch_from"))
+    if not (run_dir / CHECKPOINT_FILE).is_file() and (epochs or not branch):
+        return f"no {CHECKPOINT_FILE} there" + (f" after {epochs} epochs" if epochs else "")
+    if epochs and not episode_logs(run_dir):
+        return f"no episodes*.mcap there after {epochs} epochs (its replay's contents)"
+    return None
+
+
 def write_config(run_dir: Path, tables: dict[str, dict[str, Any]], records: list[dict[str, Any]]) -> Path:
     """config.yaml: the settings tables, then the start records (atomically: `d2sr experiment
     --status` and `d2sr report` may read it meanwhile)."""

@@ -17,6 +17,7 @@ from d2sr.cli.experiment.runs import (
     kept,
     needs_evaluation,
     plan_file,
+    prefix_missing,
     run_curve,
     start_evaluation,
     start_train,
@@ -101,6 +102,10 @@ def run_local(cfg: ExperimentConfig, runs: list[PlannedRun]) -> int:
                 if run.branch_from and not finished(root / run.branch_from, cfg.switch_epoch):
                     continue  # its prefix is still training
                 pending.remove(run)
+                if (missing := prefix_missing(root, run)) is not None:
+                    failed.add(run.name)
+                    pool.tqdm.write(f"{run.name}: cannot start: {missing}")
+                    continue
                 pool.start(run)
             for run, code in pool.poll():
                 if code != 0 or not finished(root / run.name, run.epochs):

@@ -3,6 +3,7 @@ with its settings file under `.plan/`, and its evaluation once it finished."""
 
 from __future__ import annotations
 
+import logging
 import socket
 import subprocess
 import sys
@@ -14,8 +15,17 @@ import yaml
 from d2sr.cli.experiment.config import ExperimentConfig
 from d2sr.cli.experiment.plans import PlannedRun
 from d2sr.cli.experiment.reuse import planned_settings
-from d2sr.core.run_dir import CONFIG_FILE, EVALUATION_FILE, Curve, read_run_curve
+from d2sr.core.run_dir import (
+    CONFIG_FILE,
+    EVALUATION_FILE,
+    Curve,
+    missing_to_branch_from,
+    missing_to_resume,
+    read_run_curve,
+)
 from d2sr.core.shutdown import child_env
+
+log = logging.getLogger("d2sr.experiment")
 
 PLAN_DIR = ".plan"
 """Under the experiment folder, per run: its resolved settings (<run>.yaml), the console output of
@@ -59,6 +69,17 @@ def unfinished(failed: Collection[str]) -> int:
     return 1
 
 
+def prefix_missing(root: Path, run: PlannedRun) -> str | None:
+    """Why a branch cannot start from its finished prefix (None: it can, or it is no branch):
+    the prefix's checkpoint and episode logs stay on the machine that trained it."""
+    if not run.branch_from:
+        return None
+    missing = missing_to_branch_from(root / run.branch_from)
+    if missing is None:
+        return None
+    return f"its prefix {run.branch_from} has {missing}; a branch starts from its checkpoint and episode logs"
+
+
 def is_prefix(run: PlannedRun, runs: Sequence[PlannedRun]) -> bool:
     return any(r.branch_from == run.name for r in runs)
 
@@ -74,11 +95,29 @@ def train_argv(cfg: ExperimentConfig, run: PlannedRun, threads: int | None) -> l
     settings.parent.mkdir(parents=True, exist_ok=True)
     settings.write_text(yaml.safe_dump(planned_settings(cfg, run, threads), sort_keys=False))
     argv = ["--config", str(settings), "--profile", cfg.profile, "--run", run.name, "--runs-dir", str(root)]
-    if (root / run.name / CONFIG_FILE).is_file():
-        argv += ["--resume", str(root / run.name)]  # a resumed branch keeps its own prefix
+    run_dir = root / run.name
+    if (run_dir / CONFIG_FILE).is_file() and (missing := missing_to_resume(run_dir)) is not None:
+        aside = set_aside(root, run)
+        log.warning("%s: cannot be resumed (%s); moved to %s, and it starts again", run.name, missing, aside)
+    if (run_dir / CONFIG_FILE).is_file():
+        argv += ["--resume", str(run_dir)]  # a resumed branch keeps its own prefix
     elif run.branch_from:
         argv += ["--branch-from", str(root / run.branch_from)]
     return argv
+
+
+def set_aside(root: Path, run: PlannedRun) -> Path:
+    """Move a run directory that cannot go on (run_dir.missing_to_resume: e.g. its small files
+    committed, its checkpoint and episodes left on another machine) to .plan/<run>.set-aside-<k>,
+    so the run starts again and nothing of the old one is deleted."""
+    aside = plan_file(root, run, ".set-aside-1")
+    k = 1
+    while aside.exists():
+        k += 1
+        aside = plan_file(root, run, f".set-aside-{k}")
+    aside.parent.mkdir(parents=True, exist_ok=True)
+    (root / run.name).rename(aside)
+    return aside
 
 
 def free_hub() -> str:

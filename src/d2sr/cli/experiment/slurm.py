@@ -29,6 +29,7 @@ from d2sr.cli.experiment.runs import (
     kept,
     needs_evaluation,
     plan_file,
+    prefix_missing,
     start_evaluation,
     start_train,
     train_argv,
@@ -145,6 +146,10 @@ def submit_slurm(cfg: ExperimentConfig, runs: list[PlannedRun]) -> int:
             failed.append(run.name)
             print(f"{run.name}: not submitted, its prefix {run.branch_from} was not")
             continue
+        if after is None and (missing := prefix_missing(root, run)) is not None:
+            failed.append(run.name)
+            print(f"{run.name}: not submitted: {missing}")
+            continue
         try:
             job = executor(cfg, after).submit(train_job, cfg, run, runs, train_argv(cfg, run, threads))
         except Exception as err:  # sbatch refused it: say so, go on with the others
@@ -178,6 +183,12 @@ def run_submitit_local(cfg: ExperimentConfig, runs: list[PlannedRun]) -> int:
     pending = [r for r in runs if not kept(root, r)]
     while pending:
         wave = [r for r in pending if not r.branch_from or finished(root / r.branch_from, cfg.switch_epoch)]
+        for run in list(wave):
+            if (missing := prefix_missing(root, run)) is not None:
+                print(f"{run.name}: cannot start: {missing}")
+                failed.add(run.name)
+                wave.remove(run)
+                pending.remove(run)
         blocked = [r for r in pending if r.branch_from in failed]
         if not wave:
             failed |= {r.name for r in pending}

@@ -499,3 +499,26 @@ def test_the_recovery_after_the_switch_matches_the_csvs(tmp_path: Path) -> None:
         assert float(methods[name]["band after the switch"]) == pytest.approx(band, abs=5e-4)
         assert methods[name]["recovered"] == f"{len(recovered.get(label, []))} of {seeds}"
         assert methods[name]["epochs to recover"] == (", ".join(map(str, sorted(recovered.get(label, [])))) or "—")
+
+
+def test_variants_and_seeds_pick_the_runs_and_bring_their_prefixes(exp: Path, tmp_path: Path) -> None:
+    out = tmp_path / "picked"
+    result = d2sr("report", str(exp), "--variants", "d2sr", "sparse", "--seeds", "1,0-0", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    runs = {r["run"] for r in table(result.stdout, "run")}
+    assert runs == {"prefix-s0 (prefix)", "d2sr-s0", "sparse-s0", "sparse-s1"}  # no d2s-s0; d2sr-s0's prefix
+    assert "selected: variants d2sr, sparse; seeds 0, 1" in result.stdout
+    assert (out / "report.md").read_text() == result.stdout and (out / "exp.png").is_file()
+    assert not (exp / "report.md").exists()  # the folder's own files untouched
+
+    only = d2sr("report", str(exp), "--seeds", "1", "--out", str(out))
+    assert only.returncode == 0, only.stderr
+    assert {r["run"] for r in table(only.stdout, "run")} == {"sparse-s1"}
+
+    for args, says in (
+        (["--variants", "d2sr", "nope"], f"--variants nope: {exp} has d2s, d2sr, prefix, sparse"),
+        (["--seeds", "7"], "--seeds 7: no run directory"),
+        (["--seeds", "1-x"], "--seeds takes whole numbers and ranges"),
+    ):
+        bad = d2sr("report", str(exp), *args, "--out", str(out))
+        assert bad.returncode == 2 and says in bad.stderr, (args, bad.stderr)

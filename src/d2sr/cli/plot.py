@@ -64,6 +64,12 @@ def run_label(run_dir: Path) -> str:
     return match["label"] if match else Path(run_dir).name
 
 
+def run_seed(run_dir: Path) -> int | None:
+    """The seed of a run directory named `<label>-s<seed>` (None otherwise)."""
+    match = _RUN_NAME.match(Path(run_dir).name)
+    return int(match["seed"]) if match else None
+
+
 def display_name(label: str) -> str:
     """The paper's name for a label that is a method name (`d2sr` -> `D2SR`), else the label."""
     return METHODS[label].paper_name if label in METHODS else label

@@ -515,6 +515,12 @@ def test_variants_and_seeds_pick_the_runs_and_bring_their_prefixes(exp: Path, tm
     assert only.returncode == 0, only.stderr
     assert {r["run"] for r in table(only.stdout, "run")} == {"sparse-s1"}
 
+    # --finished: sparse-s1 is still running (9 of its 10 epochs), so it is left out.
+    done = d2sr("report", str(exp), "--finished", "--out", str(out))
+    assert done.returncode == 0, done.stderr
+    assert {r["run"] for r in table(done.stdout, "run")} == {"prefix-s0 (prefix)", "d2sr-s0", "d2s-s0", "sparse-s0"}
+    assert "selected: finished runs" in done.stdout
+
     for args, says in (
         (["--variants", "d2sr", "nope"], f"--variants nope: {exp} has d2s, d2sr, prefix, sparse"),
         (["--seeds", "7"], "--seeds 7: no run directory"),

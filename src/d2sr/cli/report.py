@@ -130,6 +130,12 @@ def _has_rows(metrics_csv: Path) -> bool:
         return sum(1 for line in f if line.strip()) > 1  # a header and at least one epoch
 
 
+def has_finished(run_dir: Path) -> bool:
+    """Whether the run trained the epochs its config.yaml plans (train.epochs)."""
+    planned = (read_config(run_dir).get("train") or {}).get("epochs")
+    return bool(planned) and run_files.trained_epochs(run_dir) >= int(planned)
+
+
 @dataclass(frozen=True)
 class Selection:
     """Which runs of a folder a report covers: variant labels and seeds (None: all), as the
@@ -137,10 +143,13 @@ class Selection:
 
     labels: frozenset[str] | None = None
     seeds: frozenset[int] | None = None
+    finished: bool = False
+    """Only runs that trained all their epochs (config.yaml's train.epochs): a report of an
+    experiment still running that shows no half-trained run."""
 
     def describe(self) -> str:
-        """'variants a, b; seeds 1, 2, 3', for the report's first lines."""
-        parts = []
+        """'finished runs; variants a, b; seeds 1, 2, 3', for the report's first lines."""
+        parts = ["finished runs"] if self.finished else []
         if self.labels is not None:
             parts.append("variants " + ", ".join(sorted(self.labels)))
         if self.seeds is not None:
@@ -153,6 +162,7 @@ class Selection:
             for d in dirs
             if (self.labels is None or run_label(d) in self.labels)
             and (self.seeds is None or run_seed(d) in self.seeds)
+            and (not self.finished or has_finished(d))
         ]
         kept = {d.resolve() for d in chosen}
         for d in chosen:  # and the prefixes they continue, however deep
@@ -706,6 +716,8 @@ class ReportConfig:
     """Only these variant labels, as the run directories are named (e.g. d2sr sparse d2sr-warmup); their prefixes come along (default: all)."""
     seeds: str = ""
     """Only these seeds: comma-separated, ranges allowed, e.g. 1-3 or 0,2 (default: all)."""
+    finished: bool = False
+    """Only the runs that trained all their epochs (an experiment still running: no half-trained run shown)."""
 
     def validate(self) -> None:
         if self.reference:
@@ -746,7 +758,9 @@ class ReportConfig:
 
     def selection(self) -> Selection | None:
         labels, seeds = frozenset(self.variants) or None, self.seed_set()
-        return None if labels is None and seeds is None else Selection(labels, seeds)
+        if labels is None and seeds is None and not self.finished:
+            return None
+        return Selection(labels, seeds, self.finished)
 
     def epoch_list(self) -> list[int] | None:
         """--epochs as numbers; ConfigError if one is not a positive integer."""

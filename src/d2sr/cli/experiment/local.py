@@ -25,6 +25,7 @@ from d2sr.cli.experiment.runs import (
     unfinished,
 )
 from d2sr.cli.train import learner_threads
+from d2sr.core.run_dir import METRICS_FILE
 from d2sr.core.shutdown import stop_on_signals
 
 
@@ -40,6 +41,9 @@ class LocalPool:
         self.threads = learner_threads(os.cpu_count() or 1, cfg.parallel)
         self.tqdm = tqdm
         self.running: dict[str, tuple[PlannedRun, subprocess.Popen, Any]] = {}
+        self.seen: dict[str, tuple[int, int]] = {}
+        """Per run, its metrics.csv's (mtime, size) when its bar was last set: a row a minute,
+        read once, not the run's settings and curve every second (a few % of a core)."""
 
     def start(self, run: PlannedRun) -> None:
         proc = start_train(train_argv(self.cfg, run, self.threads), plan_file(self.root, run, ".out"))
@@ -62,9 +66,17 @@ class LocalPool:
         return done
 
     def _refresh(self, run: PlannedRun, bar: Any) -> None:
+        try:
+            stat = (self.root / run.name / METRICS_FILE).stat()
+        except OSError:
+            return  # no epoch yet
+        if self.seen.get(run.name) == (stat.st_mtime_ns, stat.st_size):
+            bar.refresh()  # the elapsed time moves on
+            return
         curve = run_curve(self.root / run.name)
         if curve is None:
             return
+        self.seen[run.name] = (stat.st_mtime_ns, stat.st_size)
         bar.n = int(curve.epoch[-1])
         success = curve.test_success[-1]
         bar.set_postfix_str(f"success {success:.2f} steps {int(curve.env_steps[-1]):,}", refresh=True)

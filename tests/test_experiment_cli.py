@@ -399,14 +399,28 @@ def test_a_stopped_run_without_its_large_files_is_set_aside_and_starts_again(tmp
     assert "--resume" not in train_argv(cfg, runs["sparse-s0"], None)
     assert (root / ".plan" / "sparse-s0.set-aside-2").is_dir()
 
-    # A branch stopped before its first epoch starts from its prefix's checkpoint: it resumes.
+    # Nor is a run in training moved from under its `d2sr train` (no checkpoint before its first epoch).
+    import fcntl
+
+    _stored_run(cfg, "sparse-s0", 1)
+    with open(whole / ".lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert "--resume" in train_argv(cfg, runs["sparse-s0"], None) and whole.is_dir()
+
+    # A branch stopped before its first epoch starts from its prefix's checkpoint: it resumes,
+    # unless its replay had stored episodes of its own already (no fresh branch has those).
     _stored_run(cfg, "prefix-s0", 1, "checkpoint.pt", "episodes.mcap")
     branch = root / "d2sr-s0"
     branch.mkdir()
     settings = yaml.safe_load((root / "prefix-s0" / "config.yaml").read_text())
     settings["train"]["branch_from"] = str(root / "prefix-s0")
     (branch / "config.yaml").write_text(yaml.safe_dump(settings))
+    (branch / "metrics.csv").write_text("epoch,env_steps,test_success,switched,phase\n")  # a header, no epoch
     assert missing_to_resume(branch) is None
+    (branch / "episodes.mcap").write_bytes(b"")
+    assert missing_to_resume(branch) == "episodes of its own but no checkpoint.pt (stopped in its first epoch)"
+    (branch / "metrics.csv").write_text("epoch,env_steps\n1,x\n")
+    assert missing_to_resume(branch).startswith("its metrics.csv cannot be read")
 
 
 def test_d2sr_train_refuses_a_resume_that_would_not_be_the_run_it_was(tmp_path: Path) -> None:

@@ -446,30 +446,42 @@ def test_one_seed_has_no_interval_over_seeds() -> None:
 
 
 def _first_recovered(success: list[float], after_row: int, threshold: float = 0.5) -> int | None:
-    """The test's own search: the first row past the switch whose five-epoch trailing mean is >= threshold."""
-    for i in range(max(4, after_row + 1), len(success)):
+    """The test's own search: the first row whose five-epoch trailing mean, of epochs past the
+    switch only, is >= threshold."""
+    for i in range(after_row + 5, len(success)):
         if statistics.mean(success[i - 4 : i + 1]) >= threshold - 1e-12:
             return i
     return None
 
 
+def _write_rows(run_dir: Path, csv_rows: list[dict[str, str]]) -> None:
+    with open(run_dir / "metrics.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(csv_rows[0]))
+        writer.writeheader()
+        writer.writerows(csv_rows)
+
+
 def test_the_recovery_after_the_switch_matches_the_csvs(tmp_path: Path) -> None:
     exp = Path(shutil.copytree(COMPARISON, tmp_path / "cmp"))
     # One run with the learner's update counts and a warm-up of 1,000 updates at its reset.
-    warm = exp / "d2sr-s1" / "metrics.csv"
     csv_rows = rows(exp / "d2sr-s1")
     for r in csv_rows:
         epoch = int(r["epoch"])
         r["warmup_updates"] = "0" if epoch <= 4 else "1000"
         r["updates"] = str(2000 * epoch + (1000 if epoch > 4 else 0))
-    with open(warm, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(csv_rows[0]))
-        writer.writeheader()
-        writer.writerows(csv_rows)
+    _write_rows(exp / "d2sr-s1", csv_rows)
+    # One that switched later, after a dense phase above the threshold, and collapsed at the
+    # switch: windows reaching back into the dense epochs would call it recovered at once.
+    late = [0.9] * 6 + [0.0, 0.0, 0.6, 0.7, 0.8, 0.9]
+    csv_rows = rows(exp / "d2sr-s2")
+    for r, success in zip(csv_rows, late, strict=True):
+        r["test_success"], r["switched"] = str(success), str(int(int(r["epoch"]) > 6))
+    _write_rows(exp / "d2sr-s2", csv_rows)
 
     text = report(exp)
     after = {r["run directory"]: r for r in table(text, "run directory", "epochs to 0.5")}
     assert set(after) == {p.name for p in exp.iterdir() if p.is_dir()}
+    assert after["d2sr-s2"]["switched after"] == "6" and after["d2sr-s2"]["epochs to 0.5"] == "6"  # epoch 12
     recovered: dict[str, list[int]] = {}
     for run_dir in sorted(p for p in exp.iterdir() if p.is_dir()):
         curve = rows(run_dir)
@@ -496,9 +508,35 @@ def test_the_recovery_after_the_switch_matches_the_csvs(tmp_path: Path) -> None:
     for name, label, seeds in (("D2SR", "d2sr", 3), ("Sparse", "sparse", 3), ("Dense", "dense", 2)):
         successes = [[float(r["test_success"]) for r in rows(exp / f"{label}-s{s}")][4:] for s in range(seeds)]
         band = statistics.mean(statistics.pstdev(at) for at in zip(*successes, strict=True))
-        assert float(methods[name]["band after the switch"]) == pytest.approx(band, abs=5e-4)
+        width, epochs = methods[name]["band after the switch"].split(" ", 1)
+        assert float(width) == pytest.approx(band, abs=5e-4) and epochs == "(epochs 5–12)"
         assert methods[name]["recovered"] == f"{len(recovered.get(label, []))} of {seeds}"
         assert methods[name]["epochs to recover"] == (", ".join(map(str, sorted(recovered.get(label, [])))) or "—")
+
+
+def test_a_branch_recovers_on_its_curve_joined_to_its_prefix(exp: Path) -> None:
+    text = report(exp)
+    after = {r["run directory"]: r for r in table(text, "run directory", "epochs to 0.5")}
+    for name in ("d2sr-s0", "d2s-s0"):
+        curve = joined(exp / name)
+        base = next(i for i, r in enumerate(curve) if r["switched"] == "1") - 1
+        assert after[name]["switched after"] == curve[base]["epoch"] == "4"  # the prefix's last epoch
+        first = _first_recovered([float(r["test_success"]) for r in curve], base)
+        want = str(first - base) if first is not None else f"not in {len(curve) - 1 - base}"
+        assert after[name]["epochs to 0.5"] == want, name
+
+
+def test_the_band_leaves_out_epochs_one_seed_tested_and_counts_a_repeated_epoch_once() -> None:
+    from d2sr.cli.comparison import band_width
+
+    epochs = np.array([1, 2, 3, 4])
+    a = (epochs, np.array([0.0, 0.2, np.nan, 0.4]))
+    b = (epochs, np.array([0.0, 0.6, 0.8, 0.0]))
+    band = band_width([a, b], after_epoch=1)
+    assert band.width == pytest.approx(statistics.mean([0.2, 0.2])) and (band.first, band.last) == (2, 4)
+    repeated = (np.array([1, 2, 2, 3, 4]), np.array([0.0, 0.9, 0.2, 0.5, 0.4]))  # a resume wrote epoch 2 again
+    assert band_width([repeated, b], after_epoch=1).width == pytest.approx(statistics.mean([0.2, 0.15, 0.2]))
+    assert math.isnan(band_width([b], after_epoch=1).width)
 
 
 def test_variants_and_seeds_pick_the_runs_and_bring_their_prefixes(exp: Path, tmp_path: Path) -> None:
@@ -520,6 +558,15 @@ def test_variants_and_seeds_pick_the_runs_and_bring_their_prefixes(exp: Path, tm
     assert done.returncode == 0, done.stderr
     assert {r["run"] for r in table(done.stdout, "run")} == {"prefix-s0 (prefix)", "d2sr-s0", "d2s-s0", "sparse-s0"}
     assert "selected: finished runs" in done.stdout
+
+    # A prefix is no variant: without a chosen branch it is left out, not shown as "prefix".
+    alone = d2sr("report", str(exp), "--variants", "sparse", "--out", str(out))
+    assert {r["run"] for r in table(alone.stdout, "run")} == {"sparse-s0", "sparse-s1"}, alone.stderr
+    for branch in ("d2sr-s0", "d2s-s0"):  # both still running now: the finished prefix stays out too
+        config = exp / branch / "config.yaml"
+        config.write_text(config.read_text().replace("epochs: 10", "epochs: 11"))
+    done = d2sr("report", str(exp), "--finished", "--out", str(out))
+    assert {r["run"] for r in table(done.stdout, "run")} == {"sparse-s0"}, done.stderr
 
     for args, says in (
         (["--variants", "d2sr", "nope"], f"--variants nope: {exp} has d2s, d2sr, prefix, sparse"),

@@ -178,13 +178,11 @@ def moving_mean(values: np.ndarray, window: int = MOVING_MEAN_EPOCHS) -> np.ndar
     return out
 
 
-def first_reaching_row(success: np.ndarray, threshold: float, start: int = 0) -> int | None:
-    """Index of the first row at or after `start` whose 5-epoch moving mean of test success is
-    >= threshold (None if none), counting only full windows so one lucky first epoch does not
-    count. A window may reach back before `start`: after a switch, the dense epochs it holds
-    only make the mean harder to reach."""
+def first_reaching_row(success: np.ndarray, threshold: float) -> int | None:
+    """Index of the first row whose 5-epoch moving mean of test success is >= threshold (None
+    if none), counting only full windows so one lucky first epoch does not count."""
     smoothed = moving_mean(success)
-    for i in range(max(MOVING_MEAN_EPOCHS - 1, start), len(smoothed)):
+    for i in range(MOVING_MEAN_EPOCHS - 1, len(smoothed)):
         if smoothed[i] >= threshold:
             return i
     return None
@@ -197,18 +195,28 @@ def first_reaching(env_steps: np.ndarray, success: np.ndarray, threshold: float)
     return None if row is None else float(env_steps[row])
 
 
-def band_width(curves: Sequence[tuple[np.ndarray, np.ndarray]], after_epoch: int) -> float:
-    """The mean width of a method's band after `after_epoch`: at each later epoch that every
-    seed has, the std over seeds (population std, as the figure's band) of test success, then
-    their mean. `curves` are (epochs, test success) per seed; NaN with fewer than two seeds or
-    no common epoch after it. The paper's "shadow area" after the switch, per epoch."""
-    if len(curves) < 2:
-        return math.nan
-    common = reduce(np.intersect1d, [epochs[epochs > after_epoch] for epochs, _ in curves])
-    if not len(common):
-        return math.nan
-    at = np.stack([success[np.searchsorted(epochs, common)] for epochs, success in curves])
-    with warnings.catch_warnings():  # an epoch no seed tested is NaN, and left out of the mean
-        warnings.simplefilter("ignore", RuntimeWarning)
-        widths = np.nanstd(at, axis=0)
-    return float(np.nanmean(widths)) if np.isfinite(widths).any() else math.nan
+@dataclass(frozen=True)
+class Band:
+    """A method's band over seeds after an epoch (the paper's "shadow area", per epoch)."""
+
+    width: float
+    """The mean over epochs of the std over seeds of test success (population std, as the
+    figure's band); NaN with fewer than two seeds."""
+    first: int | None
+    last: int | None
+    """The epochs it covers: after the given one, those every seed has reached."""
+
+
+def band_width(curves: Sequence[tuple[np.ndarray, np.ndarray]], after_epoch: int) -> Band:
+    """The band of (epochs, test success) curves, one per seed, over the epochs after
+    `after_epoch` that every seed has. An epoch at which fewer than two seeds tested adds no
+    width (one value has no spread to show); a repeated epoch counts by its last row."""
+    common = reduce(np.intersect1d, [epochs[epochs > after_epoch] for epochs, _ in curves]) if curves else []
+    if len(curves) < 2 or not len(common):
+        return Band(math.nan, int(common[0]) if len(common) else None, int(common[-1]) if len(common) else None)
+    at = np.stack([success[np.searchsorted(epochs, common, side="right") - 1] for epochs, success in curves])
+    tested = np.isfinite(at).sum(axis=0) >= 2
+    if not tested.any():
+        return Band(math.nan, int(common[0]), int(common[-1]))
+    widths = np.nanstd(at[:, tested], axis=0)
+    return Band(float(widths.mean()), int(common[0]), int(common[-1]))

@@ -157,10 +157,20 @@ class Selection:
         return "; ".join(parts)
 
     def __call__(self, dirs: list[Path]) -> list[Path]:
+        # A prefix is no variant: it comes along with a chosen branch, or not at all.
+        prefixes = set()
+        for d in dirs:
+            try:
+                source = run_files.branch_source(d)
+            except ValueError:  # a missing prefix: the error is collect's, should the branch be chosen
+                continue
+            if source is not None:
+                prefixes.add(source.resolve())
         chosen = [
             d
             for d in dirs
-            if (self.labels is None or run_label(d) in self.labels)
+            if d.resolve() not in prefixes
+            and (self.labels is None or run_label(d) in self.labels)
             and (self.seeds is None or run_seed(d) in self.seeds)
             and (not self.finished or has_finished(d))
         ]
@@ -479,7 +489,10 @@ def recovery(run: Run, experiment_switch: int | None) -> Recovery | None:
     from d2sr.cli.comparison import first_reaching_row
 
     base = int(np.flatnonzero(c.epoch == after)[-1])
-    row = first_reaching_row(c.test_success, RECOVERY_THRESHOLD, start=base + 1)
+    # Windows of epochs after the switch only: dense epochs above the threshold must not make a
+    # run that collapsed at the switch look recovered.
+    reached = first_reaching_row(c.test_success[base + 1 :], RECOVERY_THRESHOLD)
+    row = None if reached is None else base + 1 + reached
     updates = None
     if row is not None and c.updates is not None and np.isfinite(c.updates[[base, row]]).all():
         updates = float(c.updates[row] - c.updates[base])
@@ -525,14 +538,14 @@ def after_switch_section(experiment: Experiment) -> list[str]:
         if not found or switch is None:
             continue
         reached = [r.epochs for _, r in found if r.epochs is not None]
-        width = band_width([(run.curve.epoch, run.curve.test_success) for run in runs], switch)
+        band = band_width([(run.curve.epoch, run.curve.test_success) for run in runs], switch)
         method_rows.append(
             [
                 display_name(label),
                 str(len(runs)),
                 f"{len(reached)} of {len(found)}",
                 ", ".join(str(e) for e in sorted(reached)) or "—",
-                "—" if math.isnan(width) else f"{width:.3f}",
+                "—" if math.isnan(band.width) else f"{band.width:.3f} (epochs {band.first}–{band.last})",
             ]
         )
     if not run_rows:
@@ -541,7 +554,7 @@ def after_switch_section(experiment: Experiment) -> list[str]:
         "## After the switch",
         "",
         f"How long after the switch each run's 5-epoch moving mean of test success first reached "
-        f"{RECOVERY_THRESHOLD} (full windows; a window may hold dense epochs, which only delay it): in epochs, "
+        f"{RECOVERY_THRESHOLD} (windows of epochs after the switch only, so 5 epochs at the least): in epochs, "
         "env steps (interactions) and learner updates (compute, warm-ups included). A run that never switched "
         "counts from the experiment's switch, the same clock as the others.",
         "",
@@ -564,8 +577,8 @@ def after_switch_section(experiment: Experiment) -> list[str]:
     if method_rows:
         lines += [
             f"Per method: the seeds that recovered, their epochs after the switch, and the band after epoch "
-            f"{switch}: the std over seeds of test success at each later epoch (the figure's shaded band, the "
-            "paper's shadow area), averaged over those epochs (— with one seed).",
+            f"{switch}: the std over seeds of test success at each later epoch that every seed has reached "
+            "(the figure's shaded band, the paper's shadow area), averaged over those epochs (— with one seed).",
             "",
             *_table(["method", "seeds", "recovered", "epochs to recover", "band after the switch"], method_rows),
             "",

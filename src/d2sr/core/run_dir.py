@@ -17,6 +17,7 @@ table sees its whole curve from epoch 1.
 from __future__ import annotations
 
 import csv
+import fcntl
 import json
 import os
 from dataclasses import dataclass
@@ -86,6 +87,24 @@ def trained_epochs(run_dir: Path) -> int:
         return 0
 
 
+def lock_held(run_dir: Path) -> bool:
+    """Whether a live process holds the flock on `run_dir/.lock`: a shared non-blocking flock
+    attempt, released at once. The file is opened read-only and never created."""
+    try:
+        fd = os.open(Path(run_dir) / LOCK_FILE, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:  # a file system without locks: nothing to tell from
+        return False
+    finally:
+        os.close(fd)  # closing releases a lock this took
+    return False
+
+
 def missing_to_branch_from(prefix_dir: Path) -> str | None:
     """What a prefix run lacks for a branch to start from it (None: nothing): its settings, its
     checkpoint and its episode logs (the branch's replay starts with them). The last two are
@@ -107,12 +126,24 @@ def missing_to_resume(run_dir: Path) -> str | None:
     run_dir = Path(run_dir)
     if not (run_dir / CONFIG_FILE).is_file():
         return f"no {CONFIG_FILE} there (not a d2sr run directory)"
-    epochs = trained_epochs(run_dir)
+    metrics, epochs = run_dir / METRICS_FILE, 0
+    if metrics.is_file():
+        try:
+            with open(metrics, newline="") as f:
+                has_rows = any(True for _ in csv.DictReader(f))  # a header alone: before the first epoch
+            epochs = int(read_curve(metrics).epoch[-1]) if has_rows else 0
+        except (OSError, ValueError, KeyError) as err:
+            return f"its {METRICS_FILE} cannot be read ({err})"
     branch = bool((read_config(run_dir).get("train") or {}).get("branch_from"))
-    if not (run_dir / CHECKPOINT_FILE).is_file() and (epochs or not branch):
+    has_checkpoint = (run_dir / CHECKPOINT_FILE).is_file()
+    if not has_checkpoint and (epochs or not branch):
         return f"no {CHECKPOINT_FILE} there" + (f" after {epochs} epochs" if epochs else "")
     if epochs and not episode_logs(run_dir):
         return f"no episodes*.mcap there after {epochs} epochs (its replay's contents)"
+    if not has_checkpoint and episode_logs(run_dir):
+        # A branch stopped in its first epoch: it would start from the prefix's networks with
+        # episodes of its own already in the buffer, which no fresh branch has.
+        return f"episodes of its own but no {CHECKPOINT_FILE} (stopped in its first epoch)"
     return None
 
 

@@ -19,6 +19,7 @@ from d2sr.core.run_dir import (
     CONFIG_FILE,
     EVALUATION_FILE,
     Curve,
+    lock_held,
     missing_to_branch_from,
     missing_to_resume,
     read_run_curve,
@@ -77,7 +78,10 @@ def prefix_missing(root: Path, run: PlannedRun) -> str | None:
     missing = missing_to_branch_from(root / run.branch_from)
     if missing is None:
         return None
-    return f"its prefix {run.branch_from} has {missing}; a branch starts from its checkpoint and episode logs"
+    return (
+        f"its prefix {run.branch_from} has {missing}; a branch starts from its checkpoint and episode logs "
+        "(copy them from the machine that trained it, or move the prefix away to train it again)"
+    )
 
 
 def is_prefix(run: PlannedRun, runs: Sequence[PlannedRun]) -> bool:
@@ -96,7 +100,13 @@ def train_argv(cfg: ExperimentConfig, run: PlannedRun, threads: int | None) -> l
     settings.write_text(yaml.safe_dump(planned_settings(cfg, run, threads), sort_keys=False))
     argv = ["--config", str(settings), "--profile", cfg.profile, "--run", run.name, "--runs-dir", str(root)]
     run_dir = root / run.name
-    if (run_dir / CONFIG_FILE).is_file() and (missing := missing_to_resume(run_dir)) is not None:
+    # A run that is training (its lock held) may lack its first checkpoint yet: `d2sr train`
+    # refuses it as in use, and it is not moved from under that process.
+    if (
+        (run_dir / CONFIG_FILE).is_file()
+        and not lock_held(run_dir)
+        and (missing := missing_to_resume(run_dir)) is not None
+    ):
         aside = set_aside(root, run)
         log.warning("%s: cannot be resumed (%s); moved to %s, and it starts again", run.name, missing, aside)
     if (run_dir / CONFIG_FILE).is_file():

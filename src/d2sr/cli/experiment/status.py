@@ -27,8 +27,6 @@ cumulative); a run with none measured borrows the median of the experiment's (sh
 
 from __future__ import annotations
 
-import fcntl
-import os
 import re
 import statistics
 import time
@@ -47,7 +45,7 @@ from d2sr.cli.experiment.slurm import recorded_job
 from d2sr.cli.report import read_evaluation
 from d2sr.core import provenance
 from d2sr.core import run_dir as run_files
-from d2sr.core.run_dir import LOCK_FILE, Curve
+from d2sr.core.run_dir import Curve, lock_held
 
 State = Literal["done", "running", "stopped", "failed", "pending"]
 STATES: tuple[State, ...] = ("done", "running", "stopped", "failed", "pending")
@@ -92,24 +90,6 @@ class RunStatus:
             return max(self.run.epochs - self.epoch, 0)
         prefix = next((r for r in runs if r.name == self.run.branch_from), None)
         return self.run.epochs - (prefix.epochs if prefix is not None else 0)
-
-
-def lock_held(run_dir: Path) -> bool:
-    """Whether a live process holds the flock on `run_dir/.lock`: a shared non-blocking flock
-    attempt, released at once. The file is opened read-only and never created."""
-    try:
-        fd = os.open(Path(run_dir) / LOCK_FILE, os.O_RDONLY)
-    except OSError:
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return True
-    except OSError:  # a file system without locks: nothing to tell from
-        return False
-    finally:
-        os.close(fd)  # closing releases a lock this took
-    return False
 
 
 def _lines(path: Path) -> list[str] | None:

@@ -21,7 +21,7 @@ train: $(STAMP)  ## train D2SR on FetchPush-v4 on this machine (embedded Zenoh p
 test: $(STAMP)  ## lint, format check and the whole test suite
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
-	$(PY) -m pytest -m "not bench" $(ARGS)
+	$(PY) -m pytest -m "not bench" --durations=25 $(ARGS)  # the slowest tests named: where CI's time goes
 
 test-fast: $(STAMP)  ## lint, format check and the tests not marked slow (training runs, faults, load, deploy): < 3 min on 2 cores
 	$(PY) -m ruff check .

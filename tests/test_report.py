@@ -575,3 +575,22 @@ def test_variants_and_seeds_pick_the_runs_and_bring_their_prefixes(exp: Path, tm
     ):
         bad = d2sr("report", str(exp), *args, "--out", str(out))
         assert bad.returncode == 2 and says in bad.stderr, (args, bad.stderr)
+
+
+def test_a_variant_beyond_the_paper_is_tested_against_d2sr_and_sparse(tmp_path: Path) -> None:
+    exp = Path(shutil.copytree(COMPARISON, tmp_path / "cmp"))
+    warm = [0.95, 0.7, 0.9]
+    for seed, success in enumerate(warm):
+        run_dir = Path(shutil.copytree(exp / f"d2sr-s{seed}", exp / f"d2sr-warmup-s{seed}"))
+        evaluation = json.loads((run_dir / "evaluation.json").read_text())
+        (run_dir / "evaluation.json").write_text(json.dumps({**evaluation, "success_rate": success}))
+    text = report(exp)
+    versus = {r["comparison"]: r for r in table(text, "comparison")}
+    assert set(versus) == {"D2SR vs Sparse", "D2SR vs Dense", "d2sr-warmup vs D2SR", "d2sr-warmup vs Sparse"}
+    for other, label in (("D2SR", "d2sr"), ("Sparse", "sparse")):
+        theirs = [json.loads((exp / f"{label}-s{s}" / "evaluation.json").read_text())["success_rate"] for s in range(3)]
+        row = versus[f"d2sr-warmup vs {other}"]  # H1: the variant is better
+        diff, _, _ = _interval(row["difference in means [95 % CI]"])
+        assert diff == pytest.approx(statistics.mean(warm) - statistics.mean(theirs), abs=5e-4)
+        assert float(row["Welch p"]) == pytest.approx(_welch_greater(warm, theirs), abs=5e-4)
+        assert float(row["permutation p"]) == pytest.approx(_exact_permutation_greater(warm, theirs), abs=5e-4)

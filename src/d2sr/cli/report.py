@@ -34,6 +34,7 @@ from d2sr.core import provenance
 from d2sr.core import run_dir as run_files
 from d2sr.core.config import ConfigError, parse_command
 from d2sr.core.logs import setup_logging
+from d2sr.core.methods import METHODS
 from d2sr.core.run_dir import CONFIG_FILE, EVALUATION_FILE, METRICS_FILE, Curve, read_config, read_run_curve
 
 log = logging.getLogger("d2sr.report")
@@ -386,6 +387,22 @@ def evaluated_scores(experiment: Experiment) -> dict[str, list[tuple[int, float]
     return scores
 
 
+BEYOND_THE_PAPER_AGAINST = (REFERENCE_METHOD, "Sparse")
+"""What a variant beyond the paper's methods (a label of no method, e.g. d2sr-warmup) is tested
+against: the question is whether it improves on D2SR, and on the baseline D2SR must beat."""
+
+
+def comparisons(names: list[str]) -> list[tuple[str, str]]:
+    """(x, y) pairs to test, H1: x is better. D2SR against each other method of the paper; each
+    variant beyond the paper against D2SR and Sparse, where they are there."""
+    paper = {m.paper_name for m in METHODS.values()}
+    pairs = [(REFERENCE_METHOD, name) for name in names if name in paper and name != REFERENCE_METHOD]
+    for name in names:
+        if name not in paper:
+            pairs += [(name, other) for other in BEYOND_THE_PAPER_AGAINST if other in names]
+    return pairs
+
+
 def comparison_section(experiment: Experiment) -> list[str]:
     """Statistics over seeds of the evaluated runs (d2sr.cli.comparison): [] unless D2SR and at
     least one other method have evaluations."""
@@ -407,13 +424,11 @@ def comparison_section(experiment: Experiment) -> list[str]:
         for m in methods
     ]
     versus_rows = []
-    for name in values:
-        if name == REFERENCE_METHOD:
-            continue
-        v = versus(REFERENCE_METHOD, values[REFERENCE_METHOD], name, values[name])
+    for x, y in comparisons(list(values)):
+        v = versus(x, values[x], y, values[y])
         versus_rows.append(
             [
-                f"{REFERENCE_METHOD} vs {name}",
+                f"{x} vs {y}",
                 f"{v.probability_of_improvement:.3f} {_ci(v.poi_ci)}",
                 f"{v.mean_difference:+.3f} {_ci(v.difference_ci)}",
                 _p(v.welch_p),
@@ -440,10 +455,12 @@ def comparison_section(experiment: Experiment) -> list[str]:
         "",
         *_table(["method", "seeds", "per seed", "mean [95 % CI]", "IQM [95 % CI]"], method_rows),
         "",
-        f"{REFERENCE_METHOD} against each other method: the probability that a seed of {REFERENCE_METHOD} scores "
-        "above a seed of the other (ties half; bootstrap interval, rliable), the difference in means with its "
-        "95 % Welch interval, a one-sided Welch t-test and an exact one-sided permutation test of the difference "
-        f"(every split of the pooled seeds; scipy.stats). H1: {REFERENCE_METHOD} is better.",
+        f"{REFERENCE_METHOD} against each other method of the paper, and each variant beyond it against "
+        f"{' and '.join(BEYOND_THE_PAPER_AGAINST)}: the probability that a seed of the first scores above a seed "
+        "of the second (ties half; bootstrap interval, rliable), the difference in means with its 95 % Welch "
+        "interval, a one-sided Welch t-test and an exact one-sided permutation test of the difference (every split "
+        "of the pooled seeds; scipy.stats). H1: the first is better. Runs of one seed share its streams (and a "
+        "branch its prefix), so these tests, which take the two groups as independent, are conservative there.",
         "",
         *_table(
             ["comparison", "P(improvement) [95 % CI]", "difference in means [95 % CI]", "Welch p", "permutation p"],

@@ -149,9 +149,13 @@ def versus(x_name: str, x: Sequence[float], y_name: str, y: Sequence[float]) -> 
     nan2 = (math.nan, math.nan)
     welch_p, difference_ci = math.nan, nan2
     if len(xs) >= 2 and len(ys) >= 2 and (np.ptp(xs) > 0 or np.ptp(ys) > 0):
-        test = stats.ttest_ind(xs, ys, equal_var=False, alternative="greater")
+        with warnings.catch_warnings():
+            # One method's seeds may score alike (D2S at the floor: 0.05, 0.05); its variance is
+            # then 0 up to rounding, which scipy warns of, and Welch's test takes as it is.
+            warnings.filterwarnings("ignore", message="Precision loss occurred", category=RuntimeWarning)
+            test = stats.ttest_ind(xs, ys, equal_var=False, alternative="greater")
+            two_sided = stats.ttest_ind(xs, ys, equal_var=False)
         welch_p = float(test.pvalue)
-        two_sided = stats.ttest_ind(xs, ys, equal_var=False)
         ci = two_sided.confidence_interval(CONFIDENCE)
         difference_ci = (float(ci.low), float(ci.high))
     return Versus(

@@ -7,6 +7,7 @@ import csv
 import json
 import os
 import re
+import shutil
 import subprocess
 import time
 from collections.abc import Callable
@@ -443,3 +444,27 @@ def test_branches_of_a_finished_prefix_without_its_large_files_say_so_and_train_
     for label in ("d2s", "d2s-recompute", "d2s-reset", "d2sr"):
         assert f"{label}-s0: cannot start: {missing}" in out.stdout + out.stderr
         assert not (cfg.experiment_dir / f"{label}-s0").exists()
+
+
+def test_the_experiments_report_covers_its_own_finished_runs_and_leaves_a_shared_root_alone(tmp_path: Path) -> None:
+    args = ["ablation", "--seeds", "1", *tiny_args(tmp_path)]
+    cfg = parse_args(ExperimentConfig, args, prog="t")
+    root = cfg.experiment_dir
+    for run in plan(cfg):  # every planned run finished already: kept, nothing trains
+        run_dir = _stored_run(cfg, run.name, run.epochs)
+        if run.branch_from:
+            settings = yaml.safe_load((run_dir / "config.yaml").read_text())
+            settings["train"]["branch_from"] = str(root / run.branch_from)
+            (run_dir / "config.yaml").write_text(yaml.safe_dump(settings))
+    foreign = root / "d2sr-warmup-s0"  # another experiment's run in the same root
+    shutil.copytree(root / "d2sr-s0", foreign)
+    out = d2sr("experiment", *args, timeout=180)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert f"wrote {root / 'ablation' / 'ablation.png'}" in out.stdout
+    assert not (root / "report.md").exists()  # the root's own report is not overwritten
+    runs = {line.split(" | ")[0].lstrip("| ") for line in (root / "ablation" / "report.md").read_text().splitlines()}
+    assert {"d2sr-s0", "d2s-s0", "prefix-s0 (prefix)"} <= runs and "d2sr-warmup-s0" not in runs
+
+    shutil.rmtree(foreign)
+    again = d2sr("experiment", *args, timeout=180)
+    assert again.returncode == 0 and f"wrote {root / 'ablation.png'}" in again.stdout, again.stdout + again.stderr

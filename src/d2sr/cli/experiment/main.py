@@ -5,15 +5,17 @@ from __future__ import annotations
 
 import logging
 import sys
+from pathlib import Path
 
 from d2sr.cli.experiment.config import ExperimentConfig
 from d2sr.cli.experiment.local import run_local
-from d2sr.cli.experiment.plans import EXPERIMENTS, plan
+from d2sr.cli.experiment.plans import EXPERIMENTS, PlannedRun, plan
 from d2sr.cli.experiment.reuse import resolved_settings, reuse_conflicts
-from d2sr.cli.experiment.runs import PLAN_DIR, evaluate_finished, finished
+from d2sr.cli.experiment.runs import PLAN_DIR, evaluate_finished, finished, is_prefix
 from d2sr.cli.experiment.slurm import run_submitit
 from d2sr.cli.experiment.status import print_status
-from d2sr.cli.report import report
+from d2sr.cli.plot import run_label
+from d2sr.cli.report import Selection, report, run_dirs
 from d2sr.core.config import ConfigError, parse_args
 from d2sr.core.logs import setup_logging
 
@@ -58,9 +60,30 @@ def run_experiment(cfg: ExperimentConfig) -> int:
     if unevaluated := evaluate_finished(cfg, runs):  # kept runs, failed tries
         print(f"evaluation failed for {', '.join(unevaluated)}; see {root / PLAN_DIR}/<run>.evaluate.out")
         return 1
-    report(root)
-    print(f"wrote {root / f'{root.name}.png'} and {root / 'report.md'}")
+    out = experiment_report(cfg, runs)
+    print(f"wrote {out / f'{root.name}.png'} and {out / 'report.md'}")
     return 0
+
+
+def experiment_report(cfg: ExperimentConfig, runs: list[PlannedRun]) -> Path:
+    """The figure and report.md of the experiment's own finished runs: a root may hold another
+    experiment's runs too (adaptive's round two beside push-120), and a stop leaves some half
+    trained. In the root, or in <root>/<experiment> when the root holds runs of another plan."""
+    root = cfg.experiment_dir
+    own = [run for run in runs if not is_prefix(run, runs)]  # prefixes come along with their branches
+    select = Selection(
+        labels=frozenset(run_label(root / run.name) for run in own),
+        seeds=frozenset(run.seed for run in own),
+        finished=True,
+    )
+    planned = {run.name for run in runs}
+    shared = any(d.name not in planned for d in run_dirs(root))
+    out = root / cfg.experiment if shared else root
+    try:
+        report(root, out_dir=out, select=select)
+    except ValueError as err:  # no run of its own has finished yet
+        log.warning("no report: %s", err)
+    return out
 
 
 def cli(argv: list[str] | None = None) -> None:

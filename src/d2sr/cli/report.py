@@ -126,11 +126,6 @@ def read_evaluation(path: Path) -> Evaluation:
         raise ValueError(f"{path}: not a d2sr evaluation ({type(err).__name__}: {err})") from None
 
 
-def _has_rows(metrics_csv: Path) -> bool:
-    with open(metrics_csv) as f:
-        return sum(1 for line in f if line.strip()) > 1  # a header and at least one epoch
-
-
 def has_finished(run_dir: Path) -> bool:
     """Whether the run trained the epochs its config.yaml plans (train.epochs)."""
     planned = (read_config(run_dir).get("train") or {}).get("epochs")
@@ -158,28 +153,29 @@ class Selection:
         return "; ".join(parts)
 
     def __call__(self, dirs: list[Path]) -> list[Path]:
-        # A prefix is no variant: it comes along with a chosen branch, or not at all.
-        prefixes = set()
+        # Each folder's prefix, read once (a missing one is collect's error, should its branch be chosen).
+        source_of: dict[Path, Path] = {}
         for d in dirs:
             try:
                 source = run_files.branch_source(d)
-            except ValueError:  # a missing prefix: the error is collect's, should the branch be chosen
+            except ValueError:
                 continue
             if source is not None:
-                prefixes.add(source.resolve())
+                source_of[d.resolve()] = source.resolve()
+        # A prefix is no variant: it comes along with a chosen branch, or not at all.
+        prefixes = set(source_of.values())
         chosen = [
-            d
+            d.resolve()
             for d in dirs
             if d.resolve() not in prefixes
             and (self.labels is None or run_label(d) in self.labels)
             and (self.seeds is None or run_seed(d) in self.seeds)
             and (not self.finished or has_finished(d))
         ]
-        kept = {d.resolve() for d in chosen}
-        for d in chosen:  # and the prefixes they continue, however deep
-            source = d
-            while (source := run_files.branch_source(source)) is not None and source.resolve() not in kept:
-                kept.add(source.resolve())
+        kept = set(chosen)
+        for d in chosen:  # and the prefixes they continue, however deep, within the folder
+            while (d := source_of.get(d)) is not None and d not in kept:
+                kept.add(d)
         return [d for d in dirs if d.resolve() in kept]
 
 
@@ -199,7 +195,7 @@ def collect(experiment_dir: Path, select: Selection | None = None) -> Experiment
     runs, skipped = [], []
     for run_dir in dirs:
         metrics = run_dir / METRICS_FILE
-        if not metrics.is_file() or not _has_rows(metrics):
+        if not metrics.is_file() or not run_files.has_epochs(metrics):
             why = f"no {METRICS_FILE}" if not metrics.is_file() else f"no epochs in {METRICS_FILE} yet"
             log.warning("%s: %s; left out of the report", run_dir, why)
             skipped.append(f"{run_dir.name} ({why})")

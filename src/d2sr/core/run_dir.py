@@ -79,6 +79,12 @@ def episode_logs(run_dir: Path) -> list[Path]:
     return sorted(Path(run_dir).glob("episodes*.mcap"))
 
 
+def has_epochs(metrics_csv: Path) -> bool:
+    """Whether a metrics.csv holds an epoch: a header and at least one row."""
+    with open(metrics_csv) as f:
+        return sum(1 for line in f if line.strip()) > 1
+
+
 def trained_epochs(run_dir: Path) -> int:
     """The last epoch in the run's own metrics.csv (0 when it has none or cannot be read)."""
     try:
@@ -129,9 +135,8 @@ def missing_to_resume(run_dir: Path) -> str | None:
     metrics, epochs = run_dir / METRICS_FILE, 0
     if metrics.is_file():
         try:
-            with open(metrics, newline="") as f:
-                has_rows = any(True for _ in csv.DictReader(f))  # a header alone: before the first epoch
-            epochs = int(read_curve(metrics).epoch[-1]) if has_rows else 0
+            # A header alone: a run stopped before its first epoch.
+            epochs = int(read_curve(metrics).epoch[-1]) if has_epochs(metrics) else 0
         except (OSError, ValueError, KeyError) as err:
             return f"its {METRICS_FILE} cannot be read ({err})"
     branch = bool((read_config(run_dir).get("train") or {}).get("branch_from"))

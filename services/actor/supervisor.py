@@ -6,6 +6,7 @@ supervisor opens none, and workers come from a multiprocessing forkserver: a fre
 imports the heavy modules (torch, MuJoCo, the Fetch envs) once, then forks each worker before any
 Zenoh import. Each worker opens its own session. A restarted worker is then collecting in about
 a second instead of the several seconds a spawned interpreter needs to import everything again.
+The supervisor itself imports none of them: it only starts, watches and stops processes.
 """
 
 from __future__ import annotations
@@ -17,7 +18,6 @@ import time
 from dataclasses import dataclass, field
 from multiprocessing.context import ForkServerProcess
 
-from d2sr.actor.worker import EXIT_NO_SESSION, run_worker
 from d2sr.core.config import ActorConfig
 
 log = logging.getLogger("d2sr.actor.supervisor")
@@ -25,9 +25,20 @@ log = logging.getLogger("d2sr.actor.supervisor")
 PRELOAD = ["numpy", "torch", "mujoco", "gymnasium", "gymnasium_robotics", "d2sr.core.envs", "d2sr.core.networks"]
 """Imported once by the forkserver; never zenoh (nor anything that imports it)."""
 
+EXIT_NO_SESSION = 3
+"""Exit code of a worker that could not open its Zenoh session (the supervisor may give up)."""
+
 FIRST_BACKOFF_S = 0.5
 STABLE_S = 30.0
 """A worker that ran this long before dying is restarted after the first back-off again."""
+
+
+def run_worker(cfg: ActorConfig, slot: int, restarts: int, supervisor_pid: int) -> None:
+    """A worker's entry point, run in the forked worker: the import happens there, so the
+    supervisor never loads torch, MuJoCo and Zenoh (some 4 s of CPU at every actor start)."""
+    from d2sr.actor.worker import run_worker as worker_main
+
+    worker_main(cfg, slot, restarts, supervisor_pid)
 
 
 @dataclass

@@ -25,6 +25,7 @@ import torch
 import zenoh
 
 from d2sr.actor.policy import Exploration, Policy, WeightsError
+from d2sr.actor.supervisor import EXIT_NO_SESSION
 from d2sr.core import codec
 from d2sr.core.config import ActorConfig
 from d2sr.core.envs import EnvSpec, env_spec, make_env
@@ -44,8 +45,6 @@ RATE_LOG_S = 10.0
 EVAL_WEIGHTS_WAIT_S = 5.0
 """How long an evaluation waits for the requested weights version before using the newest."""
 MAX_EVAL_EPISODES = 1000
-EXIT_NO_SESSION = 3
-"""Exit code of a worker that could not open its Zenoh session (the supervisor may give up)."""
 MAX_CONTROL_BYTES = 64 * 1024
 IDLE_S = 0.05
 """Poll period while paused."""

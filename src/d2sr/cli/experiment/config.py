@@ -14,7 +14,8 @@ import tyro
 from d2sr.cli.experiment.plans import EXPERIMENTS, ExperimentName
 from d2sr.cli.train import TrainConfig, service_configs
 from d2sr.core import devices
-from d2sr.core.config import ConfigError, LearnerConfig, ServiceConfig
+from d2sr.core.config import ConfigError, DenseReward, LearnerConfig, MethodName, ServiceConfig
+from d2sr.core.trigger import SwitchTrigger
 
 Launcher = Literal["local", "slurm", "submitit-local"]
 
@@ -23,6 +24,7 @@ PLANNED_PER_RUN = ("run", "method", "dense_reward", "noise", "switch_trigger", "
 PLANNED = (*PLANNED_PER_RUN, "seed", "epochs", "switch_epoch")
 """Settings the plan is made from: not for --sweep (a prefix is as long as the switch epoch)."""
 _TRAIN_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+_GIVEN_BY_THE_PLAN = "Refused: the plan gives each run its own (see --dry-run)."
 
 
 def split_values(text: str) -> list[str]:
@@ -62,6 +64,18 @@ class ExperimentConfig(TrainConfig):
 
     experiment: tyro.conf.Positional[ExperimentName] = "baselines"
     """Which comparison."""
+    # d2sr train's settings that the experiment gives its runs itself: still flags, so that one
+    # given is refused by name (validate), and --help says so instead of offering them.
+    run: Annotated[str, tyro.conf.arg(help="Refused: each run is <variant>-s<seed> under --root.")] = "default"
+    method: Annotated[MethodName, tyro.conf.arg(help=_GIVEN_BY_THE_PLAN)] = "d2sr"
+    dense_reward: Annotated[DenseReward, tyro.conf.arg(help=_GIVEN_BY_THE_PLAN)] = "r3"
+    noise: Annotated[float, tyro.conf.arg(help=_GIVEN_BY_THE_PLAN)] = 0.0
+    switch_trigger: Annotated[SwitchTrigger, tyro.conf.arg(help=_GIVEN_BY_THE_PLAN)] = "epoch"
+    resets: Annotated[int, tyro.conf.arg(help=_GIVEN_BY_THE_PLAN)] = 1
+    resume: Annotated[Path | None, tyro.conf.arg(help="Refused: run the same command again to resume.")] = None
+    branch_from: Annotated[
+        Path | None, tyro.conf.arg(help="Refused: switching runs branch from their seed's prefix (see --branch).")
+    ] = None
     seeds: int = 5
     """Seeds per variant: --seed, --seed + 1, ... (the paper: 5)."""
     root: Path | None = None

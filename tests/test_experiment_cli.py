@@ -175,28 +175,22 @@ def first_row(run_dir: Path) -> dict[str, str]:
 
 @pytest.mark.slow
 def test_baselines_two_seeds_in_parallel_branch_from_one_prefix_and_report(tmp_path: Path) -> None:
-    args = ["baselines", "--seeds", "2", "--parallel", "2", "--evaluate-episodes", "2", *tiny_args(tmp_path)]
+    # D2SR and Sparse only (and their prefixes): the branches' shared start is checked on the
+    # ablation's four, below; six runs here instead of ten keep the parallel path in reach of CI.
+    args = ["baselines", "--seeds", "2", "--parallel", "2", "--evaluate-episodes", "2", "--variants", "d2sr", "sparse",
+            *tiny_args(tmp_path)]  # fmt: skip
     first = d2sr("experiment", *args)
     assert first.returncode == 0, first.stdout + first.stderr
     root = tmp_path / "baselines"
     for seed in (0, 1):
-        prefix = root / f"prefix-s{seed}"
-        branches = {m: root / f"{m}-s{seed}" for m in ("dense", "d2s", "d2sr")}
-        starts = {m: json.loads((d / "branch.json").read_text()) for m, d in branches.items()}
-        # Every branch starts from the identical buffer, networks and normaliser of its prefix.
-        assert len({(s["replay_episodes"], s["weights_sha256"], s["normalizer_sha256"]) for s in starts.values()}) == 1
-        assert starts["d2sr"]["replay_episodes"] > 0 and starts["d2sr"]["epoch"] == 1
-        assert Path(starts["d2s"]["branch_from"]) == prefix
-        # Their first own epoch is the one after the switch, and their settings differ only by method.
-        configs = {m: yaml.safe_load((d / "config.yaml").read_text()) for m, d in branches.items()}
-        own = ("run", "method", "hub")  # what differs by design: the name, the method, a free port
-        for m, d in branches.items():
-            assert first_row(d)["epoch"] == "2"
-            train = {k: v for k, v in configs[m]["train"].items() if k not in own}
-            assert train == {k: v for k, v in configs["d2sr"]["train"].items() if k not in own}
-        assert first_row(branches["d2sr"])["phase"] == "sparse" and first_row(branches["dense"])["phase"] == "dense"
+        prefix, branch = root / f"prefix-s{seed}", root / f"d2sr-s{seed}"
+        start = json.loads((branch / "branch.json").read_text())
+        assert start["replay_episodes"] > 0 and start["epoch"] == 1 and Path(start["branch_from"]) == prefix
+        # Its first own epoch is the one after the switch, already sparse.
+        assert first_row(branch)["epoch"] == "2" and first_row(branch)["phase"] == "sparse"
         assert yaml.safe_load((root / f"sparse-s{seed}" / "config.yaml").read_text())["train"]["branch_from"] is None
         assert first_row(root / f"sparse-s{seed}")["epoch"] == "1"
+    assert not any((root / f"{m}-s0").exists() for m in ("dense", "d2s"))  # not among --variants
 
     # Independent streams: a branch draws no episode of its prefix, and seed 0 none of seed 1.
     def env_seeds(run: str) -> list[int]:
@@ -212,7 +206,7 @@ def test_baselines_two_seeds_in_parallel_branch_from_one_prefix_and_report(tmp_p
     assert "D2SR" in report and "Sparse" in report
 
     # --evaluate-episodes: every finished run but the prefixes is evaluated and ships its policy.
-    for name in (f"{m}-s{seed}" for m in ("dense", "d2s", "d2sr", "sparse") for seed in (0, 1)):
+    for name in (f"{m}-s{seed}" for m in ("d2sr", "sparse") for seed in (0, 1)):
         evaluation = json.loads((root / name / "evaluation.json").read_text())
         assert evaluation["episodes"] == 2 and evaluation["policy"] == "checkpoint", evaluation
         assert (root / name / "policy.pt").is_file()
@@ -220,7 +214,7 @@ def test_baselines_two_seeds_in_parallel_branch_from_one_prefix_and_report(tmp_p
 
     again = d2sr("experiment", *args)
     assert again.returncode == 0, again.stderr
-    assert again.stdout.count("finished, kept") == 10  # 2 prefixes + 8 runs
+    assert again.stdout.count("finished, kept") == 6  # 2 prefixes + 4 runs
 
 
 @pytest.mark.slow
@@ -230,9 +224,19 @@ def test_submitit_local_executor_runs_the_slurm_path(tmp_path: Path) -> None:
     assert out.returncode == 0, out.stdout + out.stderr
     root = tmp_path / "ablation"
     assert out.stdout.count("submitted as job") == 5  # the prefix, then its four branches
-    for label in ("d2s", "d2s-recompute", "d2s-reset", "d2sr"):
-        assert (root / f"{label}-s0" / "branch.json").is_file()
-        assert first_row(root / f"{label}-s0")["epoch"] == "2"
+    branches = {label: root / f"{label}-s0" for label in ("d2s", "d2s-recompute", "d2s-reset", "d2sr")}
+    starts = {label: json.loads((d / "branch.json").read_text()) for label, d in branches.items()}
+    # Every branch starts from the identical buffer, networks and normaliser of its prefix.
+    assert len({(s["replay_episodes"], s["weights_sha256"], s["normalizer_sha256"]) for s in starts.values()}) == 1
+    assert {Path(s["branch_from"]) for s in starts.values()} == {root / "prefix-s0"}
+    # Their first own epoch is the one after the switch, and their settings differ only by method.
+    configs = {label: yaml.safe_load((d / "config.yaml").read_text())["train"] for label, d in branches.items()}
+    own = ("run", "method", "hub")  # what differs by design: the name, the method, a free port
+    for label, d in branches.items():
+        assert first_row(d)["epoch"] == "2"
+        assert {k: v for k, v in configs[label].items() if k not in own} == {
+            k: v for k, v in configs["d2sr"].items() if k not in own
+        }
     assert (root / "report.md").is_file() and (root / "submitit").is_dir()
 
 
@@ -422,6 +426,21 @@ def test_a_stopped_run_without_its_large_files_is_set_aside_and_starts_again(tmp
     assert missing_to_resume(branch) == "episodes of its own but no checkpoint.pt (stopped in its first epoch)"
     (branch / "metrics.csv").write_text("epoch,env_steps\n1,x\n")
     assert missing_to_resume(branch).startswith("its metrics.csv cannot be read")
+
+
+def test_what_a_run_has_trained_is_its_last_rows_epoch_and_env_steps(tmp_path: Path) -> None:
+    from d2sr.core.run_dir import trained, trained_epochs
+
+    run_dir = tmp_path / "r"
+    assert trained(run_dir) == (0, 0)  # no folder: nothing trained, a fresh start
+    run_dir.mkdir()
+    header = "epoch,env_steps,test_success,switched\n"
+    (run_dir / "metrics.csv").write_text(header)
+    assert trained(run_dir) == (0, 0)  # stopped before its first epoch
+    (run_dir / "metrics.csv").write_text(header + "1,2500,0.1,0\n2,5000,0.2,1\n")
+    assert trained(run_dir) == (2, 5000) and trained_epochs(run_dir) == 2  # where a resume's progress starts
+    (run_dir / "metrics.csv").write_text("epoch,test_success\n3,0.5\n")
+    assert trained(run_dir) == (0, 0)  # no env_steps column: unreadable, not half read
 
 
 def test_d2sr_train_refuses_a_resume_that_would_not_be_the_run_it_was(tmp_path: Path) -> None:

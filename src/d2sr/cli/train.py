@@ -45,7 +45,7 @@ from d2sr.core.config import (
 from d2sr.core.keys import Keys
 from d2sr.core.logs import setup_logging
 from d2sr.core.methods import DENSE, method, phase_name
-from d2sr.core.run_dir import CONFIG_FILE, EPISODE_LOG, read_config, read_curve
+from d2sr.core.run_dir import CONFIG_FILE, EPISODE_LOG, read_config
 from d2sr.core.shutdown import child_env, stop_on_signals, stop_with_parent
 from d2sr.core.tracking import TrackerName
 from d2sr.core.transport import LOCAL_HUB, TransportError, open_session, subscribe
@@ -242,7 +242,7 @@ def service_configs(cfg: TrainConfig, *, resuming: bool, start: int = 0) -> Serv
     # A branch's replay starts with its prefix's episodes (each keeps its recorded phase).
     prefix_logs = sorted(Path(cfg.branch_from).glob("episodes*.mcap")) if cfg.branch_from else []
     own_logs = sorted(run_dir.glob("episodes*.mcap")) if resuming else []
-    prefix_epoch = _done_so_far(Path(cfg.branch_from) / run_files.METRICS_FILE)[0] if cfg.branch_from else 0
+    prefix_epoch = run_files.trained_epochs(Path(cfg.branch_from)) if cfg.branch_from else 0
     streams = {"start": start, "seed_stream": prefix_epoch}
     learner = build(
         LearnerConfig,
@@ -375,7 +375,7 @@ def train(cfg: TrainConfig) -> int:
         return 1
     tracker = _start_tracking(cfg)
 
-    start_epoch, start_steps = _done_so_far(run_dir / "metrics.csv") if resuming else (0, 0)
+    start_epoch, start_steps = run_files.trained(run_dir) if resuming else (0, 0)
     progress = Progress(cfg, start_epoch, start_steps)
     metrics_sub = subscribe(hub, Keys(cfg.run).metrics, progress.on_metrics)
     threads = {"replay": 1, "learner": services.learner.torch_threads or 1, "actor": 1}
@@ -464,15 +464,6 @@ def _lock(run_dir: Path) -> Any:
         handle.close()
         return None
     return handle
-
-
-def _done_so_far(metrics_csv: Path) -> tuple[int, int]:
-    """(epochs, env steps) a resumed run had done, from its metrics.csv."""
-    try:
-        curve = read_curve(metrics_csv)
-    except (OSError, ValueError):
-        return 0, 0
-    return int(curve.epoch[-1]), int(curve.env_steps[-1])
 
 
 def cli(argv: list[str] | None = None) -> None:

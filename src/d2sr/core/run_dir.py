@@ -85,12 +85,19 @@ def has_epochs(metrics_csv: Path) -> bool:
         return sum(1 for line in f if line.strip()) > 1
 
 
+def trained(run_dir: Path) -> tuple[int, int]:
+    """(epochs, env steps) at the last row of the run's own metrics.csv ((0, 0) when it has none
+    or cannot be read)."""
+    try:
+        curve = read_curve(Path(run_dir) / METRICS_FILE)
+        return int(curve.epoch[-1]), int(curve.env_steps[-1])
+    except (OSError, ValueError, IndexError):
+        return 0, 0
+
+
 def trained_epochs(run_dir: Path) -> int:
     """The last epoch in the run's own metrics.csv (0 when it has none or cannot be read)."""
-    try:
-        return int(read_curve(Path(run_dir) / METRICS_FILE).epoch[-1])
-    except (OSError, ValueError, IndexError):
-        return 0
+    return trained(run_dir)[0]
 
 
 def lock_held(run_dir: Path) -> bool:

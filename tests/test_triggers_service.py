@@ -1,7 +1,7 @@
 """The triggers in real runs (`d2sr train`, FetchReach-v4): the switch comes from the plateau
 rule, a second reset follows, both show in metrics.csv and on the bus, and a kill -9 of the
 learner after the second reset plus --resume makes no third; and a warm-up after the reset
-pauses the actors, then collection resumes."""
+pauses the actors, goes on after a stop and --resume, then collection resumes."""
 
 from __future__ import annotations
 
@@ -141,55 +141,89 @@ def test_plateau_switch_then_a_second_reset_survives_kill_and_resume(tmp_path: P
 
 
 @pytest.mark.slow
-def test_the_warmup_after_the_reset_pauses_the_actors_then_collection_resumes(tmp_path: Path) -> None:
+def test_the_warmup_pauses_the_actors_goes_on_after_a_stop_then_collection_resumes(tmp_path: Path) -> None:
     """`--reset-warmup-updates U`: right after the switch's reset the replay says the actors pause
-    while any of the U updates is left, no episode but the one in flight arrives meanwhile, the
-    learner makes all U (counted apart, and in `updates`), and collection resumes."""
+    while any of the U updates is left, and no episode but the one in flight arrives meanwhile.
+    A stop in the middle of it (a session's end) and --resume give the rest: the learner
+    checkpoints what it is still owed and asks the fresh replay for it. All U are made (counted
+    apart, and in `updates`), and collection resumes."""
     settings = tmp_path / "small.toml"
     settings.write_text(SMALL)
     hub = f"tcp/127.0.0.1:{free_port()}"
     run_dir = tmp_path / "warm"
-    warmup = 1500
+    warmup = 3000
     args = ["--env", "FetchReach-v4", "--profile", "cpu", "--actors", "1", "--no-multicast", "--config", str(settings),
             "--run", "warm", "--runs-dir", str(tmp_path), "--epochs", "6", "--switch-epoch", "2",
             "--reset-warmup-updates", str(warmup)]  # fmt: skip
-    train = subprocess.Popen(
-        [str(BIN / "d2sr"), "train", *args, "--hub", hub], stdout=subprocess.PIPE, stderr=subprocess.STDOUT
-    )
-    polls: list[tuple[int, int, bool, int]] = []  # (warmup_left, inserted_episodes, inserts_paused, warmup_batches)
+
+    def start(*train_args: str) -> subprocess.Popen:
+        return subprocess.Popen(
+            [str(BIN / "d2sr"), "train", *train_args, "--hub", hub], stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+        )
+
+    # Per start: (warmup_left, inserted_episodes, inserts_paused, warmup_batches) of the replay.
+    polls: dict[str, list[tuple[int, int, bool, int]]] = {"first": [], "resumed": []}
+    train = start(*args)
     time.sleep(3)  # the hub listens once `d2sr train` is up
     session = open_session(ServiceConfig(connect=(hub,), multicast=False))
     try:
 
-        def served_and_resumed() -> bool:
+        def poll(start_name: str) -> ReplayStats | None:
             if train.poll() is not None:
-                raise AssertionError(f"d2sr train ended ({train.returncode}) before the warm-up was seen; {polls[-5:]}")
+                last = {name: seen[-5:] for name, seen in polls.items()}
+                raise AssertionError(f"d2sr train ended ({train.returncode}) too early; last polls {last}")
             try:
                 stats = codec.parse(ReplayStats, query_one(session, Keys("warm").replay_stats, timeout_s=2.0))
             except (TransportError, codec.CodecError):
-                return False
-            polls.append((stats.warmup_left, stats.inserted_episodes, stats.inserts_paused, stats.warmup_batches))
-            during = [n for left, n, _, _ in polls if left > 0]
-            return bool(during) and stats.warmup_batches == warmup and stats.inserted_episodes > during[-1] + 2
+                return None
+            polls[start_name].append(
+                (stats.warmup_left, stats.inserted_episodes, stats.inserts_paused, stats.warmup_batches)
+            )
+            return stats
 
-        wait_until(served_and_resumed, 300, "the warm-up served and collection resumed")
+        def under_way() -> bool:
+            stats = poll("first")
+            return stats is not None and stats.warmup_left > 0 and stats.warmup_batches >= 300
+
+        wait_until(under_way, 300, "the warm-up under way")
+        train.send_signal(signal.SIGTERM)
+        output = train.communicate(timeout=120)[0].decode()
+        assert train.returncode == 0 and "continue with" in output, output
+
+        train = start("--resume", str(run_dir))
+
+        def served_and_resumed() -> bool:
+            stats = poll("resumed")
+            during = [n for left, n, _, _ in polls["resumed"] if left > 0]
+            return (
+                stats is not None
+                and bool(during)
+                and stats.warmup_left == 0
+                and stats.inserted_episodes > during[-1] + 2
+            )
+
+        wait_until(served_and_resumed, 300, "the rest of the warm-up served and collection resumed")
         output = train.communicate(timeout=300)[0].decode()
         assert train.returncode == 0, output
     finally:
         train.kill()
         session.close()
 
-    warming = [(n, paused) for left, n, paused, _ in polls if left > 0]
-    assert len(warming) >= 3, polls  # the warm-up lasted long enough to be watched
-    assert all(paused for _, paused in warming)
-    assert warming[-1][0] - warming[0][0] <= 1  # the episode in hand when the pause came, nothing else
+    for name, seen in polls.items():
+        warming = [(n, paused) for left, n, paused, _ in seen if left > 0]
+        assert len(warming) >= 3, (name, seen)  # long enough to be watched, before the stop and after it
+        assert all(paused for _, paused in warming), (name, seen)
+        assert warming[-1][0] - warming[0][0] <= 1, (name, seen)  # the episode in hand when the pause came
+    log = (run_dir / "logs" / "learner.log").read_text()
+    assert f"warm-up of {warmup} updates" in log
+    (left,) = [int(line.split(": ")[-1].split()[0]) for line in log.splitlines() if "warm-up goes on after" in line]
+    assert 0 < left < warmup  # the rest, not all of it again (the rows below: the two parts make U)
+    assert max(b for _, _, _, b in polls["resumed"]) == left  # what the fresh replay granted
     table = rows(run_dir)
     (switch,) = [r for r in table if r["trigger"].startswith("switch")]
     assert switch["epoch"] == "2" and switch["warmup_updates"] == "0"
     after = table[table.index(switch) + 1 :]
-    assert after and {r["warmup_updates"] for r in after} == {str(warmup)}
-    assert int(after[0]["updates"]) - int(switch["updates"]) >= warmup  # in `updates` too
+    assert after and after[-1]["warmup_updates"] == str(warmup)  # before the stop and after it: U in all
+    assert int(after[-1]["updates"]) - int(switch["updates"]) >= warmup  # in `updates` too
     assert int(table[-1]["episodes"]) > int(after[0]["episodes"])  # collection went on
     assert {r["moved_episodes"] for r in table} == {""}  # FetchReach has no object: left out, not 0
-    log = (run_dir / "logs" / "learner.log").read_text()
-    assert f"warm-up of {warmup} updates" in log

@@ -112,13 +112,29 @@ class Learner:
         updates = self.cfg.reset_warmup_updates
         if updates <= 0:
             return ""
+        if not self._grant_warmup(updates):
+            return ", warm-up not granted"
+        log.info("warm-up: %d updates on the kept buffer, actors paused meanwhile", updates)
+        return f", warm-up of {updates} updates"
+
+    def _grant_warmup(self, updates: int) -> bool:
+        """Ask the replay for `updates` warm-up updates; owed (and checkpointed) until their
+        batches arrive. False, and nothing owed, if it does not grant them."""
         try:
             startup.request_warmup(self.session, self.keys.replay_warmup, updates)
         except TransportError as err:
             log.warning("the replay did not grant the %d warm-up updates (%s): collecting at once", updates, err)
-            return ", warm-up not granted"
-        log.info("warm-up: %d updates on the kept buffer, actors paused meanwhile", updates)
-        return f", warm-up of {updates} updates"
+            self.progress.warmup_owed = 0
+            return False
+        self.progress.warmup_owed = updates
+        return True
+
+    def _resume_warmup(self, cut_short_by: str) -> None:
+        """A warm-up that a stop or a replay restart cut short: the rest of it, asked for again
+        (a fresh replay holds no grant, and a resumed learner's replay may hold none)."""
+        owed = self.progress.warmup_owed
+        if owed > 0 and self._grant_warmup(owed):
+            log.info("warm-up goes on after %s: %d updates left, actors paused meanwhile", cut_short_by, owed)
 
     # --- the run -------------------------------------------------------------------------
 
@@ -165,6 +181,7 @@ class Learner:
         # control queryable declared before it.
         token = self.session.liveliness().declare_token(self.keys.alive("learner", process_ident()))
         try:
+            self._resume_warmup("the restart")
             self.feeder.start()
             self.publish_weights()
             log.info(
@@ -240,6 +257,8 @@ class Learner:
         metrics = self.td3.update(batch)
         self.progress.updates += 1
         self.progress.warmup_updates += int(raw.warmup)
+        if raw.warmup:
+            self.progress.warmup_owed = max(0, self.progress.warmup_owed - 1)
         self.epoch_stats.add(metrics, warmup=raw.warmup)
         if self.progress.updates % self.cfg.weights_every == 0:
             self.publish_weights()
@@ -424,6 +443,7 @@ class Learner:
             log.warning("could not set the replay's phase: %s", err)
             return
         self.feeder.expect(SPARSE, int(ack.phase_epoch))
+        self._resume_warmup("the replay's restart")
 
     # --- control -------------------------------------------------------------------------
 

@@ -69,6 +69,9 @@ class Progress:
     """Epochs finished when the current segment began (the start, the switch or the last reset)."""
     warmup_updates: int = 0
     """Updates of warm-ups after resets (counted in `updates` too)."""
+    warmup_owed: int = 0
+    """Warm-up updates granted after the last reset whose batches have not come yet: asked for
+    again should the learner resume, or the replay restart, before they do."""
     moved_at_epoch: int = -1
     """The replay's episodes that moved the object at the last epoch's end (-1: not seen yet)."""
     reached_at_epoch: int = -1

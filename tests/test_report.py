@@ -445,6 +445,26 @@ def test_one_seed_has_no_interval_over_seeds() -> None:
     assert against.probability_of_improvement == 1.0 and all(math.isnan(v) for v in against.poi_ci)
 
 
+def test_the_bootstraps_statistics_are_rliables_own() -> None:
+    """The report's IQM and probability of improvement, computed in numpy, are rliable's values
+    on every kind of input the report sees: ties (success rates in steps of 0.01, a method at the
+    floor), unequal seed counts, one seed, identical methods, and several tasks."""
+    from rliable import metrics
+
+    from d2sr.cli.comparison import interquartile_mean, probability_of_improvement
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        runs_x, runs_y, tasks = rng.integers(1, 8), rng.integers(1, 8), rng.integers(1, 4)
+        x = rng.integers(0, 5, (runs_x, tasks)) / 4  # few distinct values: many ties
+        y = rng.integers(0, 5, (runs_y, tasks)) / 4
+        assert interquartile_mean(x) == pytest.approx(metrics.aggregate_iqm(x), abs=1e-12)
+        assert probability_of_improvement(x, y) == pytest.approx(metrics.probability_of_improvement(x, y), abs=1e-12)
+        assert probability_of_improvement(x, x) == 0.5 == metrics.probability_of_improvement(x, x)
+    floor, learned = np.array([[0.05], [0.05], [0.05]]), np.array([[0.99], [0.95], [0.98]])
+    assert probability_of_improvement(learned, floor) == 1.0 and probability_of_improvement(floor, learned) == 0.0
+
+
 def _first_recovered(success: list[float], after_row: int, threshold: float = 0.5) -> int | None:
     """The test's own search: the first row whose five-epoch trailing mean, of epochs past the
     switch only, is >= threshold."""

@@ -25,7 +25,7 @@ import numpy as np
 
 BOOTSTRAP_REPS = 2_000
 """Bootstrap resamples (rliable's default for the probability of improvement): with 3 to 5 seeds
-a method has at most 126 distinct resamples, and arch's bootstrap costs about 3 ms a resample."""
+a method has at most 126 distinct resamples."""
 CONFIDENCE = 0.95
 MOVING_MEAN_EPOCHS = 5
 SEED = 0
@@ -75,6 +75,26 @@ def _scores(values: Sequence[float]) -> np.ndarray:
     return np.asarray(values, dtype=float).reshape(-1, 1)
 
 
+# rliable's own metrics, in numpy: theirs go through scipy (trim_mean, mannwhitneyu), whose
+# per-call argument checks cost about 3 ms, 2,000 times a bootstrap and several bootstraps a
+# report (30 s). rliable's bootstrap draws the resamples either way; the test holds the two equal.
+
+
+def interquartile_mean(scores: np.ndarray) -> float:
+    """rliable's `aggregate_iqm`: the 25 % trimmed mean over all runs and tasks."""
+    flat = np.sort(scores, axis=None)
+    cut = int(0.25 * flat.size)
+    return float(flat[cut : flat.size - cut].mean())
+
+
+def probability_of_improvement(scores_x: np.ndarray, scores_y: np.ndarray) -> float:
+    """rliable's `probability_of_improvement`: P(X > Y) + P(X = Y) / 2 over every pair of runs
+    (Mann-Whitney's U over n_x * n_y), averaged over tasks."""
+    x, y = scores_x[:, None, :], scores_y[None, :, :]
+    per_task = np.mean((x > y) + 0.5 * (x == y), axis=(0, 1))
+    return float(per_task.mean())
+
+
 def _interval(array: np.ndarray) -> tuple[float, float]:
     low, high = np.asarray(array, dtype=float).reshape(2, -1)[:, 0]
     return float(low), float(high)
@@ -87,7 +107,7 @@ def method_scores(groups: dict[str, Sequence[float]]) -> list[MethodScores]:
     from rliable import metrics
 
     def aggregates(scores: np.ndarray) -> np.ndarray:
-        return np.array([metrics.aggregate_mean(scores), metrics.aggregate_iqm(scores)])
+        return np.array([metrics.aggregate_mean(scores), interquartile_mean(scores)])
 
     data = {name: _scores(values) for name, values in groups.items() if len(values) > 0}
     with _quiet_bootstrap():
@@ -134,14 +154,13 @@ def permutation_p(x: Sequence[float], y: Sequence[float]) -> float:
 def versus(x_name: str, x: Sequence[float], y_name: str, y: Sequence[float]) -> Versus:
     """x against y; NaN where a statistic is undefined (fewer than two seeds, or no spread)."""
     from rliable import library as rly
-    from rliable import metrics
     from scipy import stats
 
     xs, ys = np.asarray(x, float), np.asarray(y, float)
     with _quiet_bootstrap():
         point, interval = rly.get_interval_estimates(
             {"poi": (_scores(xs), _scores(ys))},
-            metrics.probability_of_improvement,
+            probability_of_improvement,
             reps=BOOTSTRAP_REPS,
             confidence_interval_size=CONFIDENCE,
             random_state=np.random.RandomState(SEED),

@@ -14,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -99,9 +100,10 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
     def override_tables(self) -> dict[str, dict[str, Any]]:
         return self.parse(*self.overrides)
 
-    def parse(self, *items: str) -> dict[str, dict[str, Any]]:
-        """`TABLE.KEY=VALUE` items as typed tables of this command's and the services' settings."""
-        return parse_overrides(items, {"train": type(self), **SERVICE_CLASSES})
+    def parse(self, *items: str, flag: str = "--set") -> dict[str, dict[str, Any]]:
+        """`TABLE.KEY=VALUE` items as typed tables of this command's and the services' settings
+        (errors name `flag`, the option that gave them)."""
+        return parse_overrides(items, {"train": type(self), **SERVICE_CLASSES}, flag)
 
     def validate(self) -> None:
         super().validate()
@@ -204,13 +206,17 @@ TRAIN_FLAGS = {
 """Service settings that `d2sr train` gives from a flag of another name."""
 
 
-def service_configs(cfg: TrainConfig, *, resuming: bool, start: int = 0) -> Services:
+def service_configs(cfg: TrainConfig, *, resuming: bool, start: int = 0, sweep_point: Sequence[str] = ()) -> Services:
     """The three services' configs: profile, config file and --set overrides, then this
     command's settings, validated. `start`: how many times the run was started before (the
-    streams of d2sr.core.seeding). ConfigError for an override of a setting this command gives
-    (it would be lost) and for any bad setting, naming it."""
+    streams of d2sr.core.seeding). `sweep_point`: an experiment's --sweep settings over --set.
+    ConfigError for an override of a setting this command gives (it would be lost) and for any
+    bad setting, naming it and the option that gave it."""
     run_dir = cfg.run_dir
     overrides = cfg.override_tables()
+    swept = cfg.parse(*sweep_point, flag="--sweep")
+    for table, values in swept.items():
+        overrides.setdefault(table, {}).update(values)
     common: dict[str, Any] = {
         "run": cfg.run,
         "connect": (cfg.hub,),
@@ -227,8 +233,9 @@ def service_configs(cfg: TrainConfig, *, resuming: bool, start: int = 0) -> Serv
         section = cls.section
         lost = sorted(overrides.get(section, {}).keys() & (common.keys() | own.keys()))
         if lost:
+            flag = "--sweep" if lost[0] in swept.get(section, {}) else "--set"
             raise ConfigError(
-                f"--set {section}.{lost[0]}: d2sr train gives it; {_given_by_train(cfg, section, lost[0])}"
+                f"{flag} {section}.{lost[0]}: d2sr train gives it; {_given_by_train(cfg, section, lost[0])}"
             )
         built = dataclasses.replace(
             resolve(cls, profile=cfg.profile, config_file=cfg.config, overrides=overrides), **common, **own, config=None

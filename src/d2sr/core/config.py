@@ -600,26 +600,28 @@ NOT_OVERRIDABLE = ("config", "profile", "overrides")
 override does not override overrides."""
 
 
-def parse_overrides(items: Sequence[str], classes: Mapping[str, type]) -> dict[str, dict[str, Any]]:
+def parse_overrides(
+    items: Sequence[str], classes: Mapping[str, type], flag: str = "--set"
+) -> dict[str, dict[str, Any]]:
     """`TABLE.KEY=VALUE` items as typed tables, each value read as its setting's type (a list
     as `[a, b]` or `a,b`; `null` for none). `classes`: each table's config class. ConfigError
-    naming the item for a malformed one, an unknown table or key, or a bad value."""
+    naming `flag` and the item for a malformed one, an unknown table or key, or a bad value."""
     tables: dict[str, dict[str, Any]] = {}
     for item in items:
         key, sep, text = item.partition("=")
         table, dot, name = key.strip().partition(".")
         name = name.replace("-", "_")
         if not sep or not dot or not table or not name:
-            raise ConfigError(f"--set {item!r}: expected TABLE.KEY=VALUE, e.g. learner.batch_size=512")
+            raise ConfigError(f"{flag} {item!r}: expected TABLE.KEY=VALUE, e.g. learner.batch_size=512")
         if table not in classes:
-            raise ConfigError(f"--set {item!r}: unknown table {table!r}; expected one of {list(classes)}")
+            raise ConfigError(f"{flag} {item!r}: unknown table {table!r}; expected one of {list(classes)}")
         hints = get_type_hints(classes[table])
         known = sorted(f.name for f in dataclasses.fields(classes[table]) if f.name not in NOT_OVERRIDABLE)
         if name not in known:
-            raise ConfigError(f"--set {item!r}: unknown {table} setting {name!r}; known: {', '.join(known)}")
+            raise ConfigError(f"{flag} {item!r}: unknown {table} setting {name!r}; known: {', '.join(known)}")
         if name in tables.get(table, {}):
-            raise ConfigError(f"--set {item!r}: {table}.{name} is given twice")
-        where = f"--set {table}.{name}"
+            raise ConfigError(f"{flag} {item!r}: {table}.{name} is given twice")
+        where = f"{flag} {table}.{name}"
         tables.setdefault(table, {})[name] = _convert(_from_text(text.strip(), hints[name], where), hints[name], where)
     return tables
 

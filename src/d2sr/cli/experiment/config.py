@@ -125,7 +125,7 @@ class ExperimentConfig(TrainConfig):
             if table == "train" and name.replace("-", "_") in PLANNED:
                 raise ConfigError(f"--sweep {item!r}: the plan itself sets {name} (its variants, seeds and switch)")
             settings = [f"{key}={value}" for value in values]
-            typed = [next(iter(t.values())) for s in settings for t in self.parse(s).values()]
+            typed = [next(iter(t.values())) for s in settings for t in self.parse(s, flag="--sweep").values()]
             if len({repr(v) for v in typed}) < len(typed):
                 raise ConfigError(f"--sweep {item!r}: a value is given twice")
             swept.add(key)
@@ -158,11 +158,7 @@ class ExperimentConfig(TrainConfig):
                 raise ConfigError(f"{flag}: the experiment {what} from its plan (see --dry-run); leave it out")
         super().validate()  # the services without a sweep
         for point in self.grid() if self.sweep else ():  # and at every grid point of one
-            try:
-                service_configs(dataclasses.replace(self, overrides=(*self.overrides, *point)), resuming=False)
-            except ConfigError as err:
-                swept = next((i.partition("=")[0] for i in point if f"--set {i.partition('=')[0]}" in str(err)), None)
-                raise (ConfigError(str(err).replace("--set", "--sweep", 1)) if swept else err) from None
+            service_configs(self, resuming=False, sweep_point=point)
         labels = [v.label for v in EXPERIMENTS[self.experiment].variants]
         unknown = [v for v in self.variants if v not in labels]
         if unknown:

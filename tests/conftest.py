@@ -8,6 +8,7 @@ them reach each other directly.
 
 from __future__ import annotations
 
+import os
 import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -18,12 +19,19 @@ import zenoh
 from support import ServiceProcess, free_port, stop_all
 
 from d2sr.core.config import ServiceConfig
+from d2sr.core.shutdown import PARENT_ENV
 from d2sr.core.transport import open_session
 
 # The tests' own torch work is tiny: a second intra-op thread only spins against the service
 # processes and whatever else runs on a small machine (400 Adam steps of a 32-unit net: 0.5 s
 # on one thread, 30 s on two on a busy 2-core machine). Service processes choose their own.
 torch.set_num_threads(1)
+
+# Every process a test starts watches this one (`stop_with_parent`): should pytest die (kill -9,
+# a CI timeout) its services, trainings and experiments stop instead of training on as orphans
+# beside the next run. Processes are started from pytest's main thread only: PR_SET_PDEATHSIG
+# fires when the thread that started a child ends, not the process.
+os.environ[PARENT_ENV] = str(os.getpid())
 
 
 @pytest.fixture

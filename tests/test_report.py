@@ -445,6 +445,23 @@ def test_one_seed_has_no_interval_over_seeds() -> None:
     assert against.probability_of_improvement == 1.0 and all(math.isnan(v) for v in against.poi_ci)
 
 
+def test_the_intervals_are_the_same_at_every_regeneration_and_leave_numpys_state_alone() -> None:
+    """rliable's bootstrap draws its resamples from numpy's global generator (the random_state it
+    takes is not used for them): the report seeds that generator for its bootstraps, so five seeds
+    a side, whose intervals depend on the draws, print the same intervals from any state."""
+    from d2sr.cli.comparison import method_scores, versus
+
+    groups = {"D2SR": [0.95, 0.98, 0.99, 0.97, 0.90], "Sparse": [0.19, 0.07, 0.96, 0.05, 0.21]}  # overlapping
+    results = []
+    for state in (1, 2):
+        np.random.seed(state)  # whatever ran before the report in this process
+        results.append((method_scores(groups), versus("D2SR", groups["D2SR"], "Sparse", groups["Sparse"])))
+        assert np.random.random() == np.random.RandomState(state).random()  # the caller's stream goes on
+    assert results[0] == results[1]
+    (d2sr, _), against = results[0]
+    assert d2sr.iqm_ci[0] < d2sr.iqm < d2sr.iqm_ci[1] and against.poi_ci[0] < against.poi_ci[1]
+
+
 def test_the_bootstraps_statistics_are_rliables_own() -> None:
     """The report's IQM and probability of improvement, computed in numpy, are rliable's values
     on every kind of input the report sees: ties (success rates in steps of 0.01, a method at the

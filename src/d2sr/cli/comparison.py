@@ -29,7 +29,7 @@ a method has at most 126 distinct resamples."""
 CONFIDENCE = 0.95
 MOVING_MEAN_EPOCHS = 5
 SEED = 0
-"""The bootstrap's random state: a report regenerated from the same files prints the same intervals."""
+"""The bootstrap's seed: a report regenerated from the same files prints the same intervals."""
 
 
 @dataclass(frozen=True)
@@ -63,11 +63,16 @@ class Versus:
 
 
 @contextlib.contextmanager
-def _quiet_bootstrap() -> Iterator[None]:
-    """rliable hands arch a RandomState, which arch now warns about on every call."""
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+def _seeded_bootstrap() -> Iterator[None]:
+    """numpy's global generator seeded with SEED for the bootstrap, the caller's state restored
+    after: rliable's StratifiedBootstrap draws its resamples with `np.random.choice`, not from the
+    `random_state` it takes (rliable 1.2), so only this makes the intervals reproducible."""
+    saved = np.random.get_state()
+    np.random.seed(SEED)
+    try:
         yield
+    finally:
+        np.random.set_state(saved)
 
 
 def _scores(values: Sequence[float]) -> np.ndarray:
@@ -110,13 +115,12 @@ def method_scores(groups: dict[str, Sequence[float]]) -> list[MethodScores]:
         return np.array([metrics.aggregate_mean(scores), interquartile_mean(scores)])
 
     data = {name: _scores(values) for name, values in groups.items() if len(values) > 0}
-    with _quiet_bootstrap():
+    with _seeded_bootstrap():
         points, intervals = rly.get_interval_estimates(
             data,
             aggregates,
             reps=BOOTSTRAP_REPS,
             confidence_interval_size=CONFIDENCE,
-            random_state=np.random.RandomState(SEED),
         )
     out = []
     for name in data:
@@ -157,13 +161,12 @@ def versus(x_name: str, x: Sequence[float], y_name: str, y: Sequence[float]) -> 
     from scipy import stats
 
     xs, ys = np.asarray(x, float), np.asarray(y, float)
-    with _quiet_bootstrap():
+    with _seeded_bootstrap():
         point, interval = rly.get_interval_estimates(
             {"poi": (_scores(xs), _scores(ys))},
             probability_of_improvement,
             reps=BOOTSTRAP_REPS,
             confidence_interval_size=CONFIDENCE,
-            random_state=np.random.RandomState(SEED),
         )
     nan2 = (math.nan, math.nan)
     welch_p, difference_ci = math.nan, nan2

@@ -14,15 +14,10 @@ from collections import defaultdict
 from dataclasses import dataclass
 from functools import reduce
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-import matplotlib
-
-matplotlib.use("Agg")  # files only, no display
-import matplotlib.pyplot as plt
 import numpy as np
 import tyro
-from matplotlib.figure import Figure
 
 from d2sr.core.config import ConfigError, parse_command
 from d2sr.core.methods import METHODS
@@ -35,6 +30,9 @@ from d2sr.core.run_dir import (
     read_curve,
     read_run_curve,
 )
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 log = logging.getLogger("d2sr.plot")
 
@@ -86,7 +84,6 @@ def _save(fig: Figure, out: Path) -> None:
     out = Path(out)
     tmp = out.with_name(f".{out.stem}.tmp.png")
     fig.savefig(tmp, format="png")
-    plt.close(fig)
     tmp.replace(out)
 
 
@@ -103,13 +100,16 @@ def _switch_at(curve: Curve, x: XAxis) -> float | None:
 
 def _figure(width: float, height: float, quality: bool) -> tuple[Figure, Any, Any]:
     """The success axes, and below them, sharing x, the sample-quality axes when there are
-    indicators to draw (None otherwise: runs recorded before them keep their one panel)."""
+    indicators to draw (None otherwise: runs recorded before them keep their one panel).
+    A bare Figure renders to files with Agg, without pyplot: nothing global to close, and
+    commands that only plan or read runs skip pyplot's import (about 1.3 s of CPU)."""
+    from matplotlib.figure import Figure
+
     if not quality:
-        fig, ax = plt.subplots(figsize=(width, height), dpi=110)
-        return fig, ax, None
-    fig, (ax, qax) = plt.subplots(
-        2, 1, figsize=(width, height * 1.45), dpi=110, sharex=True, gridspec_kw={"height_ratios": (2, 1)}
-    )
+        fig = Figure(figsize=(width, height), dpi=110)
+        return fig, fig.subplots(), None
+    fig = Figure(figsize=(width, height * 1.45), dpi=110)
+    ax, qax = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": (2, 1)})
     return fig, ax, qax
 
 

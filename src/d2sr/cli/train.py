@@ -321,13 +321,18 @@ class Progress:
                 f"steps {m.env_steps:,} ({rate:,.0f}/s) success {success} phase {phase_name(m.phase)}", refresh=True
             )
             self.last = m
-        try:
-            plot_run(self.cfg.run_dir, self.cfg.run_dir / "curve.png", title=f"{self.cfg.run}: {self.cfg.method}")
-        except (OSError, ValueError) as err:
-            log.warning("could not draw curve.png: %s", err)
+        draw_curve(self.cfg)
 
     def close(self) -> None:
         self.bar.close()
+
+
+def draw_curve(cfg: TrainConfig) -> None:
+    """curve.png of the run from its metrics.csv; a failure is a warning, training goes on."""
+    try:
+        plot_run(cfg.run_dir, cfg.run_dir / "curve.png", title=f"{cfg.run}: {cfg.method}")
+    except (OSError, ValueError) as err:
+        log.warning("could not draw curve.png: %s", err)
 
 
 def _start(module: str, config_path: Path, threads: int, log_path: Path) -> subprocess.Popen:
@@ -424,10 +429,7 @@ def train(cfg: TrainConfig) -> int:
         metrics_sub.undeclare()
         hub.close()
         progress.close()
-    try:
-        plot_run(run_dir, run_dir / "curve.png", title=f"{cfg.run}: {cfg.method}")
-    except (OSError, ValueError) as err:
-        log.warning("could not draw curve.png: %s", err)
+    draw_curve(cfg)
     if tracker is not None:
         _track(tracker.finish)
     last = progress.last

@@ -146,12 +146,15 @@ def test_switch_is_acknowledged_changes_the_replay_phase_and_survives_resume(
 
     assert learner.terminate() == 0
     assert (out / "checkpoint.pt").is_file()
+    cut_short = out / f".checkpoint.pt.tmp-{learner.pid}"  # as a kill -9 mid-write would leave it
+    cut_short.write_bytes(b"half a checkpoint")
     # A fresh replay comes back dense; the resumed learner tells it the run's phase again.
     assert replay.terminate() == 0
     replay = start_replay(service, run_name, connect_args, hub=hub)
     assert replay_stats(hub, run_name).phase == DENSE
     resumed = start_learner(service, run_name, connect_args, out, "--switch-epoch", "0", "--resume", hub=hub)
     assert "(resumed)" in resumed.log()
+    assert not cut_short.exists() and f"removed {cut_short.name}" in resumed.log()
     assert replay_stats(hub, run_name).phase == SPARSE
     status = control(hub, run_name, "status")
     assert status.ok and status.switched and status.phase == SPARSE and status.reset_done

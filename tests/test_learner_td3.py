@@ -4,6 +4,7 @@ policy delay, polyak, losses), the reset, the switch, batch decoding, counters, 
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -481,6 +482,22 @@ def test_td3_state_dict_roundtrip_and_atomic_checkpoint(tmp_path: Path) -> None:
     first = torch.rand(3)
     checkpoint.set_rng_state(state["rng"])
     assert torch.equal(first, torch.rand(3))
+
+
+def test_a_checkpoint_write_cut_short_leaves_a_file_the_next_learner_removes(tmp_path: Path) -> None:
+    path = checkpoint.path_in(tmp_path)
+    checkpoint.save(path, {"rng": checkpoint.rng_state()})
+    killed = tmp_path / f".{path.name}.tmp-4194305"  # a learner killed between open and rename
+    killed.write_bytes(b"half a checkpoint")
+    mine = tmp_path / f".{path.name}.tmp-{os.getpid()}"  # this process's own write in progress
+    mine.write_bytes(b"")
+    others = [tmp_path / "episodes.mcap", tmp_path / ".metrics.csv.tmp-4194305"]
+    for other in others:
+        other.write_bytes(b"x")
+    assert checkpoint.remove_leftovers(tmp_path) == [killed]
+    assert not killed.exists() and mine.exists() and all(p.exists() for p in others)
+    assert checkpoint.load(path)["rng"]  # the checkpoint itself untouched
+    assert checkpoint.remove_leftovers(tmp_path) == []
 
 
 def test_missing_or_foreign_checkpoint_is_a_clear_error(tmp_path: Path) -> None:

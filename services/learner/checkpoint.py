@@ -40,6 +40,17 @@ def save(path: Path, state: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
+def remove_leftovers(run_dir: Path) -> list[Path]:
+    """Delete the temporary files of checkpoint writes that another process began and never
+    renamed (it was killed mid-`save`: a session's end, kill -9), each up to a checkpoint's size.
+    Only for the run's one learner, once it knows it is that (`Rivals`). Returns them."""
+    own = f".{FILENAME}.tmp-{os.getpid()}"
+    stale = [p for p in Path(run_dir).glob(f".{FILENAME}.tmp-*") if p.name != own]
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale
+
+
 def load(path: Path) -> dict[str, Any]:
     """A learner checkpoint's state; CheckpointError naming the file for a missing, corrupt or
     foreign one (`d2sr train --resume`, `--branch-from` and `d2sr evaluate` all read it here)."""

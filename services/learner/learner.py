@@ -162,6 +162,8 @@ class Learner:
             rivals.close()
 
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        if leftovers := checkpoint.remove_leftovers(self.run_dir):
+            log.info("removed %s, left by a checkpoint write cut short", ", ".join(p.name for p in leftovers))
         if branch:
             startup.record_branch(cfg, stats, self.progress, self.td3, self.obs_norm, self.goal_norm)
         self.reporter = Reporter(cfg, self.session, self.keys.metrics, fresh=state is None or branch)

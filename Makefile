@@ -23,7 +23,7 @@ test: $(STAMP)  ## lint, format check and the whole test suite
 	$(PY) -m ruff format --check .
 	$(PY) -m pytest -m "not bench" --durations=25 $(ARGS)  # the slowest tests named: where CI's time goes
 
-test-fast: $(STAMP)  ## lint, format check and the tests not marked slow (training runs, faults, load, deploy): < 3 min on 2 cores
+test-fast: $(STAMP)  ## lint, format check and the tests not marked slow (training runs, faults, load, deploy): ~260 s of CPU
 	$(PY) -m ruff check .
 	$(PY) -m ruff format --check .
 	$(PY) -m pytest -m "not slow and not bench" $(ARGS)

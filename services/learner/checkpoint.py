@@ -32,7 +32,7 @@ def save(path: Path, state: dict[str, Any]) -> None:
     crash leaves either the old or the new checkpoint, never half of one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = _temporary(path, os.getpid())
     with open(tmp, "wb") as f:
         torch.save({"format": FORMAT, **state}, f)
         f.flush()
@@ -40,12 +40,18 @@ def save(path: Path, state: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
+def _temporary(path: Path, pid: int | str) -> Path:
+    """Where process `pid` writes `path` before renaming it (`save`; "*" for any process's)."""
+    return path.with_name(f".{path.name}.tmp-{pid}")
+
+
 def remove_leftovers(run_dir: Path) -> list[Path]:
     """Delete the temporary files of checkpoint writes that another process began and never
     renamed (it was killed mid-`save`: a session's end, kill -9), each up to a checkpoint's size.
     Only for the run's one learner, once it knows it is that (`Rivals`). Returns them."""
-    own = f".{FILENAME}.tmp-{os.getpid()}"
-    stale = [p for p in Path(run_dir).glob(f".{FILENAME}.tmp-*") if p.name != own]
+    path = path_in(run_dir)
+    own = _temporary(path, os.getpid())
+    stale = [p for p in path.parent.glob(_temporary(path, "*").name) if p != own]
     for path in stale:
         path.unlink(missing_ok=True)
     return stale

@@ -17,7 +17,7 @@ import pytest
 import zenoh
 from support import ServiceProcess, control, random_episode, replay_stats, wait_for_queryable, wait_until
 
-from d2sr.core import codec
+from d2sr.core import atomic_file, codec
 from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE, SPARSE
@@ -146,7 +146,7 @@ def test_switch_is_acknowledged_changes_the_replay_phase_and_survives_resume(
 
     assert learner.terminate() == 0
     assert (out / "checkpoint.pt").is_file()
-    cut_short = out / f".checkpoint.pt.tmp-{learner.pid}"  # as a kill -9 mid-write would leave it
+    cut_short = atomic_file.temporary_path(out / "checkpoint.pt", learner.pid)  # as a kill -9 mid-write leaves it
     cut_short.write_bytes(b"half a checkpoint")
     # A fresh replay comes back dense; the resumed learner tells it the run's phase again.
     assert replay.terminate() == 0

@@ -4,7 +4,6 @@ policy delay, polyak, losses), the reset, the switch, batch decoding, counters, 
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +12,7 @@ import torch
 from support import random_batch, time_update
 from torch import nn
 
-from d2sr.core import codec
+from d2sr.core import atomic_file, codec
 from d2sr.core.config import LearnerConfig, to_dict
 from d2sr.core.envs import env_spec
 from d2sr.core.methods import DENSE, SPARSE, method
@@ -487,11 +486,11 @@ def test_td3_state_dict_roundtrip_and_atomic_checkpoint(tmp_path: Path) -> None:
 def test_a_checkpoint_write_cut_short_leaves_a_file_the_next_learner_removes(tmp_path: Path) -> None:
     path = checkpoint.path_in(tmp_path)
     checkpoint.save(path, {"rng": checkpoint.rng_state()})
-    killed = tmp_path / f".{path.name}.tmp-4194305"  # a learner killed between open and rename
+    killed = atomic_file.temporary_path(path, 4194305)  # a learner killed between open and rename
     killed.write_bytes(b"half a checkpoint")
-    mine = tmp_path / f".{path.name}.tmp-{os.getpid()}"  # this process's own write in progress
+    mine = atomic_file.temporary_path(path)  # this process's own write in progress
     mine.write_bytes(b"")
-    others = [tmp_path / "episodes.mcap", tmp_path / ".metrics.csv.tmp-4194305"]
+    others = [tmp_path / "episodes.mcap", atomic_file.temporary_path(tmp_path / "branch.json", 4194305)]
     for other in others:
         other.write_bytes(b"x")
     assert checkpoint.remove_leftovers(tmp_path) == [killed]

@@ -22,6 +22,7 @@ import zenoh
 from support import REPO, SMALL_RUN, ServiceProcess, control, proc_stats, replay_stats, wait_until
 
 from d2sr.actor.worker import worker_streams
+from d2sr.core import atomic_file
 from d2sr.core import run_dir as run_files
 from d2sr.core.codec import parse
 from d2sr.core.config import ActorConfig, ConfigError
@@ -327,3 +328,20 @@ def test_a_run_config_records_the_commit_and_versions_of_each_start(tmp_path: Pa
         "unknown",
     ]
     assert time.strptime(record["started"], "%Y-%m-%dT%H:%M:%S%z")
+
+
+def test_a_file_replaced_atomically_is_old_or_new_never_half_and_a_failed_write_leaves_nothing(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "evaluation.json"
+    path.write_text("old")
+    with pytest.raises(OSError, match="disk full"), atomic_file.replacing(path) as tmp:
+        tmp.write_text("half of the n")
+        assert path.read_text() == "old"  # a report reading meanwhile finds the old file
+        raise OSError("disk full")
+    assert path.read_text() == "old" and list(tmp_path.iterdir()) == [path]
+    atomic_file.write_text(path, "new")
+    with atomic_file.replacing(tmp_path / "policy.pt", fsync=True) as tmp:
+        tmp.write_bytes(b"weights")
+    assert path.read_text() == "new" and (tmp_path / "policy.pt").read_bytes() == b"weights"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["evaluation.json", "policy.pt"]

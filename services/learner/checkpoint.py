@@ -7,13 +7,14 @@ optimizers, normalisers, counters, phase, the switched flag and the RNG states.
 from __future__ import annotations
 
 import hashlib
-import os
 import random
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from d2sr.core import atomic_file
 
 FILENAME = "checkpoint.pt"
 FORMAT = 1
@@ -28,33 +29,19 @@ def path_in(run_dir: Path) -> Path:
 
 
 def save(path: Path, state: dict[str, Any]) -> None:
-    """Write `state` to a temporary file beside `path`, fsync it, then rename over `path`, so a
-    crash leaves either the old or the new checkpoint, never half of one."""
+    """Write `state` beside `path`, fsync it, then rename it over `path`, so a crash leaves either
+    the old or the new checkpoint, never half of one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _temporary(path, os.getpid())
-    with open(tmp, "wb") as f:
-        torch.save({"format": FORMAT, **state}, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _temporary(path: Path, pid: int | str) -> Path:
-    """Where process `pid` writes `path` before renaming it (`save`; "*" for any process's)."""
-    return path.with_name(f".{path.name}.tmp-{pid}")
+    with atomic_file.replacing(path, fsync=True) as tmp:
+        torch.save({"format": FORMAT, **state}, tmp)
 
 
 def remove_leftovers(run_dir: Path) -> list[Path]:
     """Delete the temporary files of checkpoint writes that another process began and never
-    renamed (it was killed mid-`save`: a session's end, kill -9), each up to a checkpoint's size.
-    Only for the run's one learner, once it knows it is that (`Rivals`). Returns them."""
-    path = path_in(run_dir)
-    own = _temporary(path, os.getpid())
-    stale = [p for p in path.parent.glob(_temporary(path, "*").name) if p != own]
-    for path in stale:
-        path.unlink(missing_ok=True)
-    return stale
+    renamed (it was killed mid-`save`), each up to a checkpoint's size. Only for the run's one
+    learner, once it knows it is that (`Rivals`). Returns them."""
+    return atomic_file.remove_leftovers(path_in(run_dir))
 
 
 def load(path: Path) -> dict[str, Any]:
@@ -96,10 +83,7 @@ def set_rng_state(state: dict[str, Any]) -> None:
 def write_version(run_dir: Path, version: int) -> None:
     """The highest weights version ever published, kept beside the checkpoint so a run killed
     between checkpoints still resumes with versions above everything the actors have seen."""
-    path = Path(run_dir) / "weights_version"
-    tmp = path.with_name(f".weights_version.tmp-{os.getpid()}")
-    tmp.write_text(f"{version}\n")
-    os.replace(tmp, path)
+    atomic_file.write_text(Path(run_dir) / "weights_version", f"{version}\n")
 
 
 def read_version(run_dir: Path) -> int:

@@ -34,8 +34,8 @@ import gymnasium as gym
 import numpy as np
 import tyro
 
+from d2sr.core import atomic_file, tracking
 from d2sr.core import run_dir as run_files
-from d2sr.core import tracking
 from d2sr.core.config import ConfigError, EnvId, LogLevel, parse_command
 from d2sr.core.envs import ENVS, EnvSpec
 from d2sr.core.logs import setup_logging
@@ -422,12 +422,11 @@ def write_video(path: Path, frames: list[np.ndarray]) -> None:
     """Frames into a looping GIF or an H.264 (yuv420p) MP4, both of which browsers play."""
     import imageio.v3 as iio
 
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
-    if path.suffix.lower() == ".gif":
-        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=1000 / VIDEO_FPS, loop=0)
-    else:
-        iio.imwrite(tmp, np.stack(frames), extension=".mp4", fps=VIDEO_FPS, codec="libx264", pixelformat="yuv420p")
-    os.replace(tmp, path)
+    with atomic_file.replacing(path) as tmp:
+        if path.suffix.lower() == ".gif":
+            iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=1000 / VIDEO_FPS, loop=0)
+        else:
+            iio.imwrite(tmp, np.stack(frames), extension=".mp4", fps=VIDEO_FPS, codec="libx264", pixelformat="yuv420p")
 
 
 def evaluate_policy(cfg: EvaluateConfig, loaded: Loaded, env: gym.Env) -> dict[str, Any]:

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from d2sr.core import atomic_file
 from d2sr.core.config import RECORDS, SECTIONS, ConfigError, read_file
 
 CONFIG_FILE = "config.yaml"
@@ -167,7 +168,7 @@ def write_config(run_dir: Path, tables: dict[str, dict[str, Any]], records: list
         raise ValueError(f"not settings tables: {unknown}")
     path = Path(run_dir) / CONFIG_FILE
     data: dict[str, Any] = {**tables, RECORDS[0]: records}
-    _write_atomically(path, yaml.safe_dump(data, sort_keys=False))
+    atomic_file.write_text(path, yaml.safe_dump(data, sort_keys=False))
     return path
 
 
@@ -188,14 +189,8 @@ def read_json(path: Path) -> dict[str, Any] | None:
 
 def write_json(path: Path, data: dict[str, Any]) -> Path:
     """branch.json or evaluation.json, atomically: a report may read it meanwhile."""
-    _write_atomically(Path(path), json.dumps(data, indent=2) + "\n")
+    atomic_file.write_text(Path(path), json.dumps(data, indent=2) + "\n")
     return Path(path)
-
-
-def _write_atomically(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 # --- metrics.csv, joined to a branch's prefix ---------------------------------------------------

@@ -13,7 +13,6 @@ actor.obs_noise), so that policy.pt alone reproduces the checkpoint's evaluation
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,6 +21,7 @@ import numpy as np
 import torch
 import yaml
 
+from d2sr.core import atomic_file
 from d2sr.core.envs import ENVS
 from d2sr.core.networks import expected_shapes
 from d2sr.core.normalizer import Normalizer
@@ -172,18 +172,9 @@ def run_obs_noise(run_dir: Path) -> float:
 
 
 def write_policy(path: Path, policy: ShippedPolicy) -> None:
-    """Write policy.pt atomically: a temporary file beside it, fsynced, renamed over it."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(policy.to_dict(), f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    """Write policy.pt atomically: beside it, fsynced, renamed over it."""
+    with atomic_file.replacing(Path(path), fsync=True) as tmp:
+        torch.save(policy.to_dict(), tmp)
 
 
 def from_run(run_dir: Path) -> ShippedPolicy:

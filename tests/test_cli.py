@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from d2sr.cli.main import COMMANDS
+
 BIN = Path(sys.executable).parent
 
 
@@ -22,13 +24,24 @@ def test_every_console_script_answers_help(script: str) -> None:
     assert "usage" in result.stdout.lower()
 
 
-@pytest.mark.parametrize(
-    "command", ["train", "switch", "status", "inspect", "replay-log", "experiment", "plot", "router"]
-)
-def test_every_d2sr_command_answers_help_with_examples(command: str) -> None:
-    result = run(str(BIN / "d2sr"), command, "--help")
+# Run `d2sr COMMAND --help` in a fresh interpreter, then name the heavy modules it imported.
+HELP_AND_IMPORTS = """
+import sys
+from d2sr.cli.main import cli
+try:
+    cli([sys.argv[1], "--help"])
+finally:
+    print(*sorted(m for m in ("torch", "mujoco", "matplotlib", "gymnasium_robotics") if m in sys.modules), file=sys.stderr)
+"""
+
+
+@pytest.mark.parametrize("command", list(COMMANDS))
+def test_every_d2sr_command_answers_help_with_examples_before_loading_torch_or_mujoco(command: str) -> None:
+    # A --help or a bad argument answers in a blink: torch alone takes seconds of CPU to import.
+    result = run(sys.executable, "-c", HELP_AND_IMPORTS, command)
     assert result.returncode == 0, result.stderr
     assert "Examples" in result.stdout
+    assert result.stderr.strip() == "", f"d2sr {command} --help imported {result.stderr.strip()}"
 
 
 def test_unknown_command_and_bad_arguments_fail_before_anything_starts(tmp_path: Path) -> None:

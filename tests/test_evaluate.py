@@ -26,7 +26,8 @@ from support import fake_run, free_port
 
 from d2sr.cli.evaluate import VIDEO_FPS, cli, episode_seeds, wilson_interval, write_video
 from d2sr.core.envs import ENVS
-from d2sr.core.shipped_policy import POLICY_FILE, ShippedPolicyError, load_policy, save_policy
+from d2sr.core.run_dir import POLICY_FILE
+from d2sr.core.shipped_policy import ShippedPolicyError, load_policy, save_policy
 from d2sr.learner import checkpoint
 
 BIN = Path(sys.executable).parent

@@ -15,8 +15,9 @@ import numpy as np
 import torch
 
 from d2sr.core import atomic_file
+from d2sr.core.run_dir import CHECKPOINT_FILE
 
-FILENAME = "checkpoint.pt"
+FILENAME = CHECKPOINT_FILE
 FORMAT = 1
 
 

@@ -22,9 +22,10 @@ from d2sr.actor.policy import Exploration
 from d2sr.cli.evaluate import EvaluateConfig, EvaluateError, Loaded, evaluate_policy, make_env, worker_policy
 from d2sr.core.config import ActorConfig
 from d2sr.core.envs import ENVS
-from d2sr.core.shipped_policy import POLICY_FILE, ShippedPolicy, ShippedPolicyError, from_run
+from d2sr.core.run_dir import CHECKPOINT_FILE as CHECKPOINT
+from d2sr.core.run_dir import POLICY_FILE
+from d2sr.core.shipped_policy import ShippedPolicy, ShippedPolicyError, from_run
 from d2sr.core.shipped_policy import load_policy as read_policy_file
-from d2sr.learner.checkpoint import FILENAME as CHECKPOINT
 
 
 class PolicyError(RuntimeError):

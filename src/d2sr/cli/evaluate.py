@@ -39,19 +39,18 @@ from d2sr.core import run_dir as run_files
 from d2sr.core.config import ConfigError, EnvId, LogLevel, parse_command
 from d2sr.core.envs import ENVS, EnvSpec
 from d2sr.core.logs import setup_logging
-from d2sr.core.run_dir import CONFIG_FILE, EVALUATION_FILE
-from d2sr.core.shipped_policy import POLICY_FILE, ShippedPolicy, ShippedPolicyError, from_run, load_policy, write_policy
-from d2sr.learner import checkpoint
+from d2sr.core.run_dir import CHECKPOINT_FILE, CONFIG_FILE, EVALUATION_FILE, POLICY_FILE
 
 if TYPE_CHECKING:
     from collections.abc import Callable
 
     from d2sr.actor.policy import Policy
+    from d2sr.core.shipped_policy import ShippedPolicy
 
 log = logging.getLogger("d2sr.evaluate")
 
 PROG = "d2sr evaluate"
-CHECKPOINT = checkpoint.FILENAME
+CHECKPOINT = CHECKPOINT_FILE
 RESULT_FILE = EVALUATION_FILE
 VIDEO_SUFFIXES = (".gif", ".mp4")
 VIDEO_SIZE = (320, 240)  # width, height: both multiples of 16, as H.264 wants
@@ -280,9 +279,11 @@ def load_run(cfg: EvaluateConfig) -> Loaded:
             raise EvaluateError(f"{cfg.run_dir}: the exported policy is of {meta['env_id']}, not --env {cfg.env}")
         return Loaded(ENVS[meta["env_id"]], source, float(meta.get("obs_noise", 0.0)), exported=act, exported_meta=meta)
     if source == "checkpoint":
-        path, what = checkpoint.path_in(cfg.run_dir), "checkpoint"
+        path, what = cfg.run_dir / CHECKPOINT, "checkpoint"
     else:
         path, what = cfg.run_dir / POLICY_FILE, "policy file"
+    from d2sr.core.shipped_policy import ShippedPolicyError, from_run, load_policy  # torch: only to load
+
     try:
         shipped = from_run(cfg.run_dir) if source == "checkpoint" else load_policy(path)
     except ShippedPolicyError as err:
@@ -527,6 +528,8 @@ def cli(argv: list[str] | None = None) -> None:
             tracking.track_evaluation(cfg.run_dir)  # a run trained with --track gets it too
     if cfg.ship:
         assert cfg.run_dir is not None and loaded.shipped is not None
+        from d2sr.core.shipped_policy import write_policy
+
         write_policy(cfg.run_dir / POLICY_FILE, loaded.shipped)  # the weights just evaluated
         written.insert(1, str(cfg.run_dir / POLICY_FILE))
     if cfg.json:

@@ -19,17 +19,18 @@ import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import numpy as np
-import torch
 import tyro
-from torch import nn
 
 from d2sr import __version__
+from d2sr.core import atomic_file
 from d2sr.core.config import ConfigError, parse_command
 from d2sr.core.envs import ENVS, EnvSpec
-from d2sr.core.shipped_policy import ShippedPolicy
+
+if TYPE_CHECKING:
+    from d2sr.core.shipped_policy import ShippedPolicy
 
 log = logging.getLogger("d2sr.export")
 
@@ -39,28 +40,6 @@ METADATA_FILE = "d2sr.json"
 """TorchScript's extra file with what the policy is (ONNX: the same keys as metadata props)."""
 TOLERANCE = 1e-4
 """Largest difference from the PyTorch policy an export may have (float32 rounding is ~1e-7)."""
-
-
-class FoldedPolicy(nn.Module):
-    """The actor behind its two normalisers, as one module: action = pi(norm(obs), norm(goal))."""
-
-    def __init__(self, shipped: ShippedPolicy) -> None:
-        from d2sr.core.networks import Actor
-
-        super().__init__()
-        spec = ENVS[shipped.env_id]
-        self.actor = Actor(spec.obs_dim, spec.goal_dim, spec.act_dim, shipped.hidden_sizes)
-        self.actor.load_state_dict(shipped.actor)
-        for name, stats in (("obs", shipped.obs_norm), ("goal", shipped.goal_norm)):
-            self.register_buffer(f"{name}_mean", stats.mean.clone().float())
-            self.register_buffer(f"{name}_std", stats.std.clone().float())
-        self.obs_clip, self.goal_clip = float(shipped.obs_norm.clip), float(shipped.goal_norm.clip)
-        self.eval()
-
-    def forward(self, observation: torch.Tensor, desired_goal: torch.Tensor) -> torch.Tensor:
-        obs = torch.clamp((observation - self.obs_mean) / self.obs_std, -self.obs_clip, self.obs_clip)
-        goal = torch.clamp((desired_goal - self.goal_mean) / self.goal_std, -self.goal_clip, self.goal_clip)
-        return self.actor(obs, goal)
 
 
 def metadata(shipped: ShippedPolicy) -> dict[str, str]:
@@ -80,34 +59,37 @@ def metadata(shipped: ShippedPolicy) -> dict[str, str]:
 
 def write(shipped: ShippedPolicy, fmt: str, out: Path) -> None:
     """The folded policy as `fmt` in `out` (atomically: a temporary file, then renamed)."""
+    import torch
+
+    from d2sr.core.shipped_policy import FoldedPolicy
+
     spec = ENVS[shipped.env_id]
     model = FoldedPolicy(shipped)
     example = (torch.zeros(1, spec.obs_dim), torch.zeros(1, spec.goal_dim))
-    tmp = out.with_name(f".{out.name}.tmp")
-    if fmt == "torchscript":
-        with torch.no_grad():
-            traced = torch.jit.trace(model, example)
-        torch.jit.save(traced, str(tmp), _extra_files={METADATA_FILE: json.dumps(metadata(shipped))})
-    else:
-        import onnx
+    with atomic_file.replacing(out) as tmp:
+        if fmt == "torchscript":
+            with torch.no_grad():
+                traced = torch.jit.trace(model, example)
+            torch.jit.save(traced, str(tmp), _extra_files={METADATA_FILE: json.dumps(metadata(shipped))})
+        else:
+            import onnx
 
-        batch = torch.export.Dim("batch")
-        with contextlib.redirect_stdout(io.StringIO()):  # its progress lines are not the user's
-            torch.onnx.export(
-                model,
-                example,
-                str(tmp),
-                input_names=["observation", "desired_goal"],
-                output_names=["action"],
-                dynamic_shapes={"observation": {0: batch}, "desired_goal": {0: batch}},
-                dynamo=True,
-                external_data=False,
-            )
-        proto = onnx.load(str(tmp))
-        for key, value in metadata(shipped).items():
-            proto.metadata_props.add(key=key, value=value)
-        onnx.save(proto, str(tmp))
-    tmp.replace(out)
+            batch = torch.export.Dim("batch")
+            with contextlib.redirect_stdout(io.StringIO()):  # its progress lines are not the user's
+                torch.onnx.export(
+                    model,
+                    example,
+                    str(tmp),
+                    input_names=["observation", "desired_goal"],
+                    output_names=["action"],
+                    dynamic_shapes={"observation": {0: batch}, "desired_goal": {0: batch}},
+                    dynamo=True,
+                    external_data=False,
+                )
+            proto = onnx.load(str(tmp))
+            for key, value in metadata(shipped).items():
+                proto.metadata_props.add(key=key, value=value)
+            onnx.save(proto, str(tmp))
 
 
 def runner(path: Path) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], dict[str, str]]:
@@ -128,6 +110,8 @@ def runner(path: Path) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], 
 
             act = act_onnx
         else:
+            import torch
+
             files = {METADATA_FILE: ""}
             module = torch.jit.load(str(path), map_location="cpu", _extra_files=files)
             meta = json.loads(files[METADATA_FILE] or "{}")
@@ -255,4 +239,4 @@ def cli(argv: list[str] | None = None) -> None:
     sys.exit(export(cfg))
 
 
-__all__ = ["ExportConfig", "FoldedPolicy", "export", "runner", "write"]
+__all__ = ["ExportConfig", "export", "runner", "write"]

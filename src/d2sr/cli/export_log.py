@@ -27,7 +27,7 @@ import tyro
 import yaml
 from mcap.writer import Writer
 
-from d2sr.core import codec
+from d2sr.core import atomic_file, codec
 from d2sr.core.config import ConfigError, DenseReward, parse_command
 from d2sr.core.envs import ENVS, EnvSpec
 from d2sr.core.episode_log import CONFIG_METADATA, read_episodes, read_metadata
@@ -146,8 +146,7 @@ def logged_dense_reward(path: Path) -> str | None:
 def write_view(logs: list[Path], out: Path, dense_reward: str | None) -> tuple[int, int]:
     """The Foxglove view of `logs` in `out`; (episodes, steps) written."""
     episodes = messages = 0
-    tmp = out.with_name(f".{out.name}.tmp")
-    with open(tmp, "wb") as f:
+    with atomic_file.replacing(out) as tmp, open(tmp, "wb") as f:
         writer = Writer(f)
         writer.start(profile="", library="d2sr export-log")
         schema = writer.register_schema("d2sr.Step", "jsonschema", json.dumps(STEP_SCHEMA).encode())
@@ -161,7 +160,6 @@ def write_view(logs: list[Path], out: Path, dense_reward: str | None) -> tuple[i
                     writer.add_message(channel, log_time=stamp, publish_time=stamp, data=json.dumps(row).encode())
                 episodes, messages = episodes + 1, messages + len(rows)
         writer.finish()
-    tmp.replace(out)
     return episodes, messages
 
 

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 import numpy as np
 import tyro
 
+from d2sr.core import atomic_file
 from d2sr.core.config import ConfigError, parse_command
 from d2sr.core.methods import METHODS
 from d2sr.core.run_dir import (
@@ -81,10 +82,8 @@ def group_order(name: str) -> tuple[int, str]:
 
 def _save(fig: Figure, out: Path) -> None:
     """Write the figure atomically, so a reader (or a crash mid-write) never sees half a PNG."""
-    out = Path(out)
-    tmp = out.with_name(f".{out.stem}.tmp.png")
-    fig.savefig(tmp, format="png")
-    tmp.replace(out)
+    with atomic_file.replacing(Path(out)) as tmp:
+        fig.savefig(tmp, format="png")
 
 
 def _switch_at(curve: Curve, x: XAxis) -> float | None:

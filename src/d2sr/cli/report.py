@@ -30,7 +30,7 @@ from d2sr.cli.plot import (
     run_label,
     run_seed,
 )
-from d2sr.core import provenance
+from d2sr.core import atomic_file, provenance
 from d2sr.core import run_dir as run_files
 from d2sr.core.config import ConfigError, parse_command
 from d2sr.core.logs import setup_logging
@@ -705,9 +705,7 @@ def report(
     )
     text = render(experiment, epochs, figure, x, seed_lines)
     out = out_dir / REPORT_FILE
-    tmp = out.with_name(f".{REPORT_FILE}.tmp")
-    tmp.write_text(text)
-    tmp.replace(out)  # atomically, like the figure
+    atomic_file.write_text(out, text)  # a reader finds the old report or the new one, like the figure
     return text
 
 

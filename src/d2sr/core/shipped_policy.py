@@ -8,7 +8,8 @@ about 0.6 MB (its checkpoint, with critics, targets and optimiser states, about 
 
 `d2sr evaluate RUN_DIR --ship` writes it; `d2sr evaluate` evaluates it where a run directory
 has no checkpoint.pt. It also carries the run's test-time observation noise (config.yaml's
-actor.obs_noise), so that policy.pt alone reproduces the checkpoint's evaluation.
+actor.obs_noise), so that policy.pt alone reproduces the checkpoint's evaluation. `FoldedPolicy`
+is the same policy as one torch module, normalisers inside, which `d2sr export` writes out.
 """
 
 from __future__ import annotations
@@ -20,15 +21,15 @@ from typing import Any
 import numpy as np
 import torch
 import yaml
+from torch import nn
 
 from d2sr.core import atomic_file
 from d2sr.core.envs import ENVS
-from d2sr.core.networks import expected_shapes
+from d2sr.core.networks import Actor, expected_shapes
 from d2sr.core.normalizer import Normalizer
-from d2sr.core.run_dir import CONFIG_FILE
+from d2sr.core.run_dir import CONFIG_FILE, POLICY_FILE
 from d2sr.learner import checkpoint
 
-POLICY_FILE = "policy.pt"
 KIND = "d2sr-policy"
 """The file's `kind`: tells a policy file from any other dict of tensors."""
 FORMAT = 1
@@ -155,6 +156,26 @@ class ShippedPolicy:
             "goal_norm": self.goal_norm.to_dict(),
             "obs_noise": self.obs_noise,
         }
+
+
+class FoldedPolicy(nn.Module):
+    """The actor behind its two normalisers, as one module: action = pi(norm(obs), norm(goal))."""
+
+    def __init__(self, shipped: ShippedPolicy) -> None:
+        super().__init__()
+        spec = ENVS[shipped.env_id]
+        self.actor = Actor(spec.obs_dim, spec.goal_dim, spec.act_dim, shipped.hidden_sizes)
+        self.actor.load_state_dict(shipped.actor)
+        for name, stats in (("obs", shipped.obs_norm), ("goal", shipped.goal_norm)):
+            self.register_buffer(f"{name}_mean", stats.mean.clone().float())
+            self.register_buffer(f"{name}_std", stats.std.clone().float())
+        self.obs_clip, self.goal_clip = float(shipped.obs_norm.clip), float(shipped.goal_norm.clip)
+        self.eval()
+
+    def forward(self, observation: torch.Tensor, desired_goal: torch.Tensor) -> torch.Tensor:
+        obs = torch.clamp((observation - self.obs_mean) / self.obs_std, -self.obs_clip, self.obs_clip)
+        goal = torch.clamp((desired_goal - self.goal_mean) / self.goal_std, -self.goal_clip, self.goal_clip)
+        return self.actor(obs, goal)
 
 
 def path_in(run_dir: Path) -> Path:

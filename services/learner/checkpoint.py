@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from d2sr.core import atomic_file
+from d2sr.core.logs import one_line
 from d2sr.core.run_dir import CHECKPOINT_FILE
 
 FILENAME = CHECKPOINT_FILE
@@ -55,8 +56,7 @@ def load(path: Path) -> dict[str, Any]:
         # Our own file (numpy arrays and python objects inside), so a full unpickle is intended.
         state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as err:  # a corrupt file can raise nearly anything from unpickling
-        text = " ".join(f"{type(err).__name__}: {err}".split())[:200]  # torch's errors span several lines
-        raise CheckpointError(f"corrupt checkpoint {path}, cannot read it: {text}") from None
+        raise CheckpointError(f"corrupt checkpoint {path}, cannot read it: {one_line(err, 200)}") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not a d2sr learner checkpoint (format {FORMAT})")
     return state

@@ -38,7 +38,7 @@ from d2sr.core import atomic_file, tracking
 from d2sr.core import run_dir as run_files
 from d2sr.core.config import ConfigError, EnvId, LogLevel, parse_command
 from d2sr.core.envs import ENVS, EnvSpec
-from d2sr.core.logs import setup_logging
+from d2sr.core.logs import one_line, setup_logging
 from d2sr.core.run_dir import CHECKPOINT_FILE, CONFIG_FILE, EVALUATION_FILE, POLICY_FILE
 
 if TYPE_CHECKING:
@@ -254,12 +254,6 @@ def episode_seeds(seed: int, n: int) -> list[int]:
     return list(seeds)
 
 
-def _one_line(err: BaseException, limit: int = 300) -> str:
-    """`Type: message` on one line (torch's state-dict errors span several)."""
-    text = " ".join(f"{type(err).__name__}: {err}".split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
 def load_run(cfg: EvaluateConfig) -> Loaded:
     """Who acts: the run's policy (checkpoint.pt or policy.pt) as a worker would hold it, or a
     baseline; EvaluateError naming the problem."""
@@ -321,7 +315,7 @@ def worker_policy(shipped: ShippedPolicy, path: Path, what: str, rng: np.random.
         policy.offer(weights.SerializeToString())
         policy.commit()
     except (KeyError, TypeError, ValueError, RuntimeError, WeightsError) as err:
-        raise EvaluateError(f"{path}: corrupt {what} ({_one_line(err)})") from None
+        raise EvaluateError(f"{path}: corrupt {what} ({one_line(err)})") from None
     return policy
 
 

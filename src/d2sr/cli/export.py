@@ -28,6 +28,7 @@ from d2sr import __version__
 from d2sr.core import atomic_file
 from d2sr.core.config import ConfigError, parse_command
 from d2sr.core.envs import ENVS, EnvSpec
+from d2sr.core.logs import one_line
 
 if TYPE_CHECKING:
     from d2sr.core.shipped_policy import ShippedPolicy
@@ -126,7 +127,7 @@ def runner(path: Path) -> tuple[Callable[[np.ndarray, np.ndarray], np.ndarray], 
     except ImportError as err:
         raise ValueError(f"{path}: {err}; pip install 'd2sr[export]'") from None
     except Exception as err:  # each runtime raises its own types for a file it cannot read
-        raise ValueError(f"{path}: not an exported policy ({type(err).__name__}: {str(err)[:200]})") from None
+        raise ValueError(f"{path}: not an exported policy ({one_line(err, 200)})") from None
     if meta.get("env_id") not in ENVS:
         raise ValueError(f"{path}: not a d2sr export (no env_id among its metadata)")
     return act, meta

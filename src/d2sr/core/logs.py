@@ -15,6 +15,13 @@ def setup_logging(level: str = "info", name: str = "") -> None:
     )
 
 
+def one_line(err: BaseException, limit: int = 300) -> str:
+    """`Type: message` on one line, cut to `limit` characters, for an error message that quotes
+    another library's error (torch's and onnx's span several lines)."""
+    text = " ".join(f"{type(err).__name__}: {err}".split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 class RateLimitedLog:
     """Logs the first occurrence of each reason at once, then at most one summary per
     `interval_s`, so a flood of garbage cannot flood the log."""

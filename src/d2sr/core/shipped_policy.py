@@ -25,6 +25,7 @@ from torch import nn
 
 from d2sr.core import atomic_file
 from d2sr.core.envs import ENVS
+from d2sr.core.logs import one_line
 from d2sr.core.networks import Actor, expected_shapes
 from d2sr.core.normalizer import Normalizer
 from d2sr.core.run_dir import CONFIG_FILE, POLICY_FILE
@@ -189,7 +190,7 @@ def run_obs_noise(run_dir: Path) -> float:
         run_config = yaml.safe_load(path.read_text())
         return float(((run_config or {}).get("actor") or {}).get("obs_noise", 0.0))
     except (OSError, yaml.YAMLError, AttributeError, TypeError, ValueError) as err:
-        raise ShippedPolicyError(f"{path}: cannot read it ({_one_line(err)})") from None
+        raise ShippedPolicyError(f"{path}: cannot read it ({one_line(err)})") from None
 
 
 def write_policy(path: Path, policy: ShippedPolicy) -> None:
@@ -213,7 +214,7 @@ def from_run(run_dir: Path) -> ShippedPolicy:
     try:
         return ShippedPolicy.from_checkpoint(state, obs_noise)
     except (KeyError, TypeError, ValueError, AttributeError) as err:
-        raise ShippedPolicyError(f"{ckpt}: corrupt checkpoint ({_one_line(err)})") from None
+        raise ShippedPolicyError(f"{ckpt}: corrupt checkpoint ({one_line(err)})") from None
 
 
 def save_policy(run_dir: Path) -> Path:
@@ -233,7 +234,7 @@ def load_policy(path: Path) -> ShippedPolicy:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # a corrupt or foreign file can raise nearly anything
         raise ShippedPolicyError(
-            f"{path}: not a d2sr policy file, torch.load(weights_only=True) cannot read it ({_one_line(err, 200)})"
+            f"{path}: not a d2sr policy file, torch.load(weights_only=True) cannot read it ({one_line(err, 200)})"
         ) from None
     if not isinstance(data, dict) or data.get("kind") != KIND:
         raise ShippedPolicyError(f"{path}: not a d2sr policy file (no kind {KIND!r})")
@@ -247,7 +248,7 @@ def load_policy(path: Path) -> ShippedPolicy:
     try:
         return _checked(data)
     except (KeyError, TypeError, ValueError) as err:
-        raise ShippedPolicyError(f"{path}: corrupt policy file ({_one_line(err)})") from None
+        raise ShippedPolicyError(f"{path}: corrupt policy file ({one_line(err)})") from None
 
 
 def _checked(data: dict[str, Any]) -> ShippedPolicy:
@@ -308,9 +309,3 @@ def _norm(value: Any, dim: int, name: str) -> NormStats:
 
 def _is_int(value: Any) -> bool:
     return isinstance(value, int | np.integer) and not isinstance(value, bool)
-
-
-def _one_line(err: BaseException, limit: int = 300) -> str:
-    """`Type: message` on one line (torch's errors span several)."""
-    text = " ".join(f"{type(err).__name__}: {err}".split())
-    return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -24,24 +24,30 @@ def test_every_console_script_answers_help(script: str) -> None:
     assert "usage" in result.stdout.lower()
 
 
-# Run `d2sr COMMAND --help` in a fresh interpreter, then name the heavy modules it imported.
-HELP_AND_IMPORTS = """
-import sys
-from d2sr.cli.main import cli
+# Call a console script's function with its arguments in a fresh interpreter, then name the heavy
+# modules it imported, on the last line of stdout.
+CALL_AND_NAME_IMPORTS = """
+import importlib, sys
+module, function = sys.argv[1].split(":")
 try:
-    cli([sys.argv[1], "--help"])
+    getattr(importlib.import_module(module), function)(sys.argv[2:])
 finally:
-    print(*sorted(m for m in ("torch", "mujoco", "matplotlib", "gymnasium_robotics") if m in sys.modules), file=sys.stderr)
+    heavy = sorted(m for m in ("torch", "mujoco", "matplotlib", "gymnasium_robotics") if m in sys.modules)
+    print("imported:", *heavy)
 """
+HELP_CALLS = [("d2sr.cli.main:cli", command) for command in COMMANDS] + [
+    (f"d2sr.{service}.main:cli",) for service in ("actor", "learner", "replay")
+]
 
 
-@pytest.mark.parametrize("command", list(COMMANDS))
-def test_every_d2sr_command_answers_help_with_examples_before_loading_torch_or_mujoco(command: str) -> None:
+@pytest.mark.parametrize("call", HELP_CALLS, ids=lambda call: " ".join(call))
+def test_every_command_answers_help_before_loading_torch_or_mujoco(call: tuple[str, ...]) -> None:
     # A --help or a bad argument answers in a blink: torch alone takes seconds of CPU to import.
-    result = run(sys.executable, "-c", HELP_AND_IMPORTS, command)
+    result = run(sys.executable, "-c", CALL_AND_NAME_IMPORTS, *call, "--help")
     assert result.returncode == 0, result.stderr
-    assert "Examples" in result.stdout
-    assert result.stderr.strip() == "", f"d2sr {command} --help imported {result.stderr.strip()}"
+    usage, imported = result.stdout.rstrip().rsplit("\n", 1)
+    assert "Examples" in usage if call[0] == "d2sr.cli.main:cli" else "usage" in usage.lower()
+    assert imported == "imported:", f"{' '.join(call)} --help {imported}"
 
 
 def test_unknown_command_and_bad_arguments_fail_before_anything_starts(tmp_path: Path) -> None:

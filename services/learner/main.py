@@ -7,20 +7,21 @@ import os
 import sys
 import threading
 
-import torch
-
 from d2sr.core import devices
 from d2sr.core.config import LearnerConfig, parse_args
 from d2sr.core.logs import setup_logging
 from d2sr.core.shutdown import stop_on_signals, stop_with_parent
 from d2sr.core.transport import TransportError, open_session
-from d2sr.learner.learner import EXIT_TRANSPORT, Learner
 
 log = logging.getLogger("d2sr.learner")
 
 
 def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
     """Train until `cfg.epochs` epochs are done (0) or `stop` is set / SIGTERM (checkpoint, 0)."""
+    import torch  # here, not at import: `d2sr-learner --help` answers without it
+
+    from d2sr.learner.learner import EXIT_TRANSPORT, Learner
+
     if stop is None:  # a caller's own `stop` keeps its signals to itself
         stop = threading.Event()
         stop_on_signals(stop)

@@ -16,6 +16,7 @@ from typing import Any
 
 import zenoh
 
+from d2sr.core import atomic_file
 from d2sr.core.config import LearnerConfig
 from d2sr.core.methods import SPARSE
 from d2sr.core.transport import reliable_publisher
@@ -197,12 +198,10 @@ def upgrade_header(path: Path) -> None:
     unknown = set(reader.fieldnames or ()) - set(CSV_FIELDS)
     if unknown:
         log.warning("%s: columns %s are not in today's schema; they are dropped", path, sorted(unknown))
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as f:
+    with atomic_file.replacing(path) as tmp, open(tmp, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=CSV_FIELDS, extrasaction="ignore")
         writer.writeheader()
         writer.writerows(rows)
-    tmp.replace(path)
     log.info("%s: header upgraded to today's %d columns (%d rows kept)", path, len(CSV_FIELDS), len(rows))
 
 

@@ -33,7 +33,7 @@ from d2sr.cli.plot import (
 from d2sr.core import atomic_file, provenance
 from d2sr.core import run_dir as run_files
 from d2sr.core.config import ConfigError, parse_command
-from d2sr.core.logs import setup_logging
+from d2sr.core.logs import one_line, setup_logging
 from d2sr.core.methods import METHODS
 from d2sr.core.run_dir import CONFIG_FILE, EVALUATION_FILE, METRICS_FILE, Curve, read_config, read_run_curve
 
@@ -123,7 +123,7 @@ def read_evaluation(path: Path) -> Evaluation:
             ),
         )
     except (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError) as err:
-        raise ValueError(f"{path}: not a d2sr evaluation ({type(err).__name__}: {err})") from None
+        raise ValueError(f"{path}: not a d2sr evaluation ({one_line(err)})") from None
 
 
 def has_finished(run_dir: Path) -> bool:

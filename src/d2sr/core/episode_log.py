@@ -27,6 +27,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
+from d2sr.core.logs import one_line
 from d2sr.v1.episode_pb2 import Episode
 
 log = logging.getLogger(__name__)
@@ -150,9 +151,9 @@ def read_episodes(path: Path, result: LoadResult | None = None) -> Iterator[Logg
                     yield LoggedEpisode(channel.topic, record.data, record.log_time)
             complete = True
         except (McapError, EOFError, ValueError, OSError) as err:
-            result.truncated = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
+            result.truncated = one_line(err) if str(err) else type(err).__name__
         except Exception as err:  # a damaged chunk can fail inside zstd or struct
-            result.truncated = f"{type(err).__name__}: {err}"
+            result.truncated = one_line(err)
     if not complete and result.truncated is None:
         result.truncated = "unknown"
 

@@ -3,6 +3,9 @@ MuJoCo env, and the supervisor's back-off. The hand-built expert is in support.p
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
+import gymnasium as gym
 import numpy as np
 import pytest
 from support import CENTRE, expert_action, expert_weights, normalizer_state
@@ -122,13 +125,13 @@ def test_deterministic_mode_has_no_noise() -> None:
 
 
 @pytest.fixture(scope="module")
-def reach_env():
+def reach_env() -> Iterator[gym.Env]:
     env = make_env("FetchReach-v4")
     yield env
     env.close()
 
 
-def test_collect_episode_matches_the_env(reach_env) -> None:
+def test_collect_episode_matches_the_env(reach_env: gym.Env) -> None:
     rng = np.random.default_rng(0)
     ep = collect_episode(reach_env, REACH, lambda o, g: 3.0 * rng.uniform(-1, 1, 4), seed=11)
     assert ep is not None
@@ -145,7 +148,7 @@ def test_collect_episode_matches_the_env(reach_env) -> None:
     assert (ep.desired_goal == ep.desired_goal[0]).all()
 
 
-def test_collect_episode_with_expert_succeeds(reach_env) -> None:
+def test_collect_episode_with_expert_succeeds(reach_env: gym.Env) -> None:
     p = policy()
     p.offer(expert_weights("r", 1).SerializeToString())
     p.commit()
@@ -155,7 +158,7 @@ def test_collect_episode_with_expert_succeeds(reach_env) -> None:
         np.testing.assert_array_equal(ep.is_success[-1], 1.0)
 
 
-def test_obs_noise_is_uniform_on_observation_and_achieved_goal(reach_env) -> None:
+def test_obs_noise_is_uniform_on_observation_and_achieved_goal(reach_env: gym.Env) -> None:
     def still(o: np.ndarray, g: np.ndarray) -> np.ndarray:
         return np.full(4, 0.3, np.float32)
 
@@ -169,7 +172,7 @@ def test_obs_noise_is_uniform_on_observation_and_achieved_goal(reach_env) -> Non
     np.testing.assert_array_equal(clean.is_success, noisy.is_success)  # success is the env's own
 
 
-def test_collect_episode_stops_without_a_partial_episode(reach_env) -> None:
+def test_collect_episode_stops_without_a_partial_episode(reach_env: gym.Env) -> None:
     calls = iter(range(1000))
     ep = collect_episode(reach_env, REACH, lambda o, g: np.zeros(4), seed=0, should_stop=lambda: next(calls) >= 10)
     assert ep is None

@@ -26,7 +26,7 @@ from d2sr.learner.evaluation import aggregate, split_episodes
 from d2sr.learner.feeder import decode_batch
 from d2sr.learner.progress import Progress
 from d2sr.learner.startup import RefusalError, check_checkpoint
-from d2sr.learner.switch import switch_to_sparse
+from d2sr.learner.switch import SwitchResult, switch_to_sparse
 from d2sr.learner.td3 import (
     TD3,
     Batch,
@@ -316,7 +316,9 @@ class FakeReplay:
         return ReplayStats(phase=phase, phase_epoch=1)  # type: ignore[arg-type]
 
 
-def switch(name: str, td3: TD3, progress: Progress, replay: FakeReplay, feeder: FakeFeeder, published: list[int]):
+def switch(
+    name: str, td3: TD3, progress: Progress, replay: FakeReplay, feeder: FakeFeeder, published: list[int]
+) -> SwitchResult:
     return switch_to_sparse(
         method(name), progress, td3, feeder, replay.set_phase, lambda: published.append(progress.phase)
     )  # type: ignore[arg-type]

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 from google.protobuf.descriptor import FieldDescriptor as F
 from google.protobuf.descriptor_pb2 import FileDescriptorProto, FileDescriptorSet
+from google.protobuf.message import Message
 
 from d2sr.v1 import episode_pb2, learner_pb2, replay_pb2, tensor_pb2
 
@@ -51,7 +52,7 @@ def test_generated_code_says_do_not_edit() -> None:
         assert "DO NOT EDIT" in Path(importlib.import_module(module.__name__).__file__).read_text()
 
 
-def fields(message) -> dict[str, tuple[int, int, bool]]:
+def fields(message: type[Message]) -> dict[str, tuple[int, int, bool]]:
     return {
         f.name: (f.number, f.type, f.label == F.LABEL_REPEATED if hasattr(f, "label") else f.is_repeated)
         for f in message.DESCRIPTOR.fields
@@ -97,7 +98,7 @@ CONTRACT = {
 
 
 @pytest.mark.parametrize("message", list(CONTRACT), ids=lambda m: m.DESCRIPTOR.name)
-def test_design_contract_fields(message) -> None:
+def test_design_contract_fields(message: type[Message]) -> None:
     have = fields(message)
     for name, spec in CONTRACT[message].items():
         assert have.get(name) == spec, f"{message.DESCRIPTOR.name}.{name}: {have.get(name)} != {spec}"

@@ -17,7 +17,7 @@ finite = st.floats(-3.0, 3.0, allow_nan=False, width=32)
 FETCH = env_spec("FetchPush-v4").distance_threshold  # the threshold comes from the env spec
 
 
-def points(n: int):
+def points(n: int) -> st.SearchStrategy[np.ndarray]:
     return arrays(np.float32, (n, 3), elements=finite)
 
 

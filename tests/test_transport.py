@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import pytest
 import zenoh
@@ -40,7 +42,7 @@ def test_taken_listen_endpoint_is_a_clear_error(hub: zenoh.Session, endpoint: st
         open_session(ServiceConfig(listen=(endpoint,), multicast=False))
 
 
-def test_reliable_put_and_latest_value_for_late_joiners(hub: zenoh.Session, peer) -> None:
+def test_reliable_put_and_latest_value_for_late_joiners(hub: zenoh.Session, peer: Callable[[], zenoh.Session]) -> None:
     got: list[bytes] = []
     other = peer()
     sub = other.declare_subscriber("t/ep", lambda s: got.append(s.payload.to_bytes()))
@@ -61,7 +63,7 @@ def test_reliable_put_and_latest_value_for_late_joiners(hub: zenoh.Session, peer
     assert wait_until(lambda: fetch_latest(late, "t/weights", timeout_s=0.5), 5, "late joiner fetch") == b"v2"
 
 
-def test_query_one_reports_errors_and_silence(hub: zenoh.Session, peer) -> None:
+def test_query_one_reports_errors_and_silence(hub: zenoh.Session, peer: Callable[[], zenoh.Session]) -> None:
     other = peer()
     q = hub.declare_queryable("t/q", lambda query: query.reply_err(b"bad_request: batch_size 0"))
 
@@ -91,7 +93,10 @@ def test_two_peers_by_multicast_free_connect() -> None:
         a.close()
 
 
-def _try(fn):
+T = TypeVar("T")
+
+
+def _try(fn: Callable[[], T]) -> T | None:
     try:
         return fn()
     except TransportError:
@@ -111,7 +116,7 @@ def test_lossless_settings_apply_where_the_file_keeps_zenoh_defaults(tmp_path: P
     assert json.loads(own.get_json(key)) == json.loads(LOSSLESS[key])
 
 
-def test_a_query_nobody_can_answer_says_so_at_once(hub: zenoh.Session, peer) -> None:
+def test_a_query_nobody_can_answer_says_so_at_once(hub: zenoh.Session, peer: Callable[[], zenoh.Session]) -> None:
     import time
 
     start = time.monotonic()

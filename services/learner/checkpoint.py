@@ -18,7 +18,6 @@ from d2sr.core import atomic_file
 from d2sr.core.logs import one_line
 from d2sr.core.run_dir import CHECKPOINT_FILE
 
-FILENAME = CHECKPOINT_FILE
 FORMAT = 1
 
 
@@ -27,7 +26,7 @@ class CheckpointError(RuntimeError):
 
 
 def path_in(run_dir: Path) -> Path:
-    return Path(run_dir) / FILENAME
+    return Path(run_dir) / CHECKPOINT_FILE
 
 
 def save(path: Path, state: dict[str, Any]) -> None:

@@ -22,8 +22,7 @@ from d2sr.actor.policy import Exploration
 from d2sr.cli.evaluate import EvaluateConfig, EvaluateError, Loaded, evaluate_policy, make_env, worker_policy
 from d2sr.core.config import ActorConfig
 from d2sr.core.envs import ENVS
-from d2sr.core.run_dir import CHECKPOINT_FILE as CHECKPOINT
-from d2sr.core.run_dir import POLICY_FILE
+from d2sr.core.run_dir import CHECKPOINT_FILE, POLICY_FILE
 from d2sr.core.shipped_policy import ShippedPolicy, ShippedPolicyError, from_run
 from d2sr.core.shipped_policy import load_policy as read_policy_file
 
@@ -94,12 +93,12 @@ def load_policy(path: str | Path, *, seed: int = 0) -> TrainedPolicy:
     path = Path(path)
     try:
         if path.is_dir():
-            if (path / CHECKPOINT).is_file():
-                return TrainedPolicy(from_run(path), path / CHECKPOINT, path, seed)
+            if (path / CHECKPOINT_FILE).is_file():
+                return TrainedPolicy(from_run(path), path / CHECKPOINT_FILE, path, seed)
             if (path / POLICY_FILE).is_file():
                 return TrainedPolicy(read_policy_file(path / POLICY_FILE), path / POLICY_FILE, path, seed)
-            raise PolicyError(f"{path}: neither {CHECKPOINT} nor {POLICY_FILE} there (not a d2sr run directory)")
-        if path.name == CHECKPOINT:
+            raise PolicyError(f"{path}: neither {CHECKPOINT_FILE} nor {POLICY_FILE} there (not a d2sr run directory)")
+        if path.name == CHECKPOINT_FILE:
             return TrainedPolicy(from_run(path.parent), path, path.parent, seed)
         if not path.is_file():
             raise PolicyError(f"{path}: no such file or directory")
@@ -117,7 +116,7 @@ def evaluate(policy: TrainedPolicy, env_id: str | None = None, episodes: int = 1
     if episodes <= 0 or seed < 0:
         raise PolicyError(f"episodes must be > 0 and seed >= 0, got {episodes} and {seed}")
     cfg = EvaluateConfig(run_dir=policy.run_dir, episodes=episodes, seed=seed, env=policy.env_id)  # type: ignore[arg-type]
-    source = "checkpoint" if policy.path.name == CHECKPOINT else "shipped"
+    source = "checkpoint" if policy.path.name == CHECKPOINT_FILE else "shipped"
     loaded = Loaded(ENVS[policy.env_id], source, policy.shipped.obs_noise, policy._policy, policy.shipped)
     env = make_env(loaded.spec, video=False)
     try:

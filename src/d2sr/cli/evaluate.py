@@ -50,7 +50,6 @@ if TYPE_CHECKING:
 log = logging.getLogger("d2sr.evaluate")
 
 PROG = "d2sr evaluate"
-CHECKPOINT = CHECKPOINT_FILE
 RESULT_FILE = EVALUATION_FILE
 VIDEO_SUFFIXES = (".gif", ".mp4")
 VIDEO_SIZE = (320, 240)  # width, height: both multiples of 16, as H.264 wants
@@ -129,7 +128,7 @@ class EvaluateConfig:
             return self.policy
         if self.run_dir is not None and is_exported(self.run_dir):
             return "exported"
-        has_checkpoint = self.run_dir is not None and (self.run_dir / CHECKPOINT).is_file()
+        has_checkpoint = self.run_dir is not None and (self.run_dir / CHECKPOINT_FILE).is_file()
         has_policy = self.run_dir is not None and (self.run_dir / POLICY_FILE).is_file()
         return "shipped" if has_policy and not has_checkpoint else "checkpoint"
 
@@ -180,19 +179,19 @@ class EvaluateConfig:
                 raise ConfigError(f"{flag} {path}: no directory {path.parent}")
 
     def _validate_run_dir(self, run_dir: Path) -> None:
-        has_checkpoint, has_policy = (run_dir / CHECKPOINT).is_file(), (run_dir / POLICY_FILE).is_file()
+        has_checkpoint, has_policy = (run_dir / CHECKPOINT_FILE).is_file(), (run_dir / POLICY_FILE).is_file()
         if self.policy == "run" and not has_checkpoint and not has_policy:
-            raise ConfigError(f"{run_dir}: no {CHECKPOINT} or {POLICY_FILE} (not a d2sr run directory)")
+            raise ConfigError(f"{run_dir}: no {CHECKPOINT_FILE} or {POLICY_FILE} (not a d2sr run directory)")
         if self.source == "checkpoint":
-            for name in (CHECKPOINT, CONFIG_FILE):
+            for name in (CHECKPOINT_FILE, CONFIG_FILE):
                 if not (run_dir / name).is_file():
                     raise ConfigError(f"{run_dir}: no {name} (not a d2sr run directory)")
         elif not has_policy:
             raise ConfigError(f"{run_dir}: no {POLICY_FILE} for --policy shipped (write it with --ship)")
         if self.ship:
             if self.source != "checkpoint":
-                why = "--policy shipped" if self.policy == "shipped" else f"{run_dir} has no {CHECKPOINT}"
-                raise ConfigError(f"--ship writes {POLICY_FILE} from {CHECKPOINT}: not possible, {why}")
+                why = "--policy shipped" if self.policy == "shipped" else f"{run_dir} has no {CHECKPOINT_FILE}"
+                raise ConfigError(f"--ship writes {POLICY_FILE} from {CHECKPOINT_FILE}: not possible, {why}")
             if not os.access(run_dir, os.W_OK):
                 raise ConfigError(f"--ship: cannot write {POLICY_FILE} into {run_dir} (no write permission)")
 
@@ -273,7 +272,7 @@ def load_run(cfg: EvaluateConfig) -> Loaded:
             raise EvaluateError(f"{cfg.run_dir}: the exported policy is of {meta['env_id']}, not --env {cfg.env}")
         return Loaded(ENVS[meta["env_id"]], source, float(meta.get("obs_noise", 0.0)), exported=act, exported_meta=meta)
     if source == "checkpoint":
-        path, what = cfg.run_dir / CHECKPOINT, "checkpoint"
+        path, what = cfg.run_dir / CHECKPOINT_FILE, "checkpoint"
     else:
         path, what = cfg.run_dir / POLICY_FILE, "policy file"
     from d2sr.core.shipped_policy import ShippedPolicyError, from_run, load_policy  # torch: only to load

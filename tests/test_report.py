@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import yaml
 
-from d2sr.cli.plot import plot_curve, plot_run, plot_runs
+from d2sr.cli.plot import display_name, group_order, plot_curve, plot_run, plot_runs
 from d2sr.cli.report import report
 from d2sr.core.run_dir import read_run_curve
 
@@ -248,6 +248,20 @@ def test_the_sample_quality_indicators_get_a_second_panel(exp: Path, tmp_path: P
     plot_runs([exp / "prefix-s0", branch], tmp_path / "group-after.png")
     assert png_height(tmp_path / "after.png") > 1.3 * png_height(tmp_path / "before.png")
     assert png_height(tmp_path / "group-after.png") > 1.3 * png_height(tmp_path / "group-before.png")
+
+
+def test_labels_are_named_after_their_method_and_sorted_after_the_paper_s() -> None:
+    # A variant named after its method reads as the paper writes it, in tables, legends and tests.
+    names = {label: display_name(label) for label in ("d2sr", "d2s-recompute", "d2sr-warmup", "d2sr-r1", "no-noise")}
+    assert names == {
+        "d2sr": "D2SR",
+        "d2s-recompute": "D2S+Sparse Reward",
+        "d2sr-warmup": "D2SR-warmup",
+        "d2sr-r1": "D2SR-r1",
+        "no-noise": "no-noise",
+    }
+    order = sorted(["D2SR-warmup", "Sparse", "D2SR", "D2SR-samples", "Dense"], key=group_order)
+    assert order == ["Dense", "Sparse", "D2SR", "D2SR-samples", "D2SR-warmup"]
 
 
 def test_report_errors(exp: Path, tmp_path: Path) -> None:
@@ -623,10 +637,10 @@ def test_a_variant_beyond_the_paper_is_tested_against_d2sr_and_sparse(tmp_path: 
         (run_dir / "evaluation.json").write_text(json.dumps({**evaluation, "success_rate": success}))
     text = report(exp)
     versus = {r["comparison"]: r for r in table(text, "comparison")}
-    assert set(versus) == {"D2SR vs Sparse", "D2SR vs Dense", "d2sr-warmup vs D2SR", "d2sr-warmup vs Sparse"}
+    assert set(versus) == {"D2SR vs Sparse", "D2SR vs Dense", "D2SR-warmup vs D2SR", "D2SR-warmup vs Sparse"}
     for other, label in (("D2SR", "d2sr"), ("Sparse", "sparse")):
         theirs = [json.loads((exp / f"{label}-s{s}" / "evaluation.json").read_text())["success_rate"] for s in range(3)]
-        row = versus[f"d2sr-warmup vs {other}"]  # H1: the variant is better
+        row = versus[f"D2SR-warmup vs {other}"]  # H1: the variant is better
         diff, _, _ = _interval(row["difference in means [95 % CI]"])
         assert diff == pytest.approx(statistics.mean(warm) - statistics.mean(theirs), abs=5e-4)
         assert float(row["Welch p"]) == pytest.approx(_welch_greater(warm, theirs), abs=5e-4)

@@ -70,8 +70,12 @@ def run_seed(run_dir: Path) -> int | None:
 
 
 def display_name(label: str) -> str:
-    """The paper's name for a label that is a method name (`d2sr` -> `D2SR`), else the label."""
-    return METHODS[label].paper_name if label in METHODS else label
+    """The paper's name for a label that is a method name (`d2sr` -> `D2SR`), and for the method
+    a variant label starts with (`d2sr-warmup` -> `D2SR-warmup`); any other label as it is."""
+    if label in METHODS:
+        return METHODS[label].paper_name
+    head, dash, rest = label.partition("-")
+    return f"{METHODS[head].paper_name}-{rest}" if dash and head in METHODS else label
 
 
 def group_order(name: str) -> tuple[int, str]:

@@ -140,6 +140,10 @@ def test_bad_file_settings_are_errors(tmp_path: Path, text: str, message: str) -
             ["--plateau-epochs", "10", "--reset-plateau-epochs", "5"],
             "reset_plateau_epochs must be 0 (as plateau_epochs) or >= plateau_epochs (10), got 5",
         ),
+        (
+            ["--switch-trigger", "samples", "--switch-epoch", "5", "--min-switch-epoch", "20"],
+            "min_switch_epoch (20) must not exceed switch_epoch (5), the samples trigger's backstop",
+        ),
     ],
 )
 def test_bad_cli_arguments_exit_2_with_a_message(argv: list[str], message: str, capsys: pytest.CaptureFixture) -> None:

@@ -188,6 +188,7 @@ def test_baselines_two_seeds_in_parallel_branch_from_one_prefix_and_report(tmp_p
         assert start["replay_episodes"] > 0 and start["epoch"] == 1 and Path(start["branch_from"]) == prefix
         # Its first own epoch is the one after the switch, already sparse.
         assert first_row(branch)["epoch"] == "2" and first_row(branch)["phase"] == "sparse"
+        assert first_row(branch)["trigger"] == "switch: switch epoch 1 reached"  # at its start, recorded
         assert yaml.safe_load((root / f"sparse-s{seed}" / "config.yaml").read_text())["train"]["branch_from"] is None
         assert first_row(root / f"sparse-s{seed}")["epoch"] == "1"
     assert not any((root / f"{m}-s0").exists() for m in ("dense", "d2s"))  # not among --variants

@@ -568,6 +568,21 @@ def test_epoch_quality_counts_from_the_first_counts_seen_and_survives_a_checkpoi
     assert (resumed.moved_at_epoch, resumed.reached_at_epoch) == (317, 110) and resumed.quality.count("moved") == 0
 
 
+def test_epoch_quality_after_a_replay_restarted_without_its_log_counts_what_it_stored_since(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    progress = Progress(phase=DENSE)
+    progress.observe_quality([PhaseQuality(phase=DENSE, episodes=500, moved=80, reached=30)])  # type: ignore[arg-type]
+    # A fresh replay (no log to reload) has 40 episodes by the epoch's end, 6 of them moved.
+    progress.observe_quality([PhaseQuality(phase=DENSE, episodes=40, moved=6, reached=2)])  # type: ignore[arg-type]
+    assert progress.epoch_quality() == {
+        "moved_episodes": 6, "reached_episodes": 2, "epoch_moved": 6, "epoch_reached": 2,
+    }  # fmt: skip
+    assert "restarted without its episode log" in caplog.text
+    progress.observe_quality([PhaseQuality(phase=DENSE, episodes=90, moved=13, reached=5)])  # type: ignore[arg-type]
+    assert progress.epoch_quality()["epoch_moved"] == 7  # and from there on as before
+
+
 def test_a_resumed_runs_old_metrics_csv_gets_todays_header_and_keeps_its_rows(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import re
 import subprocess
 import sys
@@ -59,6 +60,16 @@ def test_status_then_switch_then_a_second_switch(
 
     after = d2sr("status", "--run", run_name, *connect_args)
     assert "(switched)" in after.stdout and "phase sparse" in after.stdout
+
+    # metrics.csv says who switched, in the row of the epoch the switch fell in, and only there.
+    def rows() -> list[dict[str, str]]:
+        with open(tmp_path / "run" / "metrics.csv", newline="") as f:
+            return list(csv.DictReader(f))
+
+    wait_until(lambda: any(r["phase"] == "sparse" for r in rows()), 120, "an epoch row after the switch")
+    assert [(r["phase"], r["trigger"]) for r in rows() if r["trigger"]] == [
+        ("sparse", "switch: an operator's d2sr switch")
+    ]
 
 
 def test_status_lines_for_what_the_replay_received() -> None:

@@ -577,6 +577,17 @@ def test_a_branch_recovers_on_its_curve_joined_to_its_prefix(exp: Path) -> None:
         assert after[name]["epochs to 0.5"] == want, name
 
 
+def test_a_moving_mean_of_exactly_the_threshold_reaches_it() -> None:
+    from d2sr.cli.comparison import first_reaching_row
+
+    # 75 of 150 test episodes over five epochs of 30 is one half, though numpy's mean of these
+    # five rates is 0.4999999999999999.
+    tied = np.array([k / 30 for k in (6, 26, 14, 17, 12)])
+    assert tied.mean() < 0.5 and first_reaching_row(tied, 0.5) == 4
+    assert first_reaching_row(tied, 0.51) is None
+    assert first_reaching_row(np.array([1.0, 1.0, 1.0, 1.0]), 0.5) is None  # no full window yet
+
+
 def test_the_band_leaves_out_epochs_one_seed_tested_and_counts_a_repeated_epoch_once() -> None:
     from d2sr.cli.comparison import band_width
 

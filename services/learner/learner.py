@@ -63,6 +63,13 @@ class Learner:
         self.keys = Keys(cfg.run)
         self.spec = env_spec(cfg.env)
         self.method = method(cfg.method)
+        if cfg.reset_warmup_updates and not self.method.reset:
+            # Not refused: a --sweep over it reaches every variant of an experiment, Sparse's too.
+            log.warning(
+                "reset_warmup_updates %d has no effect: method %s never resets its networks",
+                cfg.reset_warmup_updates,
+                cfg.method,
+            )
         self.device = torch.device(cfg.device)
         self.run_dir = Path(cfg.run_dir)
         self.ckpt_path = checkpoint.path_in(self.run_dir)
@@ -309,7 +316,8 @@ class Learner:
         if not self.spec.has_object:  # nothing to move: left out, not counted as 0
             quality.update(moved_episodes="", epoch_moved="")
         self._samples_at_epoch_end = p.quality.count(self.samples.kind, DENSE)
-        trigger = self._fire_triggers()
+        self._fire_triggers()
+        trigger = p.take_fired()  # what fired at this epoch's end, or since the last one
         self.reporter.epoch(
             {
                 "epoch": p.epoch,
@@ -356,11 +364,14 @@ class Learner:
 
     # --- the switch and the phase --------------------------------------------------------
 
-    def do_switch(self) -> SwitchResult:
+    def do_switch(self, why: str = "an operator's d2sr switch") -> SwitchResult:
+        """The switch and reset, whoever asks (a trigger says `why`); recorded for the `trigger`
+        column of the epoch it ends or falls in."""
         result = switch_to_sparse(
             self.method, self.progress, self.td3, self.feeder, self._set_phase, self.publish_weights, self._warm_up
         )
         if result.ok:
+            self.progress.record(f"switch: {why}")
             self.save_checkpoint()  # a crash right after must not reset a second time
         return result
 
@@ -386,30 +397,30 @@ class Learner:
             stored=self._samples_at_epoch_end,
         )
 
-    def _fire_triggers(self) -> str:
-        """At an epoch's end: switch, or reset again, if a trigger says so; what fired, for the
-        epoch's row (empty if nothing). A switch the replay does not acknowledge is retried
-        by `_maybe_auto_switch`."""
+    def _fire_triggers(self) -> None:
+        """At an epoch's end: switch, or reset again, if a trigger says so (recorded for the
+        epoch's row). A switch the replay does not acknowledge is retried by `_maybe_auto_switch`,
+        and goes in the row of the epoch it then falls in."""
         p = self.progress
         reason = self._switch_due()
         if reason is not None:
             self._last_auto_switch_try = time.monotonic()
             log.info("switching to the sparse reward: %s", reason)
-            result = self.do_switch()
-            return f"switch: {reason}" if result.ok else ""
+            self.do_switch(reason)
+            return
         if not (p.switched and self.method.reset):
-            return ""
+            return
         reason = reset_reason(self._indicator(), self.reset_plateau, resets=p.resets, max_resets=self.cfg.resets)
         if reason is None:
-            return ""
+            return
         self.td3.reset()  # the same reset as the switch's: buffer, normalisers and rewards stay
         p.resets += 1
         p.segment_start = p.epoch
         warmed = self._warm_up()
         self.publish_weights()
+        p.record(f"reset {p.resets}: {reason}")
         self.save_checkpoint()  # a crash right after must not reset once more
         log.info("reset %d: %s%s", p.resets, reason, warmed)
-        return f"reset {p.resets}: {reason}"
 
     def _maybe_auto_switch(self) -> None:
         """A switch due before any epoch ends here (a branch starting at its switch epoch), or
@@ -419,7 +430,7 @@ class Learner:
             return
         self._last_auto_switch_try = time.monotonic()
         log.info("switching to the sparse reward: %s", reason)
-        result = self.do_switch()
+        result = self.do_switch(reason)
         if not result.ok:
             log.error("automatic switch failed (retrying in %.0f s): %s", AUTO_SWITCH_RETRY_S, result.message)
 

@@ -72,6 +72,9 @@ class Progress:
     warmup_owed: int = 0
     """Warm-up updates granted after the last reset whose batches have not come yet: asked for
     again should the learner resume, or the replay restart, before they do."""
+    fired: str = ""
+    """What switched or reset since the last epoch's row, for the next row's `trigger` column
+    (checkpointed: a switch between two epoch ends, an operator's or a branch's, is not lost)."""
     moved_at_epoch: int = -1
     """The replay's episodes that moved the object at the last epoch's end (-1: not seen yet)."""
     reached_at_epoch: int = -1
@@ -114,14 +117,33 @@ class Progress:
     def epoch_quality(self) -> dict[str, int]:
         """The sample-quality columns of the epoch now ending (and its counts become the base)."""
         moved, reached = self.quality.count("moved"), self.quality.count("reached")
+        if moved < self.moved_at_epoch or reached < self.reached_at_epoch:
+            log.warning(
+                "the replay's sample-quality counts fell (moved %d -> %d, reached %d -> %d): a replay restarted "
+                "without its episode log; this epoch counts what it has stored since",
+                self.moved_at_epoch,
+                moved,
+                self.reached_at_epoch,
+                reached,
+            )
+            self.moved_at_epoch, self.reached_at_epoch = 0, 0
         row = {
             "moved_episodes": moved,
             "reached_episodes": reached,
-            "epoch_moved": max(0, moved - self.moved_at_epoch),
-            "epoch_reached": max(0, reached - self.reached_at_epoch),
+            "epoch_moved": moved - self.moved_at_epoch,
+            "epoch_reached": reached - self.reached_at_epoch,
         }
         self.moved_at_epoch, self.reached_at_epoch = moved, reached
         return row
+
+    def record(self, what: str) -> None:
+        """Note a switch or reset for the next epoch's `trigger` column."""
+        self.fired = f"{self.fired}; {what}" if self.fired else what
+
+    def take_fired(self) -> str:
+        """The `trigger` column of the epoch now ending: what switched or reset since the last row."""
+        fired, self.fired = self.fired, ""
+        return fired
 
     def state_dict(self) -> dict[str, Any]:
         return {k: v for k, v in asdict(self).items() if not k.startswith("_") and k != "quality"}

@@ -28,6 +28,8 @@ BOOTSTRAP_REPS = 2_000
 a method has at most 126 distinct resamples."""
 CONFIDENCE = 0.95
 MOVING_MEAN_EPOCHS = 5
+REACH_TOLERANCE = 1e-9
+"""A moving mean this close below a threshold reaches it: float sums of tied tests round either way."""
 SEED = 0
 """The bootstrap's seed: a report regenerated from the same files prints the same intervals."""
 
@@ -209,7 +211,9 @@ def first_reaching_row(success: np.ndarray, threshold: float) -> int | None:
     if none), counting only full windows so one lucky first epoch does not count."""
     smoothed = moving_mean(success)
     for i in range(MOVING_MEAN_EPOCHS - 1, len(smoothed)):
-        if smoothed[i] >= threshold:
+        # A mean of exactly the threshold (15 of 30 test episodes) reaches it, whatever the
+        # rounding of the sum says.
+        if smoothed[i] >= threshold - REACH_TOLERANCE:
             return i
     return None
 

@@ -217,6 +217,13 @@ class SwitchSettings:
             raise ConfigError(
                 f"reset_warmup_updates must be at most {MAX_WARMUP_UPDATES:,}, got {self.reset_warmup_updates:,}"
             )
+        backstopped = self.switch_trigger in ("plateau", "samples") and self.switch_epoch > 0
+        if backstopped and self.min_switch_epoch > self.switch_epoch:
+            # The backstop would switch before the minimum, the one thing the minimum forbids.
+            raise ConfigError(
+                f"min_switch_epoch ({self.min_switch_epoch}) must not exceed switch_epoch ({self.switch_epoch}), "
+                f"the {self.switch_trigger} trigger's backstop"
+            )
         env = getattr(self, "env", None)
         moves = self.switch_trigger == "samples" and self.switch_samples_kind == "moved"
         if moves and env in ENVS and not env_spec(env).has_object:

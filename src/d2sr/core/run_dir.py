@@ -211,7 +211,7 @@ class Curve:
     prefix: Path | None = None
     """The prefix run directory those rows came from."""
     trigger: tuple[str, ...] = ()
-    """Per row: why the run switched or reset at that epoch's end ('' if it did not; empty if the CSV has no column)."""
+    """Per row: why the run switched or reset at that epoch's end or during it ('' if it did not; empty if the CSV has no column)."""
     moved: np.ndarray | None = None
     """Per row: the replay's episodes so far that moved the object (NaN where not recorded or no object)."""
     reached: np.ndarray | None = None

@@ -34,8 +34,9 @@ SamplesKind = Literal["moved", "reached"]
 SWITCH_TRIGGERS: tuple[str, ...] = SwitchTrigger.__args__  # type: ignore[attr-defined]
 
 DEFAULT_SWITCH_SAMPLES = 300
-"""Episodes that moved the object: push-120's dense prefix of seed 1 had stored 308 by the end of
-its 40 epochs, where the paper's protocol switches (docs/design.md, "The samples trigger")."""
+"""Episodes that moved the object: push-120's dense prefixes had stored 308, 314, 340 and 249
+(seeds 1-4) by the end of their 40 epochs, where that protocol switches (docs/design.md, "The
+samples trigger's default")."""
 
 
 @dataclass(frozen=True)

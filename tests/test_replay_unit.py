@@ -339,19 +339,24 @@ def test_the_target_is_updates_per_episode_whatever_the_batch_size() -> None:
     steps=st.integers(1, 60),
     min_size=st.integers(0, 500),
     slack=st.floats(1.0, 3.0),
-    choices=st.lists(st.booleans(), min_size=1, max_size=120),
+    choices=st.lists(st.sampled_from(["learner", "actor", "grant"]), min_size=1, max_size=120),
+    grant=st.integers(0, 40),
 )
 def test_rate_limiter_never_deadlocks_when_accepted(
-    upe: float, steps: int, min_size: int, slack: float, choices: list[bool]
+    upe: float, steps: int, min_size: int, slack: float, choices: list[str], grant: int
 ) -> None:
-    """Accepted settings: whichever side wants to go first, one side can always go."""
+    """Accepted settings: whichever side wants to go first, one side can always go, warm-up
+    grants (a reset's, at any moment, any size) included."""
     error_buffer = slack * (upe + 1) / 2
     lim = SampleToInsertRatio(upe, min_size, error_buffer, steps=steps)
     stored = 0
-    for learner_first in choices:
+    for choice in choices:
+        if choice == "grant":
+            lim.grant_warmup(grant)
+            continue
         can_s, can_i = lim.can_sample(stored), lim.can_insert(stored)
-        assert can_s or can_i, f"deadlock at diff {lim.diff}"
-        if can_s and (learner_first or not can_i):
+        assert can_s or can_i, f"deadlock at diff {lim.diff}, warm-up left {lim.warmup_left}"
+        if can_s and (choice == "learner" or not can_i):
             lim.sample()
         else:
             lim.insert()

@@ -227,3 +227,6 @@ def test_the_warmup_pauses_the_actors_goes_on_after_a_stop_then_collection_resum
     assert int(after[-1]["updates"]) - int(switch["updates"]) >= warmup  # in `updates` too
     assert int(table[-1]["episodes"]) > int(after[0]["episodes"])  # collection went on
     assert {r["moved_episodes"] for r in table} == {""}  # FetchReach has no object: left out, not 0
+    # Across the stop and the resume, each epoch's count is what the running total gained.
+    reached = [int(r["reached_episodes"]) for r in table]
+    assert [int(r["epoch_reached"]) for r in table[1:]] == [b - a for a, b in zip(reached, reached[1:], strict=False)]

@@ -3,7 +3,7 @@ prefetch, over Zenoh on loopback) as a ratio to a bare in-process TD3 loop on on
 same batch size, same process, same torch threads; plus the share of wall time the update
 waited for a batch. Goal: ratio >= 0.95. Prints figures, asserts nothing about speed.
 
-Also prints `time_update(B)` (d2sr.learner.td3), the cost of one update the replay benchmark
+Also prints `time_update(B)` (tests/support.py), the cost of one update the replay benchmark
 divides its sample latency by.
 
 Weights broadcast latency (second test): the test publishes PolicyWeights the way the learner

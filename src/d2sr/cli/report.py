@@ -220,11 +220,10 @@ def collect(experiment_dir: Path, select: Selection | None = None) -> Experiment
 
 def last_dense_epoch(experiment: Experiment) -> int | None:
     """The epoch after which the switching runs switched: seen in their metrics (the epoch
-    before the first switched one), else the configs' switch_epoch; None if neither says."""
+    before the first switched one; the most common where triggers differ, and report.md's first
+    line names the others), else the configs' switch_epoch; None if neither says."""
     seen = Counter(r.curve.switch_epoch - 1 for r in experiment.runs if r.curve.switch_epoch is not None)
     if seen:
-        if len(seen) > 1:
-            log.warning("runs switched after different epochs %s; using the most common", sorted(seen))
         return seen.most_common(1)[0][0]
     configured = Counter(int(r.train.get("switch_epoch") or 0) for r in experiment.runs)
     configured.pop(0, None)  # 0: switch only on `d2sr switch`

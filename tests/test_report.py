@@ -521,6 +521,8 @@ def test_the_recovery_after_the_switch_matches_the_csvs(tmp_path: Path) -> None:
         r["warmup_updates"] = "0" if epoch <= 4 else "1000"
         r["updates"] = str(2000 * epoch + (1000 if epoch > 4 else 0))
     _write_rows(exp / "d2sr-s1", csv_rows)
+    # A Sparse run of today's learner writes warmup_updates 0: it never resets, so it has no warm-up.
+    _write_rows(exp / "sparse-s0", [{**r, "warmup_updates": "0"} for r in rows(exp / "sparse-s0")])
     # One that switched later, after a dense phase above the threshold, and collapsed at the
     # switch: windows reaching back into the dense epochs would call it recovered at once.
     late = [0.9] * 6 + [0.0, 0.0, 0.6, 0.7, 0.8, 0.9]
@@ -540,6 +542,8 @@ def test_the_recovery_after_the_switch_matches_the_csvs(tmp_path: Path) -> None:
         base = switched[0] - 1 if switched else 3  # a run that never switched counts from the experiment's (epoch 4)
         row = after[run_dir.name]
         assert row["switched after"] == (curve[base]["epoch"] if switched else "— (counted from 4)")
+        if not switched:
+            assert row["warm-up updates"] == "—"  # a run that never reset has no warm-up, not 0 of one
         first = _first_recovered([float(r["test_success"]) for r in curve], base)
         if first is None:
             assert row["epochs to 0.5"] == f"not in {len(curve) - 1 - base}" and row["env steps"] == "—"

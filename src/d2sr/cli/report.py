@@ -540,7 +540,7 @@ def after_switch_section(experiment: Experiment) -> list[str]:
                     display_name(label),
                     str(run.train.get("seed", "—")),
                     str(r.after_epoch) if r.switched else f"— (counted from {r.after_epoch})",
-                    _count(r.warmup_updates),
+                    _count(r.warmup_updates) if r.switched else "—",  # no switch, no reset to warm up after
                     str(r.epochs) if r.epochs is not None else f"not in {r.epochs_left}",
                     _count(r.env_steps),
                     _count(r.updates),

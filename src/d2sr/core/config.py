@@ -29,7 +29,13 @@ from d2sr.core.keys import KeyNameError, check_chunk
 from d2sr.core.methods import METHODS
 from d2sr.core.rewards import DENSE_REWARDS
 from d2sr.core.target_clip import TargetClipMode
-from d2sr.core.trigger import DEFAULT_SWITCH_SAMPLES, PlateauIndicator, SamplesKind, SwitchTrigger
+from d2sr.core.trigger import (
+    BACKSTOPPED_TRIGGERS,
+    DEFAULT_SWITCH_SAMPLES,
+    PlateauIndicator,
+    SamplesKind,
+    SwitchTrigger,
+)
 
 Profile = Literal["paper", "cpu"]
 ProfileChoice = Literal["auto", "paper", "cpu"]
@@ -217,7 +223,7 @@ class SwitchSettings:
             raise ConfigError(
                 f"reset_warmup_updates must be at most {MAX_WARMUP_UPDATES:,}, got {self.reset_warmup_updates:,}"
             )
-        backstopped = self.switch_trigger in ("plateau", "samples") and self.switch_epoch > 0
+        backstopped = self.switch_trigger in BACKSTOPPED_TRIGGERS and self.switch_epoch > 0
         if backstopped and self.min_switch_epoch > self.switch_epoch:
             # The backstop would switch before the minimum, the one thing the minimum forbids.
             raise ConfigError(

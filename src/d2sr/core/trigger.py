@@ -32,6 +32,8 @@ SwitchTrigger = Literal["epoch", "plateau", "samples", "command"]
 PlateauIndicator = Literal["success", "distance"]
 SamplesKind = Literal["moved", "reached"]
 SWITCH_TRIGGERS: tuple[str, ...] = SwitchTrigger.__args__  # type: ignore[attr-defined]
+BACKSTOPPED_TRIGGERS: tuple[str, ...] = ("plateau", "samples")
+"""The triggers that wait for `min_switch_epoch` and that `switch_epoch` backs up."""
 
 DEFAULT_SWITCH_SAMPLES = 300
 """Episodes that moved the object: push-120's dense prefixes had stored 308, 314, 340 and 249
@@ -114,7 +116,7 @@ def switch_reason(
     if trigger == "command":
         return None
     if switch_epoch > 0 and epoch >= switch_epoch:
-        backstop = f" (the {trigger} trigger's backstop)" if trigger in ("plateau", "samples") else ""
+        backstop = f" (the {trigger} trigger's backstop)" if trigger in BACKSTOPPED_TRIGGERS else ""
         return f"switch epoch {switch_epoch} reached{backstop}"
     if epoch < min_epoch:
         return None

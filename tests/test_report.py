@@ -660,3 +660,78 @@ def test_a_variant_beyond_the_paper_is_tested_against_d2sr_and_sparse(tmp_path: 
         assert diff == pytest.approx(statistics.mean(warm) - statistics.mean(theirs), abs=5e-4)
         assert float(row["Welch p"]) == pytest.approx(_welch_greater(warm, theirs), abs=5e-4)
         assert float(row["permutation p"]) == pytest.approx(_exact_permutation_greater(warm, theirs), abs=5e-4)
+
+
+def _exact_sign_flip_less(differences: list[float]) -> float:
+    """The test's own sign-flip test: the share of the 2^n sign flips whose mean is as low as the observed."""
+    from itertools import product
+
+    observed = statistics.mean(differences)
+    flips = list(product((1, -1), repeat=len(differences)))
+    low = sum(
+        statistics.mean(s * d for s, d in zip(signs, differences, strict=True)) <= observed + 1e-9 for signs in flips
+    )
+    return low / len(flips)
+
+
+def test_the_paired_sign_flip_test_is_exact() -> None:
+    from d2sr.cli.comparison import paired_permutation_p
+
+    rng = np.random.default_rng(3)
+    for n in (2, 3, 5):
+        for _ in range(20):
+            x, y = rng.integers(0, 40, n) * 2500.0, rng.integers(0, 40, n) * 2500.0  # env steps: many ties
+            assert paired_permutation_p(x, y) == pytest.approx(_exact_sign_flip_less(list(x - y)), abs=1e-12)
+    assert paired_permutation_p([1.0, 2.0, 3.0], [4.0, 5.0, 6.0]) == pytest.approx(1 / 8)  # three pairs: at best 1/8
+    assert math.isnan(paired_permutation_p([1.0], [2.0]))
+    with pytest.raises(ValueError, match="differ in length"):
+        paired_permutation_p([1.0, 2.0], [1.0])
+
+
+def test_a_variant_is_held_against_d2sr_seed_by_seed_from_the_runs_start(tmp_path: Path) -> None:
+    """Seed 0's variant recovers sooner than D2SR's, seed 1's at the same epoch with a warm-up's
+    extra updates, seed 2's never: the table pairs the seeds, leaves seed 2 out of the test, and
+    counts env steps and updates from each run's start."""
+    exp = Path(shutil.copytree(COMPARISON, tmp_path / "cmp"))
+    after_switch = {0: [0.6, 0.7, 0.9, 0.9, 0.9, 1.0, 1.0, 1.0], 2: [0.0] * 8}  # seed 1: D2SR's own curve
+    slow = [0.0, 0.1, 0.2, 0.4, 0.6, 0.8, 0.9, 1.0]  # D2SR seed 0: two epochs later than its variant
+    for seed in range(3):
+        reference = [
+            {**r, "updates": str(2000 * int(r["epoch"]))}
+            | ({"test_success": str(slow[i - 4])} if seed == 0 and r["switched"] == "1" else {})
+            for i, r in enumerate(rows(exp / f"d2sr-s{seed}"))
+        ]
+        _write_rows(exp / f"d2sr-s{seed}", reference)
+        variant = []
+        for i, r in enumerate(rows(exp / f"d2sr-s{seed}")):
+            switched = r["switched"] == "1"
+            success = after_switch[seed][i - 4] if switched and seed in after_switch else r["test_success"]
+            variant.append({**r, "test_success": str(success), "updates": str(int(r["updates"]) + 1000 * switched)})
+        run_dir = Path(shutil.copytree(exp / f"d2sr-s{seed}", exp / f"d2sr-warmup-s{seed}"))
+        _write_rows(run_dir, variant)
+
+    text = report(exp)
+    found = {r["measure"]: r for r in table(text, "comparison", "sign-flip p")}
+    assert set(found) == {"env steps", "updates"}
+    for measure, column in (("env steps", "env_steps"), ("updates", "updates")):
+        differences, cells = [], []
+        for seed in range(3):
+            totals = []
+            for label in ("d2sr-warmup", "d2sr"):
+                curve = rows(exp / f"{label}-s{seed}")
+                first = _first_recovered([float(r["test_success"]) for r in curve], 3)  # switched after epoch 4
+                totals.append(None if first is None else int(curve[first][column]))
+            if None in totals:
+                cells.append(f"s{seed}: — (D2SR-warmup not recovered)")
+                continue
+            differences.append(totals[0] - totals[1])
+            cells.append(f"s{seed}: {totals[0] - totals[1]:+,}")
+        row = found[measure]
+        assert row["comparison"] == "D2SR-warmup vs D2SR" and row["seeds paired"] == "2 of 3"
+        assert row["per seed (variant - D2SR)"] == "; ".join(cells)
+        assert row["mean difference"] == f"{statistics.mean(differences):+,.0f}"
+        assert float(row["sign-flip p"]) == pytest.approx(_exact_sign_flip_less(differences), abs=5e-5)
+    assert found["env steps"]["per seed (variant - D2SR)"].startswith("s0: -")  # the fixture is built so
+    assert found["updates"]["per seed (variant - D2SR)"].split("; ")[1] == "s1: +1,000"  # the warm-up's
+    # The paper's own methods are not held against D2SR seed by seed: only variants beyond it.
+    assert not any(r["comparison"].startswith(("Sparse", "Dense")) for r in table(text, "comparison", "sign-flip p"))

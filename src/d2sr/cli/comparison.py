@@ -9,6 +9,8 @@ here cover the seed-to-seed variance, which the per-run Wilson intervals (episod
   difference in means, and that difference with its 95 % Welch interval (scipy.stats);
 - per seed: the env steps at which the 5-epoch moving mean of test success first reaches a
   threshold, and how long after the switch it first reached one;
+- a variant beyond the paper against D2SR, seed by seed: the difference in env steps and updates
+  until that recovery, with an exact one-sided sign-flip test of the pairs;
 - per method: the mean width of its band over seeds after the switch (the paper's "shadow").
 """
 
@@ -152,6 +154,27 @@ def permutation_p(x: Sequence[float], y: Sequence[float]) -> float:
         permutation_type="independent",
         alternative="greater",
         n_resamples=np.inf,  # every split: exact
+        vectorized=True,
+    )
+    return float(result.pvalue)
+
+
+def paired_permutation_p(x: Sequence[float], y: Sequence[float]) -> float:
+    """Exact one-sided p that x is below y pair by pair (H1: the mean of x - y is below 0), over
+    every sign flip of the pairs' differences (2^n of them); NaN with fewer than two pairs. With
+    three pairs the smallest possible p is 1/8."""
+    from scipy import stats
+
+    if len(x) != len(y):
+        raise ValueError(f"paired samples differ in length: {len(x)} and {len(y)}")
+    if len(x) < 2:
+        return math.nan
+    result = stats.permutation_test(
+        (np.asarray(x, float), np.asarray(y, float)),
+        lambda a, b, axis: np.mean(a - b, axis=axis),
+        permutation_type="samples",  # swap within a pair: a seed's two runs stay a pair
+        alternative="less",
+        n_resamples=np.inf,  # every flip: exact
         vectorized=True,
     )
     return float(result.pvalue)

@@ -488,6 +488,11 @@ class Recovery:
     """Learner updates after `after_epoch` until then, warm-ups included (None if not recorded)."""
     warmup_updates: float | None
     """Warm-up updates the run did in all (None if not recorded)."""
+    env_steps_total: float | None
+    """Env steps from the run's start until then (a branch's include its prefix's): what a run
+    that switched earlier or later than another spent in all."""
+    updates_total: float | None
+    """Learner updates from the run's start until then, warm-ups included (None if not recorded)."""
     epochs_left: int
     """Epochs after `after_epoch` the run has."""
 
@@ -505,9 +510,9 @@ def recovery(run: Run, experiment_switch: int | None) -> Recovery | None:
     # run that collapsed at the switch look recovered.
     reached = first_reaching_row(c.test_success[base + 1 :], RECOVERY_THRESHOLD)
     row = None if reached is None else base + 1 + reached
-    updates = None
+    updates = updates_total = None
     if row is not None and c.updates is not None and np.isfinite(c.updates[[base, row]]).all():
-        updates = float(c.updates[row] - c.updates[base])
+        updates, updates_total = float(c.updates[row] - c.updates[base]), float(c.updates[row])
     warmups = c.warmup_updates[np.isfinite(c.warmup_updates)] if c.warmup_updates is not None else np.array([])
     return Recovery(
         after_epoch=after,
@@ -516,12 +521,56 @@ def recovery(run: Run, experiment_switch: int | None) -> Recovery | None:
         env_steps=None if row is None else float(c.env_steps[row] - c.env_steps[base]),
         updates=updates,
         warmup_updates=float(warmups[-1]) if len(warmups) else None,
+        env_steps_total=None if row is None else float(c.env_steps[row]),
+        updates_total=updates_total,
         epochs_left=int(c.epoch[-1]) - after,
     )
 
 
 def _count(value: float | None) -> str:
     return "—" if value is None else f"{value:,.0f}"
+
+
+def against_reference_rows(recoveries: dict[str, dict[int, Recovery]]) -> list[list[str]]:
+    """Each variant beyond the paper against D2SR, seed by seed: per measure (env steps, updates,
+    both from the run's start until it recovered), the pairs' differences (variant - D2SR), their
+    mean and an exact one-sided sign-flip p (H1: the variant needs fewer). A seed where either run
+    did not recover is shown but left out of the mean and the test."""
+    from d2sr.cli.comparison import paired_permutation_p
+
+    reference = recoveries.get(REFERENCE_METHOD)
+    if not reference:
+        return []
+    paper = {m.paper_name for m in METHODS.values()}
+    rows = []
+    for name, runs in recoveries.items():
+        if name in paper:
+            continue
+        seeds = sorted(set(runs) & set(reference))
+        for measure, field in (("env steps", "env_steps_total"), ("updates", "updates_total")):
+            cells, ours, theirs = [], [], []
+            for seed in seeds:
+                mine, ref = getattr(runs[seed], field), getattr(reference[seed], field)
+                if mine is None or ref is None:
+                    missing = " and ".join(n for n, v in ((name, mine), (REFERENCE_METHOD, ref)) if v is None)
+                    cells.append(f"s{seed}: — ({missing} not recovered)")
+                    continue
+                ours.append(mine)
+                theirs.append(ref)
+                cells.append(f"s{seed}: {mine - ref:+,.0f}")
+            difference = f"{np.mean(ours) - np.mean(theirs):+,.0f}" if ours else "—"
+            p = paired_permutation_p(ours, theirs)
+            rows.append(
+                [
+                    f"{name} vs {REFERENCE_METHOD}",
+                    measure,
+                    f"{len(ours)} of {len(seeds)}",
+                    "; ".join(cells) or "—",
+                    difference,
+                    _p(p),
+                ]
+            )
+    return rows
 
 
 def after_switch_section(experiment: Experiment) -> list[str]:
@@ -531,8 +580,10 @@ def after_switch_section(experiment: Experiment) -> list[str]:
 
     switch = last_dense_epoch(experiment)
     run_rows, method_rows = [], []
+    recoveries: dict[str, dict[int, Recovery]] = {}
     for label, runs in experiment.variants.items():
         found = [(run, r) for run in runs if (r := recovery(run, switch)) is not None]
+        recoveries[display_name(label)] = {int(run.train["seed"]): r for run, r in found if "seed" in run.train}
         for run, r in found:
             run_rows.append(
                 [
@@ -593,6 +644,29 @@ def after_switch_section(experiment: Experiment) -> list[str]:
             "(the figure's shaded band, the paper's shadow area), averaged over those epochs (— with one seed).",
             "",
             *_table(["method", "seeds", "recovered", "epochs to recover", "band after the switch"], method_rows),
+            "",
+        ]
+    if versus_rows := against_reference_rows(recoveries):
+        lines += [
+            f"Each variant beyond the paper against {REFERENCE_METHOD}, seed by seed: the env steps and updates from "
+            f"each run's start until its 5-epoch mean first reached {RECOVERY_THRESHOLD} after the switch (a branch's "
+            "count includes its prefix's, so a run that switched earlier or later pays for its whole dense phase), "
+            "the variant's minus D2SR's of the same seed, their mean, and an exact one-sided sign-flip test over the "
+            "pairs (every flip; scipy.stats). H1: the variant needs fewer. A seed's two runs share its streams, so "
+            "pairing them takes out what the seed alone decides; with n pairs the smallest p is 1/2^n (0.125 for "
+            "three).",
+            "",
+            *_table(
+                [
+                    "comparison",
+                    "measure",
+                    "seeds paired",
+                    "per seed (variant - D2SR)",
+                    "mean difference",
+                    "sign-flip p",
+                ],
+                versus_rows,
+            ),
             "",
         ]
     return lines

@@ -735,3 +735,10 @@ def test_a_variant_is_held_against_d2sr_seed_by_seed_from_the_runs_start(tmp_pat
     assert found["updates"]["per seed (variant - D2SR)"].split("; ")[1] == "s1: +1,000"  # the warm-up's
     # The paper's own methods are not held against D2SR seed by seed: only variants beyond it.
     assert not any(r["comparison"].startswith(("Sparse", "Dense")) for r in table(text, "comparison", "sign-flip p"))
+
+    # A run of older code has no updates column: its seed is paired on env steps, and on updates
+    # it is said to be unrecorded, not unrecovered.
+    _write_rows(exp / "d2sr-s1", [{k: v for k, v in r.items() if k != "updates"} for r in rows(exp / "d2sr-s1")])
+    again = {r["measure"]: r for r in table(report(exp), "comparison", "sign-flip p")}
+    assert again["env steps"]["seeds paired"] == "2 of 3" and again["updates"]["seeds paired"] == "1 of 3"
+    assert again["updates"]["per seed (variant - D2SR)"].split("; ")[1] == "s1: — (D2SR not recorded)"

@@ -550,10 +550,15 @@ def against_reference_rows(recoveries: dict[str, dict[int, Recovery]]) -> list[l
         for measure, field in (("env steps", "env_steps_total"), ("updates", "updates_total")):
             cells, ours, theirs = [], [], []
             for seed in seeds:
-                mine, ref = getattr(runs[seed], field), getattr(reference[seed], field)
+                pair = ((name, runs[seed]), (REFERENCE_METHOD, reference[seed]))
+                mine, ref = (getattr(r, field) for _, r in pair)
                 if mine is None or ref is None:
-                    missing = " and ".join(n for n, v in ((name, mine), (REFERENCE_METHOD, ref)) if v is None)
-                    cells.append(f"s{seed}: — ({missing} not recovered)")
+                    why = [
+                        f"{n} not {'recovered' if r.epochs is None else 'recorded'}"
+                        for n, r in pair
+                        if getattr(r, field) is None
+                    ]
+                    cells.append(f"s{seed}: — ({', '.join(why)})")
                     continue
                 ours.append(mine)
                 theirs.append(ref)

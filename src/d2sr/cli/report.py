@@ -535,7 +535,7 @@ def against_reference_rows(recoveries: dict[str, dict[int, Recovery]]) -> list[l
     """Each variant beyond the paper against D2SR, seed by seed: per measure (env steps, updates,
     both from the run's start until it recovered), the pairs' differences (variant - D2SR), their
     mean and an exact one-sided sign-flip p (H1: the variant needs fewer). A seed where either run
-    did not recover is shown but left out of the mean and the test."""
+    did not recover, or did not record its updates, is shown but left out of the mean and the test."""
     from d2sr.cli.comparison import paired_permutation_p
 
     reference = recoveries.get(REFERENCE_METHOD)
@@ -580,7 +580,8 @@ def against_reference_rows(recoveries: dict[str, dict[int, Recovery]]) -> list[l
 
 def after_switch_section(experiment: Experiment) -> list[str]:
     """Per run, how long after the switch it recovered; per method, the seeds' recoveries and
-    the width of its band after the switch. [] when no run has a switch to count from."""
+    the width of its band after the switch; each variant beyond the paper against D2SR, seed by
+    seed. [] when no run has a switch to count from."""
     from d2sr.cli.comparison import band_width
 
     switch = last_dense_epoch(experiment)

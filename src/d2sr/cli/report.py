@@ -382,6 +382,8 @@ def evaluated_scores(experiment: Experiment) -> dict[str, list[tuple[int, float]
     return scores
 
 
+PAPER_METHODS = frozenset(m.paper_name for m in METHODS.values())
+"""The paper's method names; any other label's name (D2SR-warmup, D2SR-plateau) is a variant beyond it."""
 BEYOND_THE_PAPER_AGAINST = (REFERENCE_METHOD, "Sparse")
 """What a variant beyond the paper's methods (a label of no method, e.g. d2sr-warmup) is tested
 against: the question is whether it improves on D2SR, and on the baseline D2SR must beat."""
@@ -390,10 +392,9 @@ against: the question is whether it improves on D2SR, and on the baseline D2SR m
 def comparisons(names: list[str]) -> list[tuple[str, str]]:
     """(x, y) pairs to test, H1: x is better. D2SR against each other method of the paper; each
     variant beyond the paper against D2SR and Sparse, where they are there."""
-    paper = {m.paper_name for m in METHODS.values()}
-    pairs = [(REFERENCE_METHOD, name) for name in names if name in paper and name != REFERENCE_METHOD]
+    pairs = [(REFERENCE_METHOD, name) for name in names if name in PAPER_METHODS and name != REFERENCE_METHOD]
     for name in names:
-        if name not in paper:
+        if name not in PAPER_METHODS:
             pairs += [(name, other) for other in BEYOND_THE_PAPER_AGAINST if other in names]
     return pairs
 
@@ -541,10 +542,9 @@ def against_reference_rows(recoveries: dict[str, dict[int, Recovery]]) -> list[l
     reference = recoveries.get(REFERENCE_METHOD)
     if not reference:
         return []
-    paper = {m.paper_name for m in METHODS.values()}
     rows = []
     for name, runs in recoveries.items():
-        if name in paper:
+        if name in PAPER_METHODS:
             continue
         seeds = sorted(set(runs) & set(reference))
         for measure, field in (("env steps", "env_steps_total"), ("updates", "updates_total")):

@@ -605,3 +605,31 @@ def test_a_resumed_runs_old_metrics_csv_gets_todays_header_and_keeps_its_rows(
     before = path.read_text()
     upgrade_header(path)  # today's header: left as it is
     assert path.read_text() == before
+
+
+def test_the_warmup_ledger_ends_a_spent_grants_debt_and_keeps_an_unserved_one() -> None:
+    """What the learner still owes itself of a warm-up is asked for again at a resume: it must be
+    the part the replay never served, not batches the replay served and the wire lost (else a
+    resume long after the reset pauses the actors for them)."""
+    progress = Progress(phase=SPARSE)
+    grant = progress.next_warmup_grant()
+    progress.warmup_granted(grant, 5)
+    assert [progress.count_batch(True, grant) for _ in range(3)] == [0, 0, 0]  # two of five lost on the way
+    assert (progress.warmup_owed, progress.warmup_updates) == (2, 3)
+    assert progress.count_batch(False, 0) == 0 and progress.warmup_owed == 2  # a replay without the grant
+    assert progress.count_batch(False, grant) == 2  # the replay's grant is spent: the two were lost
+    assert (progress.warmup_owed, progress.warmup_lost) == (0, 2)
+    assert progress.count_batch(True, grant) == 0  # one overtaken on the way after all: not lost
+    assert (progress.warmup_owed, progress.warmup_lost, progress.warmup_updates) == (0, 1, 4)
+    assert progress.count_batch(False, grant) == 0  # no debt, nothing more lost
+
+    # A grant cut short by a stop keeps its debt, through the checkpoint; the next grant is numbered anew.
+    second = progress.next_warmup_grant()
+    progress.warmup_granted(second, 4)
+    progress.count_batch(True, second)
+    resumed = Progress.from_state(progress.state_dict())
+    assert (resumed.warmup_grant, resumed.warmup_owed, resumed.warmup_lost) == (2, 3, 1) and second == 2
+    assert resumed.count_batch(False, second - 1) == 0 and resumed.warmup_owed == 3  # an older grant's batch
+    # A checkpoint from before grants were numbered resumes with none.
+    old = {k: v for k, v in progress.state_dict().items() if k not in ("warmup_grant", "warmup_lost")}
+    assert Progress.from_state(old).next_warmup_grant() == 1

@@ -327,12 +327,16 @@ def test_rate_limiter_holds_samples_and_pauses_actors(
     wait_until(lambda: flow.paused() is True, 5, "pause: that insert left no room for another")
     assert flow.seen.count(True) == 2
     # A warm-up grant: 12 batches beyond the ratio (diff 8 allows 2), actors paused until served.
-    granted = ReplayStats.FromString(query_one(hub, keys.replay_warmup, Warmup(updates=12).SerializeToString()))
+    assert held.result.warmup_grant == 0  # no grant yet
+    warmup = Warmup(updates=12, grant=3).SerializeToString()
+    granted = ReplayStats.FromString(query_one(hub, keys.replay_warmup, warmup))
     assert granted.warmup_left == 12 and granted.inserts_paused
     for _ in range(12):
-        assert sample(hub, run_name, 10).warmup
+        served = sample(hub, run_name, 10)
+        assert served.warmup and served.warmup_grant == 3  # each batch names the grant it came from
     assert flow.paused() is True  # warm-up batches leave the ratio where it stood: diff 8, no room
-    assert not sample(hub, run_name, 10).warmup  # at the ratio again: diff 7, room for an episode
+    after = sample(hub, run_name, 10)  # at the ratio again: diff 7, room for an episode
+    assert not after.warmup and after.warmup_grant == 3  # grant 3 spent: what the learner lacks of it was lost
     wait_until(lambda: flow.paused() is False, 5, "collection resumes after the warm-up")
     stats = replay_stats(hub, run_name)
     assert (stats.warmup_batches, stats.warmup_left, stats.sampled_batches) == (12, 0, 21)

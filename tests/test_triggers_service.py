@@ -219,6 +219,9 @@ def test_the_warmup_pauses_the_actors_goes_on_after_a_stop_then_collection_resum
     (left,) = [int(line.split(": ")[-1].split()[0]) for line in log.splitlines() if "warm-up goes on after" in line]
     assert 0 < left < warmup  # the rest, not all of it again (the rows below: the two parts make U)
     assert max(b for _, _, _, b in polls["resumed"]) == left  # what the fresh replay granted
+    assert "not received" not in log  # on loopback no warm-up batch is lost: the debt is paid, not ended
+    replay_log = (run_dir / "logs" / "replay.log").read_text()
+    assert f"warm-up grant 1: {warmup} updates" in replay_log and f"warm-up grant 2: {left} updates" in replay_log
     table = rows(run_dir)
     (switch,) = [r for r in table if r["trigger"].startswith("switch")]
     assert switch["epoch"] == "2" and switch["warmup_updates"] == "0"

@@ -53,6 +53,8 @@ class RawBatch:
     """The replay's sample-quality counts when it drew the batch."""
     warmup: bool = False
     """Served by a warm-up grant, beyond the rate limiter's ratio."""
+    warmup_grant: int = 0
+    """The number of the warm-up grant the replay held when it drew the batch (0: none)."""
 
 
 def decode_batch(payload: bytes, spec: EnvSpec, batch_size: int) -> RawBatch:
@@ -84,6 +86,7 @@ def decode_batch(payload: bytes, spec: EnvSpec, batch_size: int) -> RawBatch:
         inserted_transitions=int(msg.inserted_transitions),
         quality=tuple(msg.quality),
         warmup=msg.warmup,
+        warmup_grant=int(msg.warmup_grant),
     )
 
 

@@ -127,13 +127,14 @@ class Learner:
     def _grant_warmup(self, updates: int) -> bool:
         """Ask the replay for `updates` warm-up updates; owed (and checkpointed) until their
         batches arrive. False, and nothing owed, if it does not grant them."""
+        grant = self.progress.next_warmup_grant()
         try:
-            startup.request_warmup(self.session, self.keys.replay_warmup, updates)
+            startup.request_warmup(self.session, self.keys.replay_warmup, updates, grant)
         except TransportError as err:
             log.warning("the replay did not grant the %d warm-up updates (%s): collecting at once", updates, err)
             self.progress.warmup_owed = 0
             return False
-        self.progress.warmup_owed = updates
+        self.progress.warmup_granted(grant, updates)
         return True
 
     def _resume_warmup(self, cut_short_by: str) -> None:
@@ -265,9 +266,14 @@ class Learner:
         )
         metrics = self.td3.update(batch)
         self.progress.updates += 1
-        self.progress.warmup_updates += int(raw.warmup)
-        if raw.warmup:
-            self.progress.warmup_owed = max(0, self.progress.warmup_owed - 1)
+        if lost := self.progress.count_batch(raw.warmup, raw.warmup_grant):
+            log.warning(
+                "warm-up grant %d is spent with %d of its batches not received (lost on the way, unless they "
+                "come late): the warm-up makes %d updates fewer",
+                raw.warmup_grant,
+                lost,
+                lost,
+            )
         self.epoch_stats.add(metrics, warmup=raw.warmup)
         if self.progress.updates % self.cfg.weights_every == 0:
             self.publish_weights()

@@ -146,10 +146,11 @@ def set_phase(session: zenoh.Session, key: str, phase: int, recompute: bool) -> 
     return _acknowledged(session, key, payload, f"SetPhase({phase_name(phase)})", SET_PHASE_ATTEMPTS)
 
 
-def request_warmup(session: zenoh.Session, key: str, updates: int) -> ReplayStats:
-    """Warmup(updates) to the replay and its acknowledgement; TransportError if it never comes
-    (a warm-up is not retried: one given late would pause actors in the middle of the phase)."""
-    return _acknowledged(session, key, Warmup(updates=updates).SerializeToString(), f"Warmup({updates})", 1)
+def request_warmup(session: zenoh.Session, key: str, updates: int, grant: int) -> ReplayStats:
+    """Warmup(updates, grant) to the replay and its acknowledgement; TransportError if it never
+    comes (a warm-up is not retried: one given late would pause actors in the middle of the phase)."""
+    payload = Warmup(updates=updates, grant=grant).SerializeToString()
+    return _acknowledged(session, key, payload, f"Warmup({updates}, grant {grant})", 1)
 
 
 def _acknowledged(session: zenoh.Session, key: str, payload: bytes, what: str, attempts: int) -> ReplayStats:

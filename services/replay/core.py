@@ -253,6 +253,7 @@ class ReplayCore:
             inserted_episodes=self.storage.inserted_episodes,
             inserted_transitions=self.storage.inserted_episodes * self.storage.shapes.steps,
             warmup=warmup,
+            warmup_grant=self.limiter.warmup_grant,
         )
         self.quality.to_proto(out.quality)
         encode(batch.observation, out.observation)
@@ -297,11 +298,15 @@ class ReplayCore:
             details = f"{request.updates} warm-up updates, more than {MAX_WARMUP_UPDATES:,}"
             self.reject("warmup_too_many", "warm-up request: %s", details)
             raise RequestError("too_many", details)
-        self.limiter.grant_warmup(int(request.updates))
+        self.limiter.grant_warmup(int(request.updates), int(request.grant))
         if request.updates:
-            log.info("warm-up: %d updates beyond the ratio, actors paused until they are served", request.updates)
+            log.info(
+                "warm-up grant %d: %d updates beyond the ratio, actors paused until they are served",
+                request.grant,
+                request.updates,
+            )
         else:
-            log.info("warm-up: none (what was left of an earlier grant is dropped)")
+            log.info("warm-up grant %d: none (what was left of an earlier grant is dropped)", request.grant)
         return self.stats()
 
     # -- phases --------------------------------------------------------------------------

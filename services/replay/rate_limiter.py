@@ -18,7 +18,9 @@ episodes in flight when the pause flips are still accepted, so the learner catch
 A warm-up grant (`grant_warmup(U)`, after a network reset) lets the learner take U batches beyond
 the ratio: while any is left (and the minimum size is stored), sampling is always allowed and
 inserting never, so actors pause; warm-up batches do not count in diff, and collection resumes at
-the ratio where it stood.
+the ratio where it stood. A grant carries the learner's number for it (`warmup_grant`), which
+every batch served from then on carries too: a batch beyond the ratio with the learner's latest
+number tells it that grant is spent.
 
 Deadlock freedom: at any diff one side must be able to proceed, i.e. no diff may satisfy
 diff < min_diff + 1 and diff > max_diff - upe at once. That holds iff
@@ -85,6 +87,8 @@ class SampleToInsertRatio:
         """Batches the current warm-up grant still allows."""
         self.warmup_batches = 0
         """Batches served by warm-up grants."""
+        self.warmup_grant = 0
+        """The learner's number of the current (or last) grant; 0: none since the start."""
         self.stats = RateLimiterStats()
         self._paused = False
 
@@ -128,12 +132,13 @@ class SampleToInsertRatio:
         self.sampled_batches += 1
         return False
 
-    def grant_warmup(self, updates: int) -> None:
+    def grant_warmup(self, updates: int, grant: int = 0) -> None:
         """Allow `updates` batches beyond the ratio, actors paused meanwhile (replaces what is
-        left of an earlier grant)."""
+        left of an earlier grant); `grant` is the learner's number for it."""
         if updates < 0:
             raise ValueError(f"warm-up updates must be >= 0, got {updates}")
         self.warmup_left = int(updates)
+        self.warmup_grant = int(grant)
 
     def restore_neutral(self, inserted_episodes: int) -> None:
         """Count `inserted_episodes` (loaded from a log) as if sampled at the target ratio, so a

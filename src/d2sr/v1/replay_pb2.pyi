@@ -14,7 +14,7 @@ class SampleRequest(_message.Message):
     def __init__(self, batch_size: _Optional[int] = ...) -> None: ...
 
 class SampleBatch(_message.Message):
-    __slots__ = ("observation", "action", "reward", "next_observation", "goal", "next_achieved_goal", "relabeled", "phase", "phase_epoch", "inserted_episodes", "inserted_transitions", "reward_phase", "quality", "warmup")
+    __slots__ = ("observation", "action", "reward", "next_observation", "goal", "next_achieved_goal", "relabeled", "phase", "phase_epoch", "inserted_episodes", "inserted_transitions", "reward_phase", "quality", "warmup", "warmup_grant")
     OBSERVATION_FIELD_NUMBER: _ClassVar[int]
     ACTION_FIELD_NUMBER: _ClassVar[int]
     REWARD_FIELD_NUMBER: _ClassVar[int]
@@ -29,6 +29,7 @@ class SampleBatch(_message.Message):
     REWARD_PHASE_FIELD_NUMBER: _ClassVar[int]
     QUALITY_FIELD_NUMBER: _ClassVar[int]
     WARMUP_FIELD_NUMBER: _ClassVar[int]
+    WARMUP_GRANT_FIELD_NUMBER: _ClassVar[int]
     observation: _tensor_pb2.Tensor
     action: _tensor_pb2.Tensor
     reward: _tensor_pb2.Tensor
@@ -43,7 +44,8 @@ class SampleBatch(_message.Message):
     reward_phase: _tensor_pb2.Tensor
     quality: _containers.RepeatedCompositeFieldContainer[PhaseQuality]
     warmup: bool
-    def __init__(self, observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., action: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., reward: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., next_observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., goal: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., next_achieved_goal: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., relabeled: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., phase_epoch: _Optional[int] = ..., inserted_episodes: _Optional[int] = ..., inserted_transitions: _Optional[int] = ..., reward_phase: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., quality: _Optional[_Iterable[_Union[PhaseQuality, _Mapping]]] = ..., warmup: _Optional[bool] = ...) -> None: ...
+    warmup_grant: int
+    def __init__(self, observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., action: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., reward: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., next_observation: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., goal: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., next_achieved_goal: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., relabeled: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., phase_epoch: _Optional[int] = ..., inserted_episodes: _Optional[int] = ..., inserted_transitions: _Optional[int] = ..., reward_phase: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., quality: _Optional[_Iterable[_Union[PhaseQuality, _Mapping]]] = ..., warmup: _Optional[bool] = ..., warmup_grant: _Optional[int] = ...) -> None: ...
 
 class SetPhase(_message.Message):
     __slots__ = ("phase", "recompute")
@@ -54,10 +56,12 @@ class SetPhase(_message.Message):
     def __init__(self, phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., recompute: _Optional[bool] = ...) -> None: ...
 
 class Warmup(_message.Message):
-    __slots__ = ("updates",)
+    __slots__ = ("updates", "grant")
     UPDATES_FIELD_NUMBER: _ClassVar[int]
+    GRANT_FIELD_NUMBER: _ClassVar[int]
     updates: int
-    def __init__(self, updates: _Optional[int] = ...) -> None: ...
+    grant: int
+    def __init__(self, updates: _Optional[int] = ..., grant: _Optional[int] = ...) -> None: ...
 
 class PhaseQuality(_message.Message):
     __slots__ = ("phase", "episodes", "moved", "reached")

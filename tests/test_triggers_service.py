@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from support import free_port, wait_until
+from support import control, free_port, wait_until
 
 from d2sr.core import codec
 from d2sr.core.config import ServiceConfig
@@ -186,6 +186,8 @@ def test_the_warmup_pauses_the_actors_goes_on_after_a_stop_then_collection_resum
             return stats is not None and stats.warmup_left > 0 and stats.warmup_batches >= 300
 
         wait_until(under_way, 300, "the warm-up under way")
+        status = control(session, "warm", "status").message  # what `d2sr status` shows of the learner
+        assert "warm-up: " in status and "updates owed" in status and "lost" not in status, status
         train.send_signal(signal.SIGTERM)
         output = train.communicate(timeout=120)[0].decode()
         assert train.returncode == 0 and "continue with" in output, output

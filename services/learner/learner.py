@@ -471,9 +471,12 @@ class Learner:
 
     def _status_line(self) -> str:
         p = self.progress
+        warmup = [f"{p.warmup_owed} updates owed"] if p.warmup_owed else []
+        warmup += [f"{p.warmup_lost} batches lost on the way"] if p.warmup_lost else []
         return (
             f"epoch {p.epoch}/{self.cfg.epochs}, {p.updates} updates, {p.env_steps} env steps, phase "
             f"{phase_name(p.phase)}, switched={p.switched}, weights v{p.weights_version}, "
             f"{self.feeder.queued} batches queued; rejected: {self.control.rejected} control requests, "
             f"{self.feeder.counts['bad_batch']} sample batches, {self.evaluator.rejected} eval results"
+            + (f"; warm-up: {', '.join(warmup)}" if warmup else "")
         )

@@ -369,6 +369,21 @@ def test_methods_without_a_switch_refuse(name: str) -> None:
     assert replay.calls == [] and not progress.switched
 
 
+def test_the_feeder_takes_sparse_batches_before_the_warmup_is_asked_for() -> None:
+    """The replay serves warm-up batches as soon as it grants them: by then the feeder must take
+    sparse batches, or it drops them as of another phase and the warm-up comes out short."""
+    progress, replay, feeder = Progress(phase=DENSE), FakeReplay(), FakeFeeder()
+    expected_at_warmup: list[list[tuple[int, int]]] = []
+
+    def warm_up() -> str:
+        expected_at_warmup.append(list(feeder.expected))
+        return ", warm-up of 5 updates"
+
+    result = switch_to_sparse(method("d2sr"), progress, make_td3(), feeder, replay.set_phase, lambda: None, warm_up)  # type: ignore[arg-type]
+    assert result.ok and result.message.endswith(", warm-up of 5 updates")
+    assert expected_at_warmup == [[(SPARSE, 1)]] and feeder.expected == [(SPARSE, 1)]
+
+
 def test_switch_without_replay_acknowledgement_changes_nothing() -> None:
     td3 = make_td3()
     before = params_of(td3.actor)

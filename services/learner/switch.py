@@ -4,13 +4,14 @@ At the switch (automatic at `switch_epoch`, or an operator's `switch` command), 
   1. the replay's reward phase becomes sparse (SetPhase; with `recompute` every stored
      transition is rewarded sparsely, else old episodes keep their dense reward), and the
      learner waits for the replay's acknowledgement;
-  2. the last weights of the dense phase are published, so the broadcasts just before and
+  2. prefetched batches of the dense phase are dropped, and only sparse ones accepted from
+     then on;
+  3. the last weights of the dense phase are published, so the broadcasts just before and
      just after the reset are adjacent (no update between them) and can be compared;
-  3. what the method resets is reset: actor, both critics, both targets, both optimizers,
+  4. what the method resets is reset: actor, both critics, both targets, both optimizers,
      freshly initialised (the replay buffer and the observation/goal normalisers are kept),
      and, with `--reset-warmup-updates U`, the replay is asked for U warm-up updates: the
      learner trains on the kept buffer while the actors pause (beyond the paper);
-  4. prefetched batches of the dense phase are dropped;
   5. new weights (phase sparse) are published at once.
 The TD target clip needs no step here: each batch row says which reward produced it
 (SampleBatch.reward_phase) and is clipped to that reward's range (d2sr.core.target_clip).
@@ -77,11 +78,16 @@ def switch_to_sparse(
     if ack.phase != SPARSE:
         return SwitchResult(False, f"the replay answered SetPhase(sparse) with phase {phase_name(ack.phase)}")
 
-    # 2. The dense phase's last weights: whoever watches the broadcasts sees what the reset
+    # 2. Batches drawn before the replay changed phase are dense: never train on them now. At
+    #    once, before the warm-up is asked for: a warm-up batch the replay serves straight away
+    #    would otherwise meet a feeder still expecting dense ones, and be dropped.
+    dropped = feeder.expect(SPARSE, ack.phase_epoch)
+
+    # 3. The dense phase's last weights: whoever watches the broadcasts sees what the reset
     #    changed (the networks) and what it kept (the normalisers), with nothing in between.
     publish_weights()
 
-    # 3. The reset: fresh networks and optimizers; buffer and normalisers stay. The warm-up is
+    # 4. The reset: fresh networks and optimizers; buffer and normalisers stay. The warm-up is
     #    asked for before the new weights go out, so actors pause before they collect with them.
     warmed = ""
     if method.reset:
@@ -89,9 +95,6 @@ def switch_to_sparse(
         progress.resets += 1
         if warm_up is not None:
             warmed = warm_up()
-
-    # 4. Batches drawn before the replay changed phase are dense: never train on them now.
-    dropped = feeder.expect(SPARSE, ack.phase_epoch)
 
     progress.phase = SPARSE
     progress.switched = True

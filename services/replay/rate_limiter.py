@@ -19,8 +19,8 @@ A warm-up grant (`grant_warmup(U)`, after a network reset) lets the learner take
 the ratio: while any is left (and the minimum size is stored), sampling is always allowed and
 inserting never, so actors pause; warm-up batches do not count in diff, and collection resumes at
 the ratio where it stood. A grant carries the learner's number for it (`warmup_grant`), which
-every batch served from then on carries too: a batch beyond the ratio with the learner's latest
-number tells it that grant is spent.
+every batch served from then on carries too: a batch at the ratio (not a warm-up one) with the
+learner's latest number tells it that grant is spent.
 
 Deadlock freedom: at any diff one side must be able to proceed, i.e. no diff may satisfy
 diff < min_diff + 1 and diff > max_diff - upe at once. That holds iff

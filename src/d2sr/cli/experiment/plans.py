@@ -16,7 +16,9 @@ from d2sr.core.methods import DENSE, method
 if TYPE_CHECKING:
     from d2sr.cli.experiment.config import ExperimentConfig
 
-ExperimentName = Literal["baselines", "ablation", "dense-rewards", "noise", "adaptive", "push-120"]
+ExperimentName = Literal[
+    "baselines", "ablation", "dense-rewards", "noise", "adaptive", "push-120", "pick-200", "push-ablation"
+]
 PAPER_NOISE = 0.01
 
 
@@ -76,6 +78,17 @@ EXPERIMENTS: dict[str, Experiment] = {
         Variant("d2sr", "d2sr"), Variant("sparse", "sparse"), Variant("dense", "dense", seeds=3),
         Variant("d2s", "d2s", seeds=3),
     ), by_seed=True, prefix_alone=True),
+    # The paper's second task (docs/results.md, pick-200): D2SR and Sparse on every seed, D2SR
+    # warming up after the reset on the first three, branched from D2SR's prefixes.
+    "pick-200": Experiment("Fig. 2 (right) on FetchPickAndPlace at the single-process update rate", (
+        Variant("d2sr", "d2sr"), Variant("sparse", "sparse"),
+        Variant("d2sr-warmup", "d2sr", seeds=3, settings=("train.reset_warmup_updates=20000",)),
+    ), by_seed=True, prefix_alone=True),
+    # Fig. 3's two components apart at push-120's protocol (docs/results.md, push-ablation):
+    # recompute without the reset, and the reset without recompute, from one prefix per seed.
+    "push-ablation": Experiment("Fig. 3 at the single-process update rate", (
+        Variant("d2s-recompute", "d2s-recompute"), Variant("d2s-reset", "d2s-reset"),
+    ), by_seed=True),
 }  # fmt: skip
 
 

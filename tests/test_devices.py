@@ -9,7 +9,7 @@ import pytest
 import torch
 from support import run_d2sr
 
-from d2sr.cli.experiment import ExperimentConfig, plan
+from d2sr.cli.experiment import ExperimentConfig, plan, resolved_settings
 from d2sr.core import devices
 from d2sr.core.config import parse_args
 
@@ -75,8 +75,26 @@ def test_train_without_cuda_says_so_before_anything_starts(tmp_path: Path) -> No
 
 
 def test_experiment_devices_are_checked_and_refused_with_slurm(tmp_path: Path) -> None:
-    if not torch.cuda.is_available():
-        out = run_d2sr("experiment", "baselines", "--devices", "cuda:0", "--runs-dir", str(tmp_path), "--dry-run")
+    if not torch.cuda.is_available():  # a local launch checks them up front, before any run starts
+        out = run_d2sr("experiment", "baselines", "--devices", "cuda:0", "--seeds", "1", "--runs-dir", str(tmp_path))
         assert out.returncode == 2 and "--devices: --device cuda:0: no CUDA device" in out.stderr, out.stderr
+        assert not (tmp_path / "baselines").exists()
     out = run_d2sr("experiment", "baselines", "--launcher", "slurm", "--devices", "cuda:0", "--dry-run")
     assert out.returncode == 2 and "a Slurm job has its own (--slurm-gpus)" in out.stderr, out.stderr
+
+
+def test_a_gpu_experiment_is_planned_on_a_machine_without_one(tmp_path: Path) -> None:
+    """A login node plans Slurm GPU jobs (each job's `d2sr train` checks its node's GPU) and
+    --dry-run or --status plans local GPU runs; device names are still checked, in either form."""
+    slurm = ["noise", "--launcher", "slurm", "--slurm-partition", "gpu", "--slurm-gpus", "1", "--device", "cuda"]
+    cfg = parse_args(ExperimentConfig, [*slurm, "--seeds", "1", "--runs-dir", str(tmp_path)], prog="t")
+    assert cfg.device == "cuda" and cfg.profile == "paper"
+    resolved_settings(cfg, plan(cfg)[-1])  # each run's services, as the job's `d2sr train` resolves them
+    spread = ["baselines", "--seeds", "1", "--devices", "cuda:0,cuda:1", "--dry-run"]
+    assert [r.device for r in plan(parse_args(ExperimentConfig, spread, prog="t"))] == ["cuda:0", "cuda:1", "cuda:0", "cuda:1", "cuda:0"]
+    spaced = parse_args(ExperimentConfig, ["baselines", "--status", "--devices", "cuda:0", "cuda:1"], prog="t")
+    assert spaced.devices == ("cuda:0", "cuda:1")
+    out = run_d2sr("experiment", *slurm[:-1], "gpu0", "--dry-run")
+    assert out.returncode == 2 and "device must be cpu, cuda, cuda:N or auto, got 'gpu0'" in out.stderr, out.stderr
+    out = run_d2sr("experiment", "baselines", "--devices", "cuda:0,gpu1", "--dry-run")
+    assert out.returncode == 2 and "got 'gpu1'" in out.stderr, out.stderr

@@ -34,8 +34,9 @@ LINE = re.compile(
 def dry_run(*args: str) -> list[dict[str, str]]:
     out = d2sr("experiment", *args, "--dry-run")
     assert out.returncode == 0, out.stderr
-    lines = out.stdout.strip().splitlines()
-    parsed = [LINE.match(line) for line in lines]
+    settings, *lines = out.stdout.strip().splitlines()
+    assert settings.startswith("# ") and " on " in settings, settings  # what the runs train with
+    parsed = [LINE.match(line) for line in lines if not line.startswith("grid: ")]
     assert all(parsed), lines
     return [m.groupdict() for m in parsed if m]
 
@@ -84,7 +85,7 @@ def test_each_table_is_the_papers(name: str, methods: set[str]) -> None:
 
 
 def test_push_120_runs_seed_after_seed_with_dense_and_d2s_on_three() -> None:
-    runs = dry_run("push-120", "--epochs", "120", "--switch-epoch", "40")
+    runs = dry_run("push-120")  # its protocol: 120 epochs, the switch after 40
     names = [Path(r["run"]).name for r in runs]
     per_seed = ["prefix", "d2sr", "sparse", "dense", "d2s"]
     expected = [f"{label}-s{s}" for s in range(3) for label in per_seed]
@@ -488,3 +489,53 @@ def test_the_experiments_report_covers_its_own_finished_runs_and_leaves_a_shared
     shutil.rmtree(foreign)
     again = d2sr("experiment", *args, timeout=180)
     assert again.returncode == 0 and f"wrote {root / 'ablation.png'}" in again.stdout, again.stdout + again.stderr
+
+
+@pytest.mark.parametrize(
+    ("name", "env", "epochs", "seeds"),
+    [
+        ("push-120", "FetchPush-v4", 120, 5),
+        ("pick-200", "FetchPickAndPlace-v4", 200, 5),
+        ("push-ablation", "FetchPush-v4", 120, 3),
+    ],
+)
+def test_a_named_plan_brings_its_protocol_and_options_override_it(
+    tmp_path: Path, name: str, env: str, epochs: int, seeds: int
+) -> None:
+    """`d2sr experiment pick-200` alone trains what docs/results.md specifies (batch 256, the
+    switch after 40, 30 test episodes, 100-episode evaluations); a flag, the --config file and
+    --set each win over the plan."""
+    from d2sr.cli.experiment import planned_settings, resolved_settings
+
+    cfg = parse_args(ExperimentConfig, [name, "--runs-dir", str(tmp_path)], prog="t")
+    assert (cfg.env, cfg.epochs, cfg.switch_epoch, cfg.seeds, cfg.profile) == (env, epochs, 40, seeds, "cpu")
+    assert cfg.evaluate_episodes == 100 and cfg.updates_per_episode == 40 and cfg.target_clip == "reward"
+    runs = plan(cfg)
+    assert {r.epochs for r in runs} == {40, epochs} and len({r.seed for r in runs}) == seeds
+    resolved = resolved_settings(cfg, runs[-1])
+    assert resolved["learner"]["eval_episodes"] == 30 and resolved["learner"]["batch_size"] == 256
+    assert planned_settings(cfg, runs[-1])["learner"]["eval_episodes"] == 30  # in the run's own settings file
+
+    given = tmp_path / "mine.toml"
+    given.write_text("[learner]\neval_episodes = 5\n[train]\nseeds = 2\n")
+    mine = parse_args(
+        ExperimentConfig,
+        [name, "--runs-dir", str(tmp_path), "--epochs", "60", "--profile", "paper", "--config", str(given)],
+        prog="t",
+    )
+    assert (mine.epochs, mine.profile, mine.seeds, mine.switch_epoch) == (60, "paper", 2, 40)
+    assert resolved_settings(mine, plan(mine)[-1])["learner"]["eval_episodes"] == 5
+    assert resolved_settings(mine, plan(mine)[-1])["learner"]["batch_size"] == 2048
+    set_ = parse_args(
+        ExperimentConfig, [name, "--runs-dir", str(tmp_path), "--set", "learner.eval_episodes=7"], prog="t"
+    )
+    assert resolved_settings(set_, plan(set_)[-1])["learner"]["eval_episodes"] == 7
+
+
+def test_the_dry_run_names_what_the_plan_trains_with() -> None:
+    out = d2sr("experiment", "pick-200", "--seeds", "1", "--epochs", "150", "--dry-run")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.splitlines()[0] == (
+        "# pick-200 on FetchPickAndPlace-v4, profile cpu: 150 epochs, switch after epoch 40, 1 seed; "
+        "each finished run evaluated on 100 episodes; learner.eval_episodes=30"
+    )

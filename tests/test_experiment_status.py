@@ -30,7 +30,7 @@ COLUMNS = ("run", "state", "epoch", "test", "eval", "steps", "commit", "eta")
 
 def table(stdout: str) -> tuple[dict[str, dict[str, str]], str]:
     """The status table by run name (the columns, then `note`: the rest of the line), and the summary line."""
-    lines = stdout.strip().splitlines()
+    lines = [line for line in stdout.strip().splitlines() if not line.startswith("note: ")]
     assert lines[1].split() == [*COLUMNS, "note"], lines
     rows = {}
     for line in lines[2:-1]:
@@ -177,6 +177,40 @@ def test_status_reads_every_state_from_hand_made_run_directories(
         f"10 runs: 2 done, 1 running, 2 stopped, 2 failed, 3 pending; "
         f"the rest in about {eta} (stopped and failed runs resumed, at --parallel {parallel})"
     )
+
+
+def test_status_reads_each_run_as_it_was_started_and_names_the_options_that_differ(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A finished push-120 is done under `--status` with or without its protocol's flags: each
+    run's epochs are its config.yaml's, not the command's (which once called all 21 "stopped")."""
+    root = tmp_path / "push-120"
+    write_run(root / "prefix-s0", [10.0 * e for e in range(1, 41)])
+    write_run(root / "d2sr-s0", [400 + 10.0 * e for e in range(1, 81)], first_epoch=41, branch_from="prefix-s0")
+    for name, epochs in (("prefix-s0", 40), ("d2sr-s0", 120)):
+        config = yaml.safe_load((root / name / "config.yaml").read_text())
+        config["train"].update(env="FetchPush-v4", epochs=epochs, switch_epoch=40)
+        (root / name / "config.yaml").write_text(yaml.safe_dump(config))
+    args = ["push-120", "--seeds", "1", "--root", str(root), "--variants", "d2sr"]
+
+    rows, summary = status_now(args, capsys)
+    assert {name: (row["state"], row["epoch"]) for name, row in rows.items()} == {
+        "prefix-s0": ("done", "40/40"),
+        "d2sr-s0": ("done", "120/120"),
+    }
+    assert summary == "2 runs: all done"
+
+    cfg = parse_args(ExperimentConfig, [*args, "--epochs", "300", "--switch-epoch", "150"], prog="t")
+    assert print_status(cfg, plan(cfg)) == 0
+    out = capsys.readouterr().out
+    rows, summary = table(out)
+    assert rows["d2sr-s0"]["epoch"] == "120/120" and summary == "2 runs: all done"
+    notes = [line for line in out.splitlines() if line.startswith("note: ")]
+    assert notes == [
+        "note: epochs: 1 run(s) started with 40 (options: 150); each run is shown as it was started",
+        "note: epochs: 1 run(s) started with 120 (options: 300); each run is shown as it was started",
+        "note: switch_epoch: 1 run(s) started with 40 (options: 150); each run is shown as it was started",
+    ]
 
 
 def status_of(args: list[str]) -> tuple[dict[str, dict[str, str]], str]:

@@ -14,7 +14,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -206,14 +206,23 @@ TRAIN_FLAGS = {
 """Service settings that `d2sr train` gives from a flag of another name."""
 
 
-def service_configs(cfg: TrainConfig, *, resuming: bool, start: int = 0, sweep_point: Sequence[str] = ()) -> Services:
+def service_configs(
+    cfg: TrainConfig,
+    *,
+    resuming: bool,
+    start: int = 0,
+    sweep_point: Sequence[str] = (),
+    check: Callable[[ServiceConfig], None] | None = None,
+) -> Services:
     """The three services' configs: profile, config file and --set overrides, then this
     command's settings, validated. `start`: how many times the run was started before (the
     streams of d2sr.core.seeding). `sweep_point`: an experiment's --sweep settings over --set.
+    `check`: how each service is validated (default: cfg.check_service, on this machine).
     ConfigError for an override of a setting this command gives (it would be lost) and for any
     bad setting, naming it and the option that gave it."""
     run_dir = cfg.run_dir
     overrides = cfg.override_tables()
+    _, base = cfg.named_defaults()  # a named experiment's protocol, under the file and --set
     swept = cfg.parse(*sweep_point, flag="--sweep")
     for table, values in swept.items():
         overrides.setdefault(table, {}).update(values)
@@ -238,10 +247,13 @@ def service_configs(cfg: TrainConfig, *, resuming: bool, start: int = 0, sweep_p
                 f"{flag} {section}.{lost[0]}: d2sr train gives it; {_given_by_train(cfg, section, lost[0])}"
             )
         built = dataclasses.replace(
-            resolve(cls, profile=cfg.profile, config_file=cfg.config, overrides=overrides), **common, **own, config=None
+            resolve(cls, profile=cfg.profile, config_file=cfg.config, overrides=overrides, base=base),
+            **common,
+            **own,
+            config=None,
         )
         try:
-            cfg.check_service(built)
+            (check or cfg.check_service)(built)
         except ConfigError as err:
             raise ConfigError(f"{section}: {err}") from None
         return built

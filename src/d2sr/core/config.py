@@ -124,6 +124,11 @@ class ServiceConfig(TransportSettings):
         """Settings given as `--set` overrides, by table (a command that takes them says so)."""
         return {}
 
+    def named_defaults(self) -> tuple[Profile | None, dict[str, dict[str, Any]]]:
+        """A profile and tables of settings that this command's choice brings, under the config
+        file's and the flags' (a named experiment's protocol); none here."""
+        return None, {}
+
     def validate(self) -> None:
         """Raise ConfigError naming the first bad setting."""
         try:
@@ -591,12 +596,15 @@ def resolve(
     config_file: Path | None = None,
     section: str | None = None,
     overrides: Mapping[str, Mapping[str, Any]] | None = None,
+    base: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> C:
-    """Defaults, then the profile, then the config file, then `overrides` (parse_overrides'
-    tables), for one service config class."""
+    """Defaults, then the profile, then `base` (a named plan's tables: ServiceConfig.named_defaults),
+    then the config file, then `overrides` (parse_overrides' tables), for one service config class."""
     section = section or cls.section
     cfg = cls(profile=profile)  # type: ignore[arg-type]
     cfg = apply(cfg, PROFILES[profile].get(section, {}), f"profile {profile!r}")
+    if base and base.get(section):
+        cfg = apply(cfg, base[section], "the named plan")
     if config_file is not None:
         fields = {f.name for f in dataclasses.fields(cls)}
         values = section_of(read_file(config_file), section, fields, str(config_file))
@@ -671,15 +679,18 @@ def parse_args(cls: type[C], argv: Sequence[str] | None = None, *, prog: str, de
     argv = list(sys.argv[1:] if argv is None else argv)
     description = description or cls.__doc__
     first = tyro.cli(cls, args=argv, prog=prog, description=description)
-    profile = first.profile
     try:
+        named_profile, base = first.named_defaults()
+        profile = named_profile if first.profile == "auto" and named_profile else first.profile
         if profile == "auto":  # the device the file and the flags give, not the default's
-            given = resolve(cls, profile="paper", config_file=first.config, overrides=first.override_tables())
+            given = resolve(
+                cls, profile="paper", config_file=first.config, overrides=first.override_tables(), base=base
+            )
             device = getattr(
                 tyro.cli(cls, default=given, args=argv, prog=prog, description=description), "device", "cpu"
             )
             profile = auto_profile(str(device))
-        defaults = resolve(cls, profile=profile, config_file=first.config, overrides=first.override_tables())
+        defaults = resolve(cls, profile=profile, config_file=first.config, overrides=first.override_tables(), base=base)
         cfg = tyro.cli(cls, default=defaults, args=argv, prog=prog, description=description)
         cfg = dataclasses.replace(cfg, profile=profile)  # an explicit `--profile auto` too: the one it stands for
         cfg.validate()

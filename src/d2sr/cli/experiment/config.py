@@ -7,14 +7,14 @@ import dataclasses
 import itertools
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import tyro
 
 from d2sr.cli.experiment.plans import EXPERIMENTS, ExperimentName
 from d2sr.cli.train import TrainConfig, service_configs
 from d2sr.core import devices
-from d2sr.core.config import ConfigError, DenseReward, LearnerConfig, MethodName, ServiceConfig
+from d2sr.core.config import ConfigError, DenseReward, LearnerConfig, MethodName, Profile, ServiceConfig
 from d2sr.core.trigger import SwitchTrigger
 
 Launcher = Literal["local", "slurm", "submitit-local"]
@@ -103,11 +103,16 @@ class ExperimentConfig(TrainConfig):
     evaluate_episodes: int = 0
     """After each run finishes (prefixes aside), `d2sr evaluate RUN --episodes N --ship`: evaluation.json and policy.pt (0: none)."""
     devices: tuple[str, ...] = ()
-    """Spread the runs' learners over these devices, round robin in launch order (e.g. cuda:0 cuda:1); default: --device for all."""
+    """Spread the runs' learners over these devices, round robin in launch order (cuda:0 cuda:1, or cuda:0,cuda:1); default: --device for all."""
     variants: tuple[str, ...] = ()
     """Only these variants' runs (and the prefixes they branch from), e.g. --variants d2sr-samples d2sr-warmup; default: all."""
     sweep: Annotated[tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="TABLE.KEY=V1,V2")] = ()
     """Cross the plan with a grid, one --sweep per setting, e.g. --sweep learner.polyak=0.95,0.99 --sweep learner.batch_size=256,512; run names carry the values."""
+
+    def named_defaults(self) -> tuple[Profile | None, dict[str, dict[str, Any]]]:
+        """The named plan's protocol (plans.Protocol), under the --config file, --set and the flags."""
+        protocol = EXPERIMENTS[self.experiment].protocol
+        return protocol.profile, self.parse(*protocol.settings, flag=f"the {self.experiment} plan")
 
     def sweep_axes(self) -> list[list[str]]:
         """Each --sweep as its `TABLE.KEY=VALUE` settings, in order. ConfigError naming a bad one."""
@@ -136,13 +141,21 @@ class ExperimentConfig(TrainConfig):
         """Every combination of the swept values (one empty point without --sweep)."""
         return list(itertools.product(*self.sweep_axes()))
 
+    @property
+    def devices_elsewhere(self) -> bool:
+        """Whether the learners' devices are not this machine's to check: the runs go to Slurm
+        nodes (each `d2sr train` there refuses a missing one, failing its job), or the command
+        only plans (--dry-run) or reads (--status), as on a login node."""
+        return self.launcher == "slurm" or self.dry_run or self.status
+
     def check_device(self, name: str) -> str:
-        """Checked on this machine, unless the runs go to Slurm nodes (there: its syntax only)."""
-        return devices.check_name(name) if self.launcher == "slurm" else devices.resolve(name)
+        """Checked on this machine, unless its learners run elsewhere (then: its syntax only)."""
+        return devices.check_name(name) if self.devices_elsewhere else devices.resolve(name)
 
     def check_service(self, service: ServiceConfig) -> None:
-        """As d2sr train, but a Slurm node's learner device is checked there, not on this login node."""
-        if self.launcher == "slurm" and isinstance(service, LearnerConfig):
+        """As d2sr train, but a learner's device is checked where it runs (devices_elsewhere)."""
+        if self.devices_elsewhere and isinstance(service, LearnerConfig):
+            devices.check_name(service.device)
             service = dataclasses.replace(service, device="cpu")
         service.validate()
 
@@ -173,8 +186,8 @@ class ExperimentConfig(TrainConfig):
             raise ConfigError(f"evaluate_episodes must be >= 0, got {self.evaluate_episodes}")
         if self.devices and self.launcher == "slurm":
             raise ConfigError("--devices spreads runs over this machine's GPUs; a Slurm job has its own (--slurm-gpus)")
-        try:
-            self.devices = tuple(self.check_device(d) for d in self.devices)
+        try:  # `cuda:0 cuda:1` or `cuda:0,cuda:1`
+            self.devices = tuple(self.check_device(d) for item in self.devices for d in split_values(item))
         except devices.DeviceError as err:
             raise ConfigError(f"--devices: {err}") from None
         if self.slurm_time_min <= 0 or self.slurm_cpus <= 0 or self.slurm_gpus < 0 or self.slurm_mem_gb <= 0:

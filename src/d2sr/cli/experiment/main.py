@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import sys
 from pathlib import Path
+from typing import Any
 
 from d2sr.cli.experiment.config import ExperimentConfig
 from d2sr.cli.experiment.local import run_local
@@ -27,7 +28,14 @@ def run_experiment(cfg: ExperimentConfig) -> int:
     root = cfg.experiment_dir
     if cfg.status:
         return print_status(cfg, runs)
+    try:
+        resolved = {run.name: resolved_settings(cfg, run) for run in runs}
+        error = None
+    except ConfigError as err:
+        resolved, error = {}, err
     if cfg.dry_run:
+        if runs and resolved:
+            print(settings_line(cfg, resolved[runs[-1].name]))
         if cfg.sweep:
             axes = " x ".join(
                 f"{a[0].partition('=')[0]}={','.join(s.partition('=')[2] for s in a)}" for a in cfg.sweep_axes()
@@ -35,10 +43,8 @@ def run_experiment(cfg: ExperimentConfig) -> int:
             print(f"grid: {axes}: {len(cfg.grid())} points")
         for run in runs:
             print(run.line(root))
-    try:
-        resolved = {run.name: resolved_settings(cfg, run) for run in runs}
-    except ConfigError as err:
-        print(f"d2sr experiment: error: {err}", file=sys.stderr)
+    if error is not None:
+        print(f"d2sr experiment: error: {error}", file=sys.stderr)
         return 2
     conflicts = {run.name: found for run in runs if (found := reuse_conflicts(cfg, run, resolved[run.name]))}
     for name, found in conflicts.items():
@@ -63,6 +69,18 @@ def run_experiment(cfg: ExperimentConfig) -> int:
     out = experiment_report(cfg, runs)
     print(f"wrote {out / f'{root.name}.png'} and {out / 'report.md'}")
     return 0
+
+
+def settings_line(cfg: ExperimentConfig, resolved: dict[str, dict[str, Any]]) -> str:
+    """`# ...`: what the runs train with, the named plan's protocol as the options left it."""
+    _, protocol = cfg.named_defaults()
+    services = [f"{t}.{k}={resolved[t][k]}" for t, values in protocol.items() if t != "train" for k in values]
+    evaluated = f"; each finished run evaluated on {cfg.evaluate_episodes} episodes" if cfg.evaluate_episodes else ""
+    return (
+        f"# {cfg.experiment} on {cfg.env}, profile {cfg.profile}: {cfg.epochs} epochs, switch after epoch "
+        f"{cfg.switch_epoch}, {cfg.seeds} seed{'s' if cfg.seeds != 1 else ''}{evaluated}"
+        + (f"; {' '.join(services)}" if services else "")
+    )
 
 
 def experiment_report(cfg: ExperimentConfig, runs: list[PlannedRun]) -> Path:

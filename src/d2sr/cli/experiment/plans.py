@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 from d2sr.core import devices
+from d2sr.core.config import Profile
 from d2sr.core.envs import env_spec
 from d2sr.core.methods import DENSE, method
 
@@ -41,6 +42,27 @@ class Variant:
 
 
 @dataclass(frozen=True)
+class Protocol:
+    """The settings a named plan brings: `d2sr experiment NAME` trains its runs as they were
+    specified without repeating them; a --config file, --set and flags override them."""
+
+    profile: Profile | None = None
+    """Its profile where the command leaves --profile at auto (None: auto's choice)."""
+    settings: tuple[str, ...] = ()
+    """`TABLE.KEY=VALUE` settings: the experiment's own (`train.epochs=120`) and its services'."""
+
+
+def _protocol(env: str, epochs: int, switch_epoch: int, seeds: int) -> Protocol:
+    """The single-process protocol of push-120 (docs/results.md): batch 256, 40 updates per
+    episode, 30 test episodes an epoch, each finished run evaluated on 100 episodes."""
+    return Protocol("cpu", (
+        f"train.env={env}", f"train.epochs={epochs}", f"train.switch_epoch={switch_epoch}", f"train.seeds={seeds}",
+        "train.updates_per_episode=40", "train.target_clip=reward", "train.evaluate_episodes=100",
+        "learner.eval_episodes=30",
+    ))  # fmt: skip
+
+
+@dataclass(frozen=True)
 class Experiment:
     figure: str
     """The paper's figure it reproduces."""
@@ -51,6 +73,8 @@ class Experiment:
     prefix_alone: bool = False
     """A prefix even where one variant alone would branch from it: two shorter runs survive a
     stop better than one long one, and the prefix can serve variants added later."""
+    protocol: Protocol = Protocol()
+    """What it trains with unless told otherwise (none: d2sr train's defaults)."""
 
 
 EXPERIMENTS: dict[str, Experiment] = {
@@ -77,18 +101,18 @@ EXPERIMENTS: dict[str, Experiment] = {
     "push-120": Experiment("Fig. 2 at the authors' single-process update rate", (
         Variant("d2sr", "d2sr"), Variant("sparse", "sparse"), Variant("dense", "dense", seeds=3),
         Variant("d2s", "d2s", seeds=3),
-    ), by_seed=True, prefix_alone=True),
+    ), by_seed=True, prefix_alone=True, protocol=_protocol("FetchPush-v4", 120, 40, 5)),
     # The paper's second task (docs/results.md, pick-200): D2SR and Sparse on every seed, D2SR
     # warming up after the reset on the first three, branched from D2SR's prefixes.
     "pick-200": Experiment("Fig. 2 (right) on FetchPickAndPlace at the single-process update rate", (
         Variant("d2sr", "d2sr"), Variant("sparse", "sparse"),
         Variant("d2sr-warmup", "d2sr", seeds=3, settings=("train.reset_warmup_updates=20000",)),
-    ), by_seed=True, prefix_alone=True),
+    ), by_seed=True, prefix_alone=True, protocol=_protocol("FetchPickAndPlace-v4", 200, 40, 5)),
     # Fig. 3's two components apart at push-120's protocol (docs/results.md, push-ablation):
     # recompute without the reset, and the reset without recompute, from one prefix per seed.
     "push-ablation": Experiment("Fig. 3 at the single-process update rate", (
         Variant("d2s-recompute", "d2s-recompute"), Variant("d2s-reset", "d2s-reset"),
-    ), by_seed=True),
+    ), by_seed=True, protocol=_protocol("FetchPush-v4", 120, 40, 3)),
 }  # fmt: skip
 
 

@@ -27,11 +27,17 @@ NOT_IN_FILE = {"config", "profile", "resume", "hub", "branch_from", "run", "runs
 
 
 def planned_settings(cfg: ExperimentConfig, run: PlannedRun, threads: int | None = None) -> dict[str, Any]:
-    """The run's settings file: the user's --config tables, the --set overrides and the run's
-    --sweep values over them, and this run's `train` table (the experiment's own settings)."""
-    data: dict[str, Any] = read_file(cfg.config) if cfg.config is not None else {}
-    if data and not any(isinstance(v, dict) for v in data.values()):
-        data = {"train": data}  # a flat file holds train settings
+    """The run's settings file: the named plan's service tables, the user's --config tables over
+    them, the --set overrides and the run's --sweep values over those, and this run's `train`
+    table (the experiment's own settings, the plan's among them)."""
+    given: dict[str, Any] = read_file(cfg.config) if cfg.config is not None else {}
+    if given and not any(isinstance(v, dict) for v in given.values()):
+        given = {"train": given}  # a flat file holds train settings
+    _, protocol = cfg.named_defaults()
+    data: dict[str, Any] = {table: {k: plain(v) for k, v in values.items()} for table, values in protocol.items()}
+    data.pop("train", None)  # in cfg's own settings already, flags over it
+    for table, values in given.items():
+        data[table] = {**(data.get(table) or {}), **values} if isinstance(values, dict) else values
     overrides = cfg.parse(*cfg.overrides, *run.settings)  # the run's grid point over --set
     for table, values in cfg.parse(*run.variant_settings).items():  # and its variant's own over both
         overrides[table] = {**overrides.get(table, {}), **values}
@@ -46,7 +52,8 @@ def planned_settings(cfg: ExperimentConfig, run: PlannedRun, threads: int | None
     own["torch_threads"] = cfg.torch_threads or threads
     if run.device is not None:
         own["device"] = run.device
-    data["train"] = {**(data.get("train") or {}), **own}
+    theirs = {k: v for k, v in (data.get("train") or {}).items() if k.replace("-", "_") not in EXPERIMENT_ONLY}
+    data["train"] = {**theirs, **own}  # the experiment's own settings (seeds, ...) are no run's
     return data
 
 
@@ -72,7 +79,7 @@ def resolved_settings(cfg: ExperimentConfig, run: PlannedRun) -> dict[str, dict[
                 run=run.name,
                 runs_dir=cfg.experiment_dir,
             )
-            services = service_configs(train, resuming=False)
+            services = service_configs(train, resuming=False, check=cfg.check_service)
         except ConfigError as err:
             raise ConfigError(str(err).replace(str(plan_file), f"--config {cfg.config}")) from None
     return {

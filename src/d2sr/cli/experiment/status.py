@@ -27,6 +27,7 @@ cumulative); a run with none measured borrows the median of the experiment's (sh
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import statistics
 import time
@@ -34,7 +35,7 @@ from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -162,9 +163,47 @@ def _epoch_s(curve: Curve) -> float | None:
     return float(np.median(steps)) if len(steps) else None
 
 
+RECORDED = ("env", "epochs", "switch_epoch")
+"""A started run's own settings that `--status` reads from its config.yaml, not the command's."""
+
+
+def recorded(run_dir: Path) -> dict[str, Any]:
+    """The RECORDED settings the run was started with ({} before it started, or unreadable)."""
+    try:
+        train = run_files.read_config(run_dir).get("train") or {}
+    except ValueError:
+        return {}
+    return {key: train[key] for key in RECORDED if key in train}
+
+
+def as_started(root: Path, run: PlannedRun) -> PlannedRun:
+    """The planned run with the epochs its config.yaml says it was started with: a run is done
+    when it has trained those, whatever this command's options say."""
+    epochs = recorded(Path(root) / run.name).get("epochs")
+    return dataclasses.replace(run, epochs=int(epochs)) if isinstance(epochs, int) else run
+
+
+def differences(cfg: ExperimentConfig, runs: Sequence[PlannedRun]) -> list[str]:
+    """'setting: N runs started with X' for each RECORDED setting where started runs differ
+    from what this command's options plan (a prefix's epochs are the switch epoch)."""
+    planned: dict[str, dict[str, Any]] = {}
+    for run in runs:
+        settings = recorded(cfg.experiment_dir / run.name)
+        own = {"env": cfg.env, "epochs": run.epochs, "switch_epoch": cfg.switch_epoch * run.backstop}
+        for key, value in settings.items():
+            if key in own and value != own[key] and not (key == "switch_epoch" and run.method == "dense"):
+                planned.setdefault(key, {}).setdefault(f"{value} (options: {own[key]})", []).append(run.name)
+    return [
+        f"{key}: {len(names)} run(s) started with {text}"
+        for key, values in planned.items()
+        for text, names in values.items()
+    ]
+
+
 def run_status(root: Path, run: PlannedRun, done: set[str]) -> RunStatus:
-    """The run's state and progress; `done`: the names of the runs already found done (its
-    prefix among them, if it is)."""
+    """The run's state and progress (its epochs as it was started); `done`: the names of the
+    runs already found done (its prefix among them, if it is)."""
+    run = as_started(root, run)
     run_dir = Path(root) / run.name
     curve = run_curve(run_dir)
     epoch = int(curve.epoch[-1]) if curve is not None else None
@@ -331,6 +370,9 @@ def print_status(cfg: ExperimentConfig, runs: Sequence[PlannedRun]) -> int:
     root = cfg.experiment_dir
     statuses = experiment_status(root, runs)
     print(f"{cfg.experiment} ({EXPERIMENTS[cfg.experiment].figure}) on {cfg.env}: {len(runs)} runs in {root}")
+    for line in differences(cfg, runs):
+        print(f"note: {line}; each run is shown as it was started")
+    runs = [status.run for status in statuses]  # as started
     for line in table(statuses, runs):
         print(line)
     print(summary(statuses, runs, cfg))

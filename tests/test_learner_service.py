@@ -258,14 +258,19 @@ def test_automatic_switch_then_finish_after_the_epochs_with_logs_and_no_actor(
         *("--epochs", "2", "--episodes-per-epoch", "3", "--eval-timeout-s", "2", "--switch-epoch", "1"),
         hub=hub,
     )
-    publish_episodes(hub, run_name, 3, np.random.default_rng(0))
+    # The replay's minimum size, 100 transitions, is 2 episodes of prefill before epoch 1's 3:
+    # owed no updates, they end no epoch (with 3-episode epochs they once ended epoch 1 untrained).
+    publish_episodes(hub, run_name, 2, np.random.default_rng(2))
+    publish_episodes(hub, run_name, 3, np.random.default_rng(0), start=2)
     first = got.get(timeout=30)
     wait_until(lambda: replay_stats(hub, run_name).phase == SPARSE, 30, "the automatic switch at the start of epoch 1")
-    publish_episodes(hub, run_name, 3, np.random.default_rng(1))
+    publish_episodes(hub, run_name, 3, np.random.default_rng(1), start=5)
     second = got.get(timeout=30)
     assert learner.proc.wait(30) == 0  # done after its epochs, on its own
     sub.undeclare()
-    assert (first.epoch, second.epoch) == (1, 2) and second.episodes == 6 and second.env_steps == 300
+    assert (first.epoch, first.episodes, first.env_steps) == (1, 5, 250)
+    assert (second.epoch, second.episodes, second.env_steps) == (2, 8, 400)
+    assert "prefill: the replay's first 2 episodes" in learner.log()
     assert second.updates > first.updates > 0 and second.method == "d2sr" and second.run == run_name
     assert (first.phase, first.switched, second.phase, second.switched) == (DENSE, False, SPARSE, True)
     assert "switch epoch 1 reached" in learner.log()
@@ -296,8 +301,9 @@ def test_the_samples_trigger_switches_on_the_replays_counts_which_metrics_show_p
     )
     rng = np.random.default_rng(3)
     seen = []
+    publish_episodes(hub, run_name, 2, rng)  # the prefill to the replay's minimum size, before epoch 1
     for epoch, reached in enumerate((1, 2, 0)):
-        publish_episodes(hub, run_name, 3, rng, reached=reached, start=3 * epoch)
+        publish_episodes(hub, run_name, 3, rng, reached=reached, start=2 + 3 * epoch)
         seen.append(got.get(timeout=30))
     assert learner.proc.wait(30) == 0
     sub.undeclare()

@@ -648,3 +648,30 @@ def test_the_warmup_ledger_ends_a_spent_grants_debt_and_keeps_an_unserved_one() 
     # A checkpoint from before grants were numbered resumes with none.
     old = {k: v for k, v in progress.state_dict().items() if k not in ("warmup_grant", "warmup_lost")}
     assert Progress.from_state(old).next_warmup_grant() == 1
+
+
+def test_epochs_count_from_after_the_replays_prefill() -> None:
+    """The replay serves no batch before it holds its minimum size, and the rate limiter owes
+    those episodes no updates: epoch 1 is `episodes_per_epoch` episodes after them, so every
+    epoch trains (10-episode FetchReach epochs once ended two epochs on one update)."""
+    progress = Progress(phase=DENSE)
+    assert progress.start_prefill(min_size_to_sample=1000, stored_transitions=0, episode_steps=50) == 20
+    ended = []
+    for episode in range(1, 41):
+        progress.episodes = episode
+        while progress.epoch_done(episodes_per_epoch=10):
+            progress.epoch += 1
+            ended.append(episode)
+    assert ended == [30, 40]
+    # A replay that already holds some (started before this learner) needs fewer; one at its
+    # minimum size none; a size that is not a whole number of episodes rounds up.
+    assert progress.start_prefill(1000, 600, 50) == 8 and progress.start_prefill(1000, 1000, 50) == 0
+    assert progress.start_prefill(1001, 0, 50) == 21
+    # A checkpoint from before the prefill was counted resumes with its epochs as they were.
+    old = {k: v for k, v in Progress(phase=DENSE, episodes=25, epoch=2).state_dict().items() if k != "prefill_episodes"}
+    resumed = Progress.from_state(old)
+    assert (
+        resumed.prefill_episodes == 0
+        and not resumed.epoch_done(10)
+        and Progress.from_state({**old, "episodes": 30}).epoch_done(10)
+    )

@@ -109,6 +109,18 @@ class Learner:
         self.progress.weights_version = max(self.progress.weights_version, checkpoint.read_version(self.run_dir))
         self.progress.rebase(stats.inserted_episodes, stats.inserted_transitions)
         self.progress.observe_quality(stats.quality)
+        if not state and (
+            prefill := self.progress.start_prefill(
+                int(stats.min_size_to_sample), int(stats.transitions), self.spec.episode_steps
+            )
+        ):
+            log.info(
+                "prefill: the replay's first %d episodes fill it to its minimum size (%d transitions) and are "
+                "owed no updates; epoch 1 counts %d episodes after them",
+                prefill,
+                stats.min_size_to_sample,
+                cfg.episodes_per_epoch,
+            )
 
     def _set_phase(self, phase: int, recompute: bool) -> ReplayStats:
         return startup.set_phase(self.session, self.keys.replay_phase, phase, recompute)
@@ -242,7 +254,7 @@ class Learner:
             self.progress.observe_quality(batch.quality)
             while (
                 self.progress.epoch < cfg.epochs
-                and self.progress.episodes >= (self.progress.epoch + 1) * cfg.episodes_per_epoch
+                and self.progress.epoch_done(cfg.episodes_per_epoch)
                 and not self.stop.is_set()
             ):
                 self._end_epoch()

@@ -52,6 +52,10 @@ class Progress:
     """TD3 updates over the whole run (across resets and resumes)."""
     episodes: int = 0
     """Episodes inserted into the replay since the run started (this learner's count)."""
+    prefill_episodes: int = 0
+    """Of those, the first ones the replay stored before it could serve a batch (its minimum
+    size): the rate limiter owes them no updates, so epoch 1 counts from after them (0: a run
+    started before epochs counted from the prefill)."""
     env_steps: int = 0
     weights_version: int = 0
     switched: bool = False
@@ -109,6 +113,18 @@ class Progress:
                 inserted_episodes,
             )
             self.rebase(inserted_episodes, inserted_transitions)
+
+    def start_prefill(self, min_size_to_sample: int, stored_transitions: int, episode_steps: int) -> int:
+        """A fresh run's prefill: the episodes the replay still needs before its first batch
+        (ceil of the transitions missing to its minimum size over the episode length)."""
+        missing = max(min_size_to_sample - stored_transitions, 0)
+        self.prefill_episodes = -(-missing // episode_steps)
+        return self.prefill_episodes
+
+    def epoch_done(self, episodes_per_epoch: int) -> bool:
+        """Whether the episodes inserted so far end the next epoch: `episodes_per_epoch` of them
+        after the prefill, so every epoch is trained at the rate limiter's ratio."""
+        return self.episodes >= self.prefill_episodes + (self.epoch + 1) * episodes_per_epoch
 
     def observe_quality(self, entries: Sequence[PhaseQuality]) -> None:
         """The replay's sample-quality counts, from a batch or its stats; the first ones seen

@@ -185,7 +185,7 @@ class SwitchSettings:
     """How long the learner trains, when it switches and resets, and how it clips TD targets."""
 
     epochs: int = 300
-    """Epochs to train; an epoch is `episodes_per_epoch` inserted episodes (the paper: 50)."""
+    """Epochs to train; an epoch is `episodes_per_epoch` inserted episodes (the paper: 50), counted after the replay's prefill to its minimum size."""
     switch_epoch: int = 150
     """Epoch after which the switching methods switch (0: only on `d2sr switch`); the plateau trigger's backstop."""
     switch_trigger: SwitchTrigger = "epoch"
@@ -378,7 +378,7 @@ class LearnerConfig(ServiceConfig, MethodSettings, SwitchSettings):
     seed: int = 0
     """Seed of the network initialisation and TD3 noise."""
     episodes_per_epoch: int = 50
-    """Episodes inserted into the replay per epoch."""
+    """Episodes inserted into the replay per epoch, after the prefill that fills it to its minimum size (owed no updates)."""
     eval_episodes: int = 10
     """Deterministic test episodes at each epoch end."""
     batch_size: int = 2048

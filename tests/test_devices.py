@@ -91,10 +91,35 @@ def test_a_gpu_experiment_is_planned_on_a_machine_without_one(tmp_path: Path) ->
     assert cfg.device == "cuda" and cfg.profile == "paper"
     resolved_settings(cfg, plan(cfg)[-1])  # each run's services, as the job's `d2sr train` resolves them
     spread = ["baselines", "--seeds", "1", "--devices", "cuda:0,cuda:1", "--dry-run"]
-    assert [r.device for r in plan(parse_args(ExperimentConfig, spread, prog="t"))] == ["cuda:0", "cuda:1", "cuda:0", "cuda:1", "cuda:0"]
+    assert [r.device for r in plan(parse_args(ExperimentConfig, spread, prog="t"))] == [
+        "cuda:0",
+        "cuda:1",
+        "cuda:0",
+        "cuda:1",
+        "cuda:0",
+    ]
     spaced = parse_args(ExperimentConfig, ["baselines", "--status", "--devices", "cuda:0", "cuda:1"], prog="t")
     assert spaced.devices == ("cuda:0", "cuda:1")
     out = run_d2sr("experiment", *slurm[:-1], "gpu0", "--dry-run")
     assert out.returncode == 2 and "device must be cpu, cuda, cuda:N or auto, got 'gpu0'" in out.stderr, out.stderr
     out = run_d2sr("experiment", "baselines", "--devices", "cuda:0,gpu1", "--dry-run")
     assert out.returncode == 2 and "got 'gpu1'" in out.stderr, out.stderr
+
+
+def test_runs_spread_over_gpus_get_the_gpu_profile_without_device_cuda(two_gpus: None, tmp_path: Path) -> None:
+    """`--devices cuda:0 cuda:1` alone once trained every run at the cpu profile's batch 256:
+    `--profile auto` is chosen for the devices the runs get."""
+    from d2sr.cli.experiment import resolved_settings, train_argv
+
+    args = ["baselines", "--seeds", "1", "--devices", "cuda:0", "cuda:1", "--runs-dir", str(tmp_path)]
+    cfg = parse_args(ExperimentConfig, args, prog="t")
+    assert cfg.profile == "paper"
+    run = plan(cfg)[1]
+    assert run.device == "cuda:1" and resolved_settings(cfg, run)["learner"]["batch_size"] == 2048
+    argv = train_argv(cfg, run, threads=1)
+    assert argv[argv.index("--profile") + 1] == "paper"
+    chosen = parse_args(ExperimentConfig, ["baselines", "--devices", "cuda:0", "--profile", "cpu"], prog="t")
+    assert chosen.profile == "cpu"  # a profile given is kept
+    with pytest.raises(SystemExit) as refused:
+        parse_args(ExperimentConfig, ["baselines", "--devices", "cpu", "cuda:0"], prog="t")
+    assert refused.value.code == 2

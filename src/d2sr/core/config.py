@@ -124,6 +124,10 @@ class ServiceConfig(TransportSettings):
         """Settings given as `--set` overrides, by table (a command that takes them says so)."""
         return {}
 
+    def profile_device(self) -> str:
+        """The device whose profile `--profile auto` stands for: the learner's."""
+        return str(getattr(self, "device", "cpu"))
+
     def named_defaults(self) -> tuple[Profile | None, dict[str, dict[str, Any]]]:
         """A profile and tables of settings that this command's choice brings, under the config
         file's and the flags' (a named experiment's protocol); none here."""
@@ -686,10 +690,8 @@ def parse_args(cls: type[C], argv: Sequence[str] | None = None, *, prog: str, de
             given = resolve(
                 cls, profile="paper", config_file=first.config, overrides=first.override_tables(), base=base
             )
-            device = getattr(
-                tyro.cli(cls, default=given, args=argv, prog=prog, description=description), "device", "cpu"
-            )
-            profile = auto_profile(str(device))
+            device = tyro.cli(cls, default=given, args=argv, prog=prog, description=description).profile_device()
+            profile = auto_profile(device)
         defaults = resolve(cls, profile=profile, config_file=first.config, overrides=first.override_tables(), base=base)
         cfg = tyro.cli(cls, default=defaults, args=argv, prog=prog, description=description)
         cfg = dataclasses.replace(cfg, profile=profile)  # an explicit `--profile auto` too: the one it stands for

@@ -109,6 +109,17 @@ class ExperimentConfig(TrainConfig):
     sweep: Annotated[tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="TABLE.KEY=V1,V2")] = ()
     """Cross the plan with a grid, one --sweep per setting, e.g. --sweep learner.polyak=0.95,0.99 --sweep learner.batch_size=256,512; run names carry the values."""
 
+    def profile_device(self) -> str:
+        """--devices' first where they spread the runs (each run trains on one of them, so they must
+        share a profile: ConfigError for cpu beside cuda), else --device."""
+        spread = [d for item in self.devices for d in split_values(item)]
+        kinds = {devices.is_cuda(d) for d in spread if d != "auto"}
+        if len(kinds) > 1:
+            raise ConfigError(
+                f"--devices {' '.join(spread)}: CPU and CUDA learners want different profiles; give --profile"
+            )
+        return spread[0] if spread else self.device
+
     def named_defaults(self) -> tuple[Profile | None, dict[str, dict[str, Any]]]:
         """The named plan's protocol (plans.Protocol), under the --config file, --set and the flags."""
         protocol = EXPERIMENTS[self.experiment].protocol

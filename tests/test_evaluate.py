@@ -10,6 +10,7 @@ import csv
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -24,7 +25,9 @@ import torch
 import yaml
 from support import fake_run, free_port
 
+from d2sr.actor.policy import Exploration, explore
 from d2sr.cli.evaluate import VIDEO_FPS, cli, episode_seeds, wilson_interval, write_video
+from d2sr.core.config import ActorConfig
 from d2sr.core.envs import ENVS
 from d2sr.core.run_dir import POLICY_FILE
 from d2sr.core.shipped_policy import ShippedPolicyError, load_policy, save_policy
@@ -163,7 +166,8 @@ def test_video_gif_frames_decode(run_dir: Path, tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_missing_gl_backend_fails_before_any_episode(run_dir: Path, tmp_path: Path) -> None:
-    result = d2sr("evaluate", str(run_dir), "--video", str(tmp_path / "x.gif"), env={"MUJOCO_GL": "bogus"})
+    result = d2sr("evaluate", str(run_dir), "--video", str(tmp_path / "x.gif"), "--out", str(tmp_path / "e.json"),
+                  env={"MUJOCO_GL": "bogus"})  # fmt: skip
     assert result.returncode == 2
     error = result.stderr.strip().splitlines()[-1]
     assert error.startswith("d2sr evaluate: error: cannot render with MUJOCO_GL=bogus") and "MUJOCO_GL=egl" in error
@@ -187,11 +191,13 @@ def _fails(argv: list[str], message: str, capsys: pytest.CaptureFixture[str]) ->
 
 @pytest.mark.slow
 def test_errors_exit_2_with_one_line(run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    _fails([str(tmp_path)], "no checkpoint.pt or policy.pt (not a d2sr run directory)", capsys)
+    _fails([str(tmp_path)], "neither checkpoint.pt nor policy.pt there (not a d2sr run directory)", capsys)
     _fails([str(run_dir), "--episodes", "0"], "--episodes must be > 0", capsys)
     _fails([str(run_dir), "--video", str(tmp_path / "x.avi")], "must end in .gif or .mp4", capsys)
     _fails(
-        [str(run_dir), "--env", "FetchPush-v4"], "the checkpoint is of FetchReach-v4, not --env FetchPush-v4", capsys
+        [str(run_dir), "--env", "FetchPush-v4", "--out", str(tmp_path / "e.json")],
+        "the checkpoint is of FetchReach-v4, not --env FetchPush-v4",
+        capsys,
     )
     corrupt = tmp_path / "corrupt"
     corrupt.mkdir()
@@ -248,12 +254,12 @@ def test_shipped_policy_evaluates_as_its_checkpoint(tmp_path: Path, capsys: pyte
         assert shipped == {**from_checkpoint, "policy": "shipped"}  # the obs noise travels in policy.pt
         assert json.loads((shipped_dir / "evaluation.json").read_text()) == shipped
     # Both files in one run: the checkpoint by default, policy.pt on request; same numbers.
-    assert _json([str(run), "--episodes", "12", "--policy", "shipped"], capsys) == {
+    assert _json([str(run), "--episodes", "12", "--policy", "shipped", "--overwrite"], capsys) == {
         **from_checkpoint,
         "policy": "shipped",
     }
-    assert _json([str(run), "--episodes", "12"], capsys)["policy"] == "checkpoint"
-    cli([str(only_policy), "--episodes", "2"])
+    assert _json([str(run), "--episodes", "12", "--overwrite"], capsys)["policy"] == "checkpoint"
+    cli([str(only_policy), "--episodes", "2", "--overwrite"])
     out = capsys.readouterr().out
     assert "FetchReach-v4 d2sr, epoch 7 (17,500 env steps), policy.pt: success" in out
 
@@ -312,7 +318,7 @@ def test_bad_combinations_fail_before_anything_runs(tmp_path: Path, capsys: pyte
     _fails([str(run), "--policy", "random", "--env", "FetchReach-v4"], "--policy random takes no run directory", capsys)
     _fails(["--policy", "zero", "--env", "FetchPush-v4", "--ship"], "not with --policy zero", capsys)
     _fails([], "give a run directory: d2sr evaluate RUN_DIR (or --policy zero|random --env ENV", capsys)
-    _fails([str(run), "--policy", "shipped"], "no policy.pt for --policy shipped (write it with --ship)", capsys)
+    _fails([str(run), "--policy", "shipped"], f"{run}: no policy.pt (write it with d2sr evaluate {run} --ship)", capsys)
     _fails([str(only_policy), "--policy", "checkpoint"], "no checkpoint.pt (not a d2sr run directory)", capsys)
     _fails([str(only_policy), "--ship"], f"not possible, {only_policy} has no checkpoint.pt", capsys)
     _fails([str(only_policy), "--policy", "shipped", "--ship"], "not possible, --policy shipped", capsys)
@@ -405,31 +411,178 @@ def test_the_python_api_loads_predicts_and_evaluates_as_the_cli(
         assert d2sr.evaluate(policy, "FetchReach-v4", episodes=8, seed=2) == {**from_cli, "policy": source}
     assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "config.yaml", POLICY_FILE]  # nothing written
 
-    # The README's lines: one episode with the loaded policy.
+    # One episode with the loaded policy, as Stable-Baselines3's predict is called.
     policy = d2sr.load_policy(run)
     env = gym.make(policy.env_id)
     obs, _ = env.reset(seed=1)
     for _ in range(50):
-        action = policy.predict(obs)
-        assert action.shape == (4,) and action.dtype == np.float32 and np.all(np.abs(action) <= 1)
+        action, state = policy.predict(obs, deterministic=True)
+        assert action.shape == (4,) and action.dtype == np.float32 and np.all(np.abs(action) <= 1) and state is None
         obs, _, terminated, truncated, info = env.step(action)
         if terminated or truncated:
             break
     assert info["is_success"] == 1.0  # the expert reaches its goal
-    assert np.array_equal(policy.predict(obs), policy.predict(obs))  # deterministic by default
-    explored = [policy.predict(obs, deterministic=False) for _ in range(5)]
-    assert any(not np.array_equal(a, policy.predict(obs)) for a in explored)
+    assert np.array_equal(policy.predict(obs)[0], policy.predict(obs)[0])  # deterministic by default
+    explored = [policy.predict(obs, deterministic=False)[0] for _ in range(5)]
+    assert any(not np.array_equal(a, policy.predict(obs)[0]) for a in explored)
     env.close()
 
     with pytest.raises(d2sr.PolicyError, match="no such file or directory"):
         d2sr.load_policy(tmp_path / "nothing.pt")
     with pytest.raises(d2sr.PolicyError, match="neither checkpoint.pt nor policy.pt"):
         d2sr.load_policy(tmp_path)
-    with pytest.raises(d2sr.PolicyError, match=r"takes observation \(10,\) and desired_goal \(3,\)"):
-        policy.predict({"observation": np.zeros(3), "desired_goal": np.zeros(3)})
-    with pytest.raises(d2sr.PolicyError, match="'observation' and 'desired_goal'"):
-        policy.predict({"obs": np.zeros(10)})
     with pytest.raises(d2sr.PolicyError, match="of FetchReach-v4, not FetchPush-v4"):
         d2sr.evaluate(policy, "FetchPush-v4")
     assert set(d2sr.__all__) == {"PolicyError", "TrainedPolicy", "__version__", "evaluate", "load_policy"}
     assert (Path(d2sr.__file__).parent / "py.typed").is_file()
+
+
+# -- predict, as a Stable-Baselines3 user calls it -----------------------------------------
+
+
+def test_predict_takes_one_observation_or_a_batch_and_returns_actions_and_state(tmp_path: Path) -> None:
+    import d2sr
+
+    policy = d2sr.load_policy(fake_run(tmp_path / "reach"))
+    envs = gym.make_vec("FetchReach-v4", num_envs=3)
+    try:
+        batch, _ = envs.reset(seed=1)
+    finally:
+        envs.close()
+    rows = [{key: value[i] for key, value in batch.items()} for i in range(3)]
+    one_by_one = np.stack([policy.predict(row, deterministic=True)[0] for row in rows])
+    actions, state = policy.predict(batch, deterministic=True)  # a vector env's observations
+    assert actions.shape == (3, 4) and actions.dtype == np.float32 and state is None
+    np.testing.assert_allclose(actions, one_by_one, atol=1e-6)  # a batch acts as its rows one by one
+    stacked = {key: np.stack([rows[0][key], rows[2][key]]) for key in ("observation", "desired_goal")}
+    np.testing.assert_allclose(policy.predict(stacked)[0], one_by_one[[0, 2]], atol=1e-6)
+    empty = {"observation": np.zeros((0, 10)), "desired_goal": np.zeros((0, 3))}
+    assert policy.predict(empty)[0].shape == (0, 4)
+    # SB3's other arguments: a recurrent state comes back as given; episode_start is taken.
+    hidden = (np.ones((1, 8)),)
+    action, back = policy.predict(rows[0], hidden, np.array([True]), deterministic=True)
+    assert back is hidden and np.array_equal(action, one_by_one[0])
+
+
+def test_predict_explores_as_the_actors_do_and_a_batch_row_by_row(tmp_path: Path) -> None:
+    import d2sr
+
+    run = fake_run(tmp_path / "reach")
+    obs = {"observation": np.linspace(0.5, 1.5, 10), "desired_goal": np.array([1.3, 0.7, 0.5])}
+    mean = d2sr.load_policy(run).predict(obs)[0]
+    rng, exploration = np.random.default_rng(5), Exploration.of(ActorConfig())
+    steps = [explore(mean, exploration, rng) for _ in range(64)]  # an actor's 64 training steps
+    policy = d2sr.load_policy(run, seed=5)
+    for step in steps[:4]:
+        assert np.array_equal(policy.predict(obs, deterministic=False)[0], step)
+    batch = {key: np.stack([value] * 64) for key, value in obs.items()}
+    explored, _ = d2sr.load_policy(run, seed=5).predict(batch, deterministic=False)
+    assert explored.shape == (64, 4) and explored.dtype == np.float32 and np.all(np.abs(explored) <= 1)
+    np.testing.assert_allclose(explored, np.stack(steps), atol=1e-6)  # each row its own draw, as 64 steps
+    assert len({row.tobytes() for row in explored}) == 64
+
+
+def test_predict_says_which_shapes_it_takes(tmp_path: Path) -> None:
+    import d2sr
+
+    policy = d2sr.load_policy(fake_run(tmp_path / "reach"))
+    obs = {"observation": np.zeros(10), "desired_goal": np.zeros(3)}
+    takes = (
+        "predict: a FetchReach-v4 policy takes a dict with 'observation' (10,) and 'desired_goal' (3,), "
+        "or a batch of them, (B, 10) and (B, 3); got "
+    )
+    cases = [
+        (np.zeros(13), "an array of shape (13,)"),  # observation and goal flattened into one array
+        ({"observation": np.zeros(10)}, "a dict without 'desired_goal'"),
+        ({"obs": np.zeros(10)}, "a dict without 'observation' and 'desired_goal'"),
+        ({"observation": np.zeros(3), "desired_goal": np.zeros(3)}, "(3,) and (3,)"),
+        ({"observation": np.zeros((2, 10)), "desired_goal": np.zeros((3, 3))}, "(2, 10) and (3, 3)"),
+        ({"observation": np.zeros((2, 10)), "desired_goal": np.zeros(3)}, "(2, 10) and (3,)"),
+        ({"observation": np.zeros((1, 2, 10)), "desired_goal": np.zeros((1, 2, 3))}, "(1, 2, 10) and (1, 2, 3)"),
+        ({"observation": ["x"] * 10, "desired_goal": np.zeros(3)}, "values that are not arrays of numbers"),
+        ([obs, obs], "a list (a batch is one dict of stacked arrays)"),
+        (None, "a NoneType"),
+    ]
+    for observation, got in cases:
+        with pytest.raises(d2sr.PolicyError) as err:
+            policy.predict(observation)  # type: ignore[arg-type]
+        assert str(err.value) == takes + got
+
+
+# -- what evaluate reads and writes ----------------------------------------------------------
+
+
+def test_an_evaluation_never_replaces_another_unasked(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = fake_run(tmp_path / "reach")
+    result = run / "evaluation.json"
+    shipped = _json([str(run), "--episodes", "6", "--ship"], capsys)  # as the experiment runner evaluates a run
+    assert json.loads(result.read_text()) == shipped
+    before = result.read_bytes(), result.stat().st_mtime_ns
+    held = f"6 episodes, seed 0, success {shipped['success_rate']:.3f}"
+    refused = f"{result} exists ({held}): --out FILE writes this evaluation elsewhere, --overwrite replaces it"
+    _fails([str(run), "--episodes", "2"], refused, capsys)
+    _fails([str(run / POLICY_FILE), "--episodes", "2", "--seed", "1"], refused, capsys)  # the same run, the same file
+    check = tmp_path / "check.json"
+    assert _json([str(run), "--episodes", "2", "--out", str(check)], capsys) == json.loads(check.read_text())
+    _fails([str(run), "--episodes", "3", "--out", str(check)], f"{check} exists (2 episodes, seed 0", capsys)
+    assert (result.read_bytes(), result.stat().st_mtime_ns) == before  # the run's result, untouched
+    assert json.loads(check.read_text())["episodes"] == 2
+    replaced = _json([str(run), "--episodes", "2", "--overwrite"], capsys)
+    assert json.loads(result.read_text()) == replaced and replaced["episodes"] == 2
+
+
+def test_evaluate_takes_every_file_load_policy_takes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import d2sr
+
+    run = fake_run(tmp_path / "reach")
+    (run / "config.yaml").write_text(yaml.safe_dump({"train": {"seed": 3}, "actor": {"obs_noise": 0.0}}))
+    argv = ["--episodes", "2", "--seed", "1"]
+    from_dir = _json([str(run), *argv, "--ship", "--out", str(tmp_path / "dir.json")], capsys)
+    assert from_dir["policy"] == "checkpoint" and from_dir["run_seed"] == 3
+    loose = tmp_path / "elsewhere" / "reach-policy.pt"
+    loose.parent.mkdir()
+    shutil.copy(run / POLICY_FILE, loose)
+    cases = [
+        (run / "checkpoint.pt", {"policy": "checkpoint"}),
+        (run / POLICY_FILE, {"policy": "shipped"}),
+        (loose, {"policy": "shipped", "run_seed": None}),  # no run beside it
+    ]
+    for path, differs in cases:
+        result = _json([str(path), *argv, "--out", str(tmp_path / f"{path.name}.json")], capsys)
+        assert result == {**from_dir, **differs}, path
+        assert d2sr.evaluate(d2sr.load_policy(path), episodes=2, seed=1) == result  # one loader for both
+    # Without --out a run's file writes its run's evaluation.json; a loose policy file, nothing.
+    assert _json([str(run / POLICY_FILE), *argv], capsys) == json.loads((run / "evaluation.json").read_text())
+    _json([str(loose), *argv], capsys)
+    assert list(loose.parent.iterdir()) == [loose]
+    # --ship from a checkpoint.pt writes policy.pt beside it; a policy file has no checkpoint to ship.
+    (run / POLICY_FILE).unlink()
+    _json([str(run / "checkpoint.pt"), *argv, "--ship", "--out", str(tmp_path / "ship.json")], capsys)
+    assert torch.load(run / POLICY_FILE, weights_only=True)["epoch"] == 7
+    _fails([str(run / POLICY_FILE), "--ship"], f"not possible, {run / POLICY_FILE} is a policy file", capsys)
+    _fails(
+        [str(run / "checkpoint.pt"), "--policy", "shipped"],
+        f"--policy shipped picks a file of a run directory: not with the file {run / 'checkpoint.pt'}",
+        capsys,
+    )
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    shutil.copy(run / "checkpoint.pt", bare / "checkpoint.pt")
+    _fails([str(bare / "checkpoint.pt")], f"{bare}: no config.yaml (not a d2sr run directory)", capsys)
+    with pytest.raises(d2sr.PolicyError, match=re.escape(f"{bare}: no config.yaml (not a d2sr run directory)")):
+        d2sr.load_policy(bare / "checkpoint.pt")
+    with pytest.raises(d2sr.PolicyError, match="an exported policy .* d2sr evaluate"):
+        d2sr.load_policy(tmp_path / "policy.onnx")
+
+
+def test_env_choices_are_the_table_in_order_without_none(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        cli(["--policy", "zero", "--env", "FetchSlide-v4"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "FetchSlide-v4" in err
+    assert re.findall(r"'(Fetch[\w-]+|None)'", err.split("Expected one of")[1]) == list(ENVS)
+    with pytest.raises(SystemExit):
+        cli(["--help"])
+    choices = re.search(r"--env \{([^}]*)\}", capsys.readouterr().out)
+    assert choices is not None and choices.group(1) == ",".join(ENVS)

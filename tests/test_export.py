@@ -4,8 +4,10 @@ export time, run where d2sr cannot be imported, and evaluated by `d2sr evaluate 
 from __future__ import annotations
 
 import json
+import logging
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -44,6 +46,14 @@ print(successes)
 """
 
 
+EXPORTER_NOISE = (
+    "torchvision is not installed",
+    "`isinstance(treespec, LeafSpec)` is deprecated",
+    "# The axis name: batch will not be used",
+    "AdroitHandRelocateDense-v1",
+)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(("fmt", "name"), [("onnx", "policy.onnx"), ("torchscript", "policy.ts.pt")])
 def test_an_exported_policy_solves_reach_without_d2sr_and_evaluates_as_its_checkpoint(
@@ -56,6 +66,8 @@ def test_an_exported_policy_solves_reach_without_d2sr_and_evaluates_as_its_check
     assert out.returncode == 0, out.stderr
     assert out.stdout.startswith(f"wrote {run / name}: d2sr on FetchReach-v4, epoch 7; max |action difference| ")
     assert "observations (4 fresh episodes of random actions)" in out.stdout  # the fake run has no episode log
+    for noise in EXPORTER_NOISE:  # torch's notices about itself, gymnasium-robotics' about Adroit
+        assert noise not in out.stderr, out.stderr
     difference = float(out.stdout.split("difference| ")[1].split()[0])
     assert difference <= 1e-5
 
@@ -89,4 +101,34 @@ def test_export_and_evaluate_refuse_what_they_cannot_use(tmp_path: Path) -> None
     assert out.returncode == 2 and f"{fake}: not an exported policy" in out.stderr, out.stderr
     (tmp_path / "tiny.toml").write_text("")
     out = d2sr("evaluate", str(tmp_path / "tiny.toml"), "--episodes", "1")
-    assert out.returncode == 2 and "give a run directory, or a file written by d2sr export" in out.stderr
+    assert out.returncode == 2 and f"{tmp_path / 'tiny.toml'}: not a d2sr policy file" in out.stderr, out.stderr
+
+
+def test_the_onnx_exporter_keeps_its_notices_about_itself_and_lets_real_warnings_through(tmp_path: Path) -> None:
+    pytest.importorskip("onnxscript")
+    from d2sr.api import load_policy
+    from d2sr.cli.export import EXPORTER_LOGGER, quiet_exporter, write
+
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = records.append  # type: ignore[method-assign]
+    exporter = logging.getLogger(EXPORTER_LOGGER)
+    exporter.addHandler(handler)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            write(load_policy(fake_run(tmp_path / "reach")).shipped, "onnx", tmp_path / "policy.onnx")
+            with quiet_exporter():  # what is not the exporter's notice about itself passes
+                warnings.warn("a real one", UserWarning, stacklevel=1)
+                warnings.warn("`isinstance(treespec, LeafSpec)` is deprecated", UserWarning, stacklevel=1)
+                exporter.warning("torchvision::nms has no ONNX function")
+    finally:
+        exporter.removeHandler(handler)
+    assert (tmp_path / "policy.onnx").is_file()
+    warned = [(str(w.message), w.category) for w in caught]
+    logged = [r.getMessage() for r in records]
+    assert [m for m, _ in warned if any(noise in m for noise in EXPORTER_NOISE)] == [
+        "`isinstance(treespec, LeafSpec)` is deprecated"  # the one above: a UserWarning, not torch.export's own
+    ]
+    assert warned[-2:] == [("a real one", UserWarning), ("`isinstance(treespec, LeafSpec)` is deprecated", UserWarning)]
+    assert logged == ["torchvision::nms has no ONNX function"]

@@ -4,6 +4,7 @@ mcap library's own reader and compared number for number with the episodes and t
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +65,26 @@ def test_the_foxglove_view_holds_every_step_with_the_runs_reward(tmp_path: Path)
         )
         np.testing.assert_allclose([[r["goal"][a] for a in "xyz"] for r in rows], arrays["desired_goal"], rtol=1e-6)
         assert {r["phase"] for r in rows} == {"dense" if phase == DENSE else "sparse"}
+        assert {(r["reward_name"], r["stored_phase"]) for r in rows} == {
+            (name, "dense" if phase == DENSE else "sparse")
+        }
+
+    # --reward dense: every episode under the run's dense reward, each still naming its stored phase.
+    out = d2sr(
+        "export-log", str(tmp_path / "episodes.mcap"), "--foxglove", str(tmp_path / "dense.mcap"), "--reward", "dense"
+    )
+    assert out.returncode == 0, out.stderr
+    with open(tmp_path / "dense.mcap", "rb") as f:
+        rows = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages()]
+    for index, (arrays, phase) in enumerate(episodes):
+        mine = [r for r in rows if r["episode"] == index]
+        expected = reward("r2")(
+            arrays["observation"][1:, 0:3], arrays["achieved_goal"][1:], arrays["desired_goal"],
+            threshold=spec.distance_threshold, has_object=True,
+        )  # fmt: skip
+        np.testing.assert_allclose([r["reward"] for r in mine], expected, rtol=1e-6)
+        assert {(r["phase"], r["reward_name"]) for r in mine} == {("dense", "r2")}
+        assert {r["stored_phase"] for r in mine} == {"dense" if phase == DENSE else "sparse"}
 
 
 def test_the_minari_dataset_holds_the_same_episodes_and_rewards(
@@ -83,7 +104,10 @@ def test_the_minari_dataset_holds_the_same_episodes_and_rewards(
         "export-log", str(tmp_path / "episodes.mcap"), "--minari", str(datasets), "--dataset-id", "d2sr/test/push-v0"
     )
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == f"wrote Minari dataset d2sr/test/push-v0 in {datasets}: 150 steps of 3 episodes"
+    assert out.stdout.strip() == (
+        f"wrote Minari dataset d2sr/test/push-v0 in {datasets}: 150 steps of 3 episodes;"
+        " rewards: sparse for 3 episodes (--reward stored)"
+    )
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(datasets))
     dataset = minari.load_dataset("d2sr/test/push-v0")  # Minari's own reader
@@ -104,6 +128,97 @@ def test_the_minari_dataset_holds_the_same_episodes_and_rewards(
         "export-log", str(tmp_path / "episodes.mcap"), "--minari", str(datasets), "--dataset-id", "d2sr/test/push-v0"
     )
     assert out.returncode == 2 and "exists" in out.stderr  # never overwritten
+
+
+MINARI_NOISE = ("`code_permalink` is set to None", "`author_email` is set to None", "`eval_env` is set to None")
+ADROIT = "AdroitHandRelocateDense-v1"
+
+
+def test_a_minari_dataset_names_each_episodes_reward_and_holds_the_one_chosen(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A D2SR log mixes dense (before the switch) and sparse episodes; the log holds the goals, so
+    --reward stored keeps each episode's, sparse and dense recompute all of them (dense: the run's
+    configured reward, r2 here), and the dataset says which, per episode and as a whole."""
+    minari = pytest.importorskip("minari")
+    rng = np.random.default_rng(7)
+    log = EpisodeLog(tmp_path / "episodes.mcap")
+    log.add_metadata(CONFIG_METADATA, {"replay": yaml.safe_dump({"dense_reward": "r2"})})
+    phases = (DENSE, DENSE, SPARSE, SPARSE)
+    arrays = [random_arrays(rng) for _ in phases]
+    for index, (a, phase) in enumerate(zip(arrays, phases, strict=True)):
+        episode = make_episode(a, index=index)
+        episode.stored_phase, episode.seed = phase, 10 + index
+        log.write("d2sr/x/episodes/a-0", episode)
+    log.close()
+    spec = ENVS["FetchPush-v4"]
+
+    def rewarded(name: str, a: dict[str, np.ndarray]) -> np.ndarray:
+        return reward(name)(
+            a["observation"][1:, 0:3], a["achieved_goal"][1:], a["desired_goal"], threshold=spec.distance_threshold
+        )
+
+    datasets = tmp_path / "datasets"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(datasets))
+    stored = ["r2" if phase == DENSE else "sparse" for phase in phases]
+    cases = [  # --reward, extra options, each episode's reward, the env spec's reward_type, the summary
+        ("stored", (), stored, "sparse", "r2 for 2 episodes, sparse for 2 episodes (--reward stored)"),
+        ("sparse", (), ["sparse"] * 4, "sparse", "sparse for 4 episodes (--reward sparse)"),
+        ("dense", (), ["r2"] * 4, "sparse", "r2 for 4 episodes (--reward dense)"),
+        ("dense", ("--dense-reward", "r1"), ["r1"] * 4, "dense", "r1 for 4 episodes (--reward dense)"),
+    ]
+    for n, (choice, extra, names, reward_type, summary) in enumerate(cases):
+        dataset_id = f"d2sr/test/push-{choice}{n}-v0"
+        out = d2sr("export-log", str(tmp_path / "episodes.mcap"), "--minari", str(datasets),
+                   "--dataset-id", dataset_id, "--reward", choice, *extra)  # fmt: skip
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.strip().endswith(f"200 steps of 4 episodes; rewards: {summary}"), out.stdout
+        for noise in (*MINARI_NOISE, ADROIT):
+            assert noise not in out.stderr, out.stderr
+
+        dataset = minari.load_dataset(dataset_id)  # Minari's own reader
+        attributes = list(dataset.storage.get_episode_metadata(dataset.episode_indices))
+        assert [a["reward_name"] for a in attributes] == names
+        assert [a["reward_phase"] for a in attributes] == ["sparse" if m == "sparse" else "dense" for m in names]
+        assert [a["stored_phase"] for a in attributes] == ["dense", "dense", "sparse", "sparse"]
+        assert [a["seed"] for a in attributes] == [10, 11, 12, 13]
+        for a, name, read in zip(arrays, names, dataset.iterate_episodes(), strict=True):
+            np.testing.assert_allclose(read.rewards, rewarded(name, a), rtol=1e-6)
+        metadata = dataset.storage.metadata
+        assert metadata["rewards"] == choice
+        assert metadata["reward_formulas"] == {name: reward(name).formula for name in set(names)}
+        assert dataset.spec.env_spec.kwargs["reward_type"] == reward_type
+        assert (f"reward_type ({reward_type}) is the env's own" in metadata["description"]) == (
+            names[0] not in ("sparse", "r1")
+        )
+    # Sparse is the env's own reward: the env the dataset rebuilds rewards as the dataset does.
+    env = minari.load_dataset("d2sr/test/push-sparse1-v0").recover_environment()
+    assert env.unwrapped.reward_type == "sparse"
+    env.close()
+
+
+def test_minari_loses_only_the_advice_a_local_export_cannot_follow() -> None:
+    from d2sr.cli.export_log import quiet_minari
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with quiet_minari():
+            for message, module in [
+                ("`code_permalink` is set to None. For reproducibility purposes ...", "minari.utils"),
+                ("`author_email` is set to None. For longevity purposes ...", "minari.utils"),
+                (
+                    "`author` is set to None. For longevity purposes ...",
+                    "minari.utils",
+                ),  # d2sr gives one: a real warning
+                ("`code_permalink` is set to None (not Minari's)", "d2sr.cli.export_log"),
+            ]:
+                warnings.warn_explicit(message, UserWarning, "utils.py", 1, module=module)
+            warnings.warn_explicit("`code_permalink` is set to None", FutureWarning, "utils.py", 1, module="minari")
+    assert [(str(w.message).split(" (")[0].split(".")[0], w.category) for w in caught] == [
+        ("`author` is set to None", UserWarning),
+        ("`code_permalink` is set to None", UserWarning),
+        ("`code_permalink` is set to None", FutureWarning),
+    ]
 
 
 def test_the_layout_plots_fields_the_view_has() -> None:

@@ -345,3 +345,19 @@ def test_a_file_replaced_atomically_is_old_or_new_never_half_and_a_failed_write_
         tmp.write_bytes(b"weights")
     assert path.read_text() == "new" and (tmp_path / "policy.pt").read_bytes() == b"weights"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["evaluation.json", "policy.pt"]
+
+
+def test_a_start_records_the_gpu_its_learner_trains_on(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The learner's device names the GPU (GPU 0's name was recorded even for cuda:1, and for a
+    CPU learner on a GPU machine); faked here, so it runs without one."""
+    import torch
+
+    from d2sr.core import provenance
+
+    names = {0: "Card A", 1: "Card B"}
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "get_device_name", lambda index=0: names[index])
+    assert provenance.collect(device="cuda:1", start=0)["gpu"] == "Card B"
+    assert provenance.collect(device="cuda", start=0)["gpu"] == "Card A"
+    cpu = provenance.collect(device="cpu", start=0)
+    assert cpu["gpu"] is None and cpu["device"] == "cpu"

@@ -22,8 +22,9 @@ from d2sr.core.config import ActorConfig
 
 log = logging.getLogger("d2sr.actor.supervisor")
 
-PRELOAD = ["numpy", "torch", "mujoco", "gymnasium", "gymnasium_robotics", "d2sr.core.envs", "d2sr.core.networks"]
-"""Imported once by the forkserver; never zenoh (nor anything that imports it)."""
+PRELOAD = ["numpy", "torch", "mujoco", "gymnasium", "d2sr.core.envs", "gymnasium_robotics", "d2sr.core.networks"]
+"""Imported once by the forkserver; never zenoh (nor anything that imports it). d2sr.core.envs
+comes before gymnasium_robotics: it drops the Adroit notice that import would print in the log."""
 
 EXIT_NO_SESSION = 3
 """Exit code of a worker that could not open its Zenoh session (the supervisor may give up)."""

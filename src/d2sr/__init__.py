@@ -4,7 +4,7 @@ distributed actor-replay-learner service over Zenoh.
 Layers, top to bottom: the umbrella CLI (`d2sr.cli`), the three services (`d2sr.actor`,
 `d2sr.replay`, `d2sr.learner`, which never import one another), the shared core
 (`d2sr.core`) and the generated wire code (`d2sr.v1`). The Python API (`d2sr.api`): a trained
-policy out of a run and its evaluation, `d2sr.load_policy(path).predict(obs)`.
+policy out of a run and its evaluation, `action, _ = d2sr.load_policy(path).predict(obs)`.
 """
 
 from __future__ import annotations

@@ -7,11 +7,18 @@ The policy and the episode loop are the actor workers' own (`d2sr.actor.policy.P
 through the same `PolicyWeights` message the learner broadcasts, so they pass the same checks.
 
 A run directory with no checkpoint.pt but a shipped `policy.pt` (`d2sr.core.shipped_policy`)
-is evaluated from that file, through the same path: the same seeds give the same numbers.
+is evaluated from that file, through the same path: the same seeds give the same numbers. What
+a path names is resolved by `run_dir.locate_policy`, as `d2sr.load_policy` and `d2sr export`
+resolve it: a run directory, its checkpoint.pt or policy.pt, or a policy file of another name.
+
 `--ship` writes policy.pt from the checkpoint it evaluates. It is a flag rather than a file
 written on every evaluation because evaluate otherwise writes only its JSON (and with --out
 leaves the run directory untouched), and because shipping is a deliberate act: the file
 written is the very policy this evaluation measured, read from checkpoint.pt once.
+
+An evaluation never replaces an earlier one unasked: where RUN_DIR/evaluation.json (or --out)
+exists, evaluate refuses before any episode runs unless --overwrite says to replace it, so a
+quick check cannot overwrite a run's shipped 100-episode result.
 
 `--policy zero|random --env ENV` measures the floor a trained policy must beat: all-zero or
 uniformly random actions on the same fresh episode seeds, with no run directory.
@@ -39,7 +46,7 @@ from d2sr.core import run_dir as run_files
 from d2sr.core.config import ConfigError, EnvId, LogLevel, parse_command
 from d2sr.core.envs import ENVS, EnvSpec
 from d2sr.core.logs import one_line, setup_logging
-from d2sr.core.run_dir import CHECKPOINT_FILE, CONFIG_FILE, EVALUATION_FILE, POLICY_FILE
+from d2sr.core.run_dir import CONFIG_FILE, EVALUATION_FILE, POLICY_FILE, PolicyFile
 
 if TYPE_CHECKING:
     from collections.abc import Callable
@@ -69,6 +76,19 @@ ACTION_STREAM = 0x72616E64
 """Mixed into each episode's seed ("rand" in ASCII) for the random policy's actions."""
 
 PolicyChoice = Literal["run", "checkpoint", "shipped", "zero", "random"]
+EnvChoice = Annotated[
+    EnvId | None,
+    tyro.constructors.PrimitiveConstructorSpec(
+        nargs=1,
+        metavar="{" + ",".join(ENVS) + "}",
+        instance_from_str=lambda args: args[0],
+        is_instance=lambda value: value is None or value in ENVS,
+        str_from_instance=lambda value: [str(value)],
+        choices=tuple(ENVS),
+    ),
+]
+"""--env: the envs in their table's order, and no 'None' among them (tyro lists an optional
+Literal's choices as an unordered set, None included)."""
 BASELINES = ("zero", "random")
 """The policies that need no run: the floor a trained one must beat."""
 
@@ -85,21 +105,24 @@ class EvaluateConfig:
     checkpoint's statistics (the run's observation noise, if any, is applied as the actors'
     test episodes do). Prints the success rate (is_success at the last step) with its 95 %
     Wilson score interval and the mean final achieved-goal to goal distance; writes the same
-    numbers as JSON to RUN_DIR/evaluation.json (or --out). A run directory with policy.pt and
-    no checkpoint.pt (a shipped policy, written by --ship) is evaluated from policy.pt.
+    numbers as JSON to RUN_DIR/evaluation.json (or --out), and refuses to replace one that
+    exists unless --overwrite. A run directory with policy.pt and no checkpoint.pt (a shipped
+    policy, written by --ship) is evaluated from policy.pt; RUN_DIR/checkpoint.pt or
+    RUN_DIR/policy.pt names the file, and a file written by d2sr export is evaluated as it is.
     --policy zero|random --env ENV evaluates the floor (all-zero or random actions) on the
     same episode seeds, with no run directory.
 
     Examples:
       d2sr evaluate runs/reach
-      d2sr evaluate runs/push --episodes 500 --seed 1 --json
+      d2sr evaluate runs/reach/policy.pt --episodes 10 --out check.json
+      d2sr evaluate runs/push --episodes 500 --seed 1 --json --out push-500.json
       d2sr evaluate runs/push --video push.gif --video-episodes 2
       d2sr evaluate runs/push --ship
       d2sr evaluate --policy zero --env FetchPush-v4 --episodes 1000
     """
 
     run_dir: Annotated[tyro.conf.Positional[Path | None], tyro.conf.arg(metavar="[RUN_DIR]")] = None
-    """Run directory (with checkpoint.pt and config.yaml, or a shipped policy.pt); none with --policy zero|random."""
+    """Run directory (with checkpoint.pt and config.yaml, or a shipped policy.pt), its checkpoint.pt or policy.pt, a policy file, or a file written by d2sr export; none with --policy zero|random."""
     policy: PolicyChoice = "run"
     """Who acts. run: RUN_DIR's checkpoint.pt, or its policy.pt where it has no checkpoint; checkpoint or shipped: that file of RUN_DIR; zero: all-zero actions; random: uniform actions in [-1, 1] from a generator seeded by each episode's seed. zero and random need --env and take no RUN_DIR."""
     ship: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
@@ -108,12 +131,14 @@ class EvaluateConfig:
     """Test episodes to run."""
     seed: int = 0
     """Seed of the episode seeds. They come from their own stream and lie in [2**31, 2**32), while training and the learner's test episodes draw theirs from [0, 2**31): no episode here was ever trained or tested on. The same seed gives the same episodes."""
-    env: EnvId | None = None
+    env: EnvChoice = None
     """The env of --policy zero|random; otherwise the expected env, an error if the run's policy is of another."""
     json: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
     """Print one JSON object (for scripts) instead of the summary line."""
     out: Path | None = None
-    """Where the JSON is written (default: RUN_DIR/evaluation.json, which report tools read). --policy zero|random has no run directory: its JSON is written only here, if given, and printed with --json."""
+    """Where the JSON is written (default: RUN_DIR/evaluation.json, which report tools read). --policy zero|random, an exported file and a policy file not named policy.pt have no run directory: their JSON is written only here, if given, and printed with --json."""
+    overwrite: Annotated[bool, tyro.conf.FlagCreatePairsOff] = False
+    """Replace the JSON file where it exists already. Without it evaluate refuses, before any episode runs, rather than destroy an earlier evaluation."""
     video: Path | None = None
     """Render the first episodes into this .gif or .mp4 (MuJoCo offscreen; MUJOCO_GL=egl unless set)."""
     video_episodes: int = 3
@@ -123,21 +148,29 @@ class EvaluateConfig:
 
     @property
     def source(self) -> str:
-        """The policy that acts: checkpoint, shipped, zero or random (run resolved by RUN_DIR's files)."""
-        if self.policy != "run":
+        """The policy that acts: checkpoint, shipped, exported, zero or random (run: resolved by
+        the path's files, as `policy_file` finds them)."""
+        if self.policy in BASELINES:
             return self.policy
         if self.run_dir is not None and is_exported(self.run_dir):
             return "exported"
-        has_checkpoint = self.run_dir is not None and (self.run_dir / CHECKPOINT_FILE).is_file()
-        has_policy = self.run_dir is not None and (self.run_dir / POLICY_FILE).is_file()
-        return "shipped" if has_policy and not has_checkpoint else "checkpoint"
+        return self.policy_file().kind
+
+    def policy_file(self) -> PolicyFile:
+        """The checkpoint or policy file RUN_DIR names (`run_dir.locate_policy`, --policy picking
+        a run directory's file); ValueError naming the problem."""
+        assert self.run_dir is not None
+        prefer = self.policy if self.policy in ("checkpoint", "shipped") else "run"
+        return run_files.locate_policy(self.run_dir, prefer)  # type: ignore[arg-type]
 
     @property
     def result_path(self) -> Path | None:
-        """Where the JSON goes: --out, else RUN_DIR/evaluation.json; None for a baseline without --out."""
-        if self.out is not None or self.run_dir is None or self.source == "exported":
+        """Where the JSON goes: --out, else the run directory's evaluation.json; None for a
+        baseline, an exported file or a policy file of no run without --out."""
+        if self.out is not None or self.source in (*BASELINES, "exported"):
             return self.out
-        return self.run_dir / RESULT_FILE
+        run_dir = self.policy_file().run_dir
+        return None if run_dir is None else run_dir / RESULT_FILE
 
     def validate(self) -> None:
         if self.policy in BASELINES:
@@ -154,15 +187,11 @@ class EvaluateConfig:
             raise ConfigError(
                 "give a run directory: d2sr evaluate RUN_DIR (or --policy zero|random --env ENV for the floor)"
             )
-        elif self.source == "exported":
+        elif is_exported(self.run_dir):
             if self.ship or self.policy != "run":
                 raise ConfigError(f"{self.run_dir}: an exported policy is evaluated as it is (no --ship or --policy)")
-        elif self.run_dir.is_file():
-            raise ConfigError(
-                f"{self.run_dir}: give a run directory, or a file written by d2sr export ({', '.join(EXPORTED)})"
-            )
         else:
-            self._validate_run_dir(self.run_dir)
+            self._validate_policy_file(self.run_dir)
         if self.episodes <= 0:
             raise ConfigError(f"--episodes must be > 0, got {self.episodes}")
         if self.seed < 0:
@@ -177,23 +206,43 @@ class EvaluateConfig:
         for flag, path in (("--out", self.out), ("--video", self.video)):
             if path is not None and not path.parent.is_dir():
                 raise ConfigError(f"{flag} {path}: no directory {path.parent}")
+        result = self.result_path
+        if result is not None and result.exists() and not self.overwrite:
+            raise ConfigError(
+                f"{result} exists{_held(result)}: --out FILE writes this evaluation elsewhere, --overwrite replaces it"
+            )
 
-    def _validate_run_dir(self, run_dir: Path) -> None:
-        has_checkpoint, has_policy = (run_dir / CHECKPOINT_FILE).is_file(), (run_dir / POLICY_FILE).is_file()
-        if self.policy == "run" and not has_checkpoint and not has_policy:
-            raise ConfigError(f"{run_dir}: no {CHECKPOINT_FILE} or {POLICY_FILE} (not a d2sr run directory)")
-        if self.source == "checkpoint":
-            for name in (CHECKPOINT_FILE, CONFIG_FILE):
-                if not (run_dir / name).is_file():
-                    raise ConfigError(f"{run_dir}: no {name} (not a d2sr run directory)")
-        elif not has_policy:
-            raise ConfigError(f"{run_dir}: no {POLICY_FILE} for --policy shipped (write it with --ship)")
+    def _validate_policy_file(self, path: Path) -> None:
+        if path.is_file() and self.policy != "run":
+            raise ConfigError(f"--policy {self.policy} picks a file of a run directory: not with the file {path}")
+        try:
+            file = self.policy_file()
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
         if self.ship:
-            if self.source != "checkpoint":
-                why = "--policy shipped" if self.policy == "shipped" else f"{run_dir} has no {CHECKPOINT_FILE}"
-                raise ConfigError(f"--ship writes {POLICY_FILE} from {CHECKPOINT_FILE}: not possible, {why}")
-            if not os.access(run_dir, os.W_OK):
-                raise ConfigError(f"--ship: cannot write {POLICY_FILE} into {run_dir} (no write permission)")
+            if file.kind != "checkpoint":
+                if self.policy == "shipped":
+                    why = "--policy shipped"
+                elif path.is_file():
+                    why = f"{path} is a policy file"
+                else:
+                    why = f"{path} has no checkpoint.pt"
+                raise ConfigError(f"--ship writes {POLICY_FILE} from checkpoint.pt: not possible, {why}")
+            assert file.run_dir is not None  # a checkpoint's folder is its run's
+            if not os.access(file.run_dir, os.W_OK):
+                raise ConfigError(f"--ship: cannot write {POLICY_FILE} into {file.run_dir} (no write permission)")
+
+
+def _held(path: Path) -> str:
+    """What an existing evaluation holds, for the message refusing to replace it ('' if unreadable)."""
+    try:
+        data = run_files.read_json(path) or {}
+    except ValueError:
+        return ""
+    episodes, seed, success = data.get("episodes"), data.get("evaluation_seed"), data.get("success_rate")
+    if not isinstance(episodes, int) or not isinstance(success, int | float):
+        return ""
+    return f" ({episodes} episodes{'' if seed is None else f', seed {seed}'}, success {success:.3f})"
 
 
 @dataclass(frozen=True)
@@ -212,6 +261,8 @@ class Loaded:
     """An exported file's batched act (d2sr export), None otherwise."""
     exported_meta: dict[str, str] | None = None
     """Its metadata: env, method, progress."""
+    run_dir: Path | None = None
+    """The run the policy is of (its config.yaml names the run's seed; --ship writes into it)."""
 
     @property
     def method(self) -> str | None:
@@ -271,20 +322,17 @@ def load_run(cfg: EvaluateConfig) -> Loaded:
         if cfg.env is not None and meta["env_id"] != cfg.env:
             raise EvaluateError(f"{cfg.run_dir}: the exported policy is of {meta['env_id']}, not --env {cfg.env}")
         return Loaded(ENVS[meta["env_id"]], source, float(meta.get("obs_noise", 0.0)), exported=act, exported_meta=meta)
-    if source == "checkpoint":
-        path, what = cfg.run_dir / CHECKPOINT_FILE, "checkpoint"
-    else:
-        path, what = cfg.run_dir / POLICY_FILE, "policy file"
-    from d2sr.core.shipped_policy import ShippedPolicyError, from_run, load_policy  # torch: only to load
+    from d2sr.core.shipped_policy import ShippedPolicyError, read_policy  # torch: only to load
 
     try:
-        shipped = from_run(cfg.run_dir) if source == "checkpoint" else load_policy(path)
-    except ShippedPolicyError as err:
+        file = cfg.policy_file()
+        shipped = read_policy(file)
+    except (ValueError, ShippedPolicyError) as err:
         raise EvaluateError(str(err)) from None
     if cfg.env is not None and shipped.env_id != cfg.env:
-        raise EvaluateError(f"{path}: the {what} is of {shipped.env_id}, not --env {cfg.env}")
-    policy = worker_policy(shipped, path, what, np.random.default_rng(cfg.seed))
-    return Loaded(ENVS[shipped.env_id], source, shipped.obs_noise, policy, shipped)
+        raise EvaluateError(f"{file.path}: the {file.what} is of {shipped.env_id}, not --env {cfg.env}")
+    policy = worker_policy(shipped, file.path, file.what, np.random.default_rng(cfg.seed))
+    return Loaded(ENVS[shipped.env_id], file.kind, shipped.obs_noise, policy, shipped, run_dir=file.run_dir)
 
 
 def worker_policy(shipped: ShippedPolicy, path: Path, what: str, rng: np.random.Generator) -> Policy:
@@ -461,7 +509,7 @@ def evaluate_policy(cfg: EvaluateConfig, loaded: Loaded, env: gym.Env) -> dict[s
         "epoch": loaded.epoch,
         "env_steps": loaded.env_steps,
         "evaluation_seed": cfg.seed,  # of these episodes, not of the run's training
-        "run_seed": _run_seed(cfg.run_dir),
+        "run_seed": _run_seed(loaded.run_dir),
         "obs_noise": loaded.obs_noise,
     }
 
@@ -514,17 +562,18 @@ def cli(argv: list[str] | None = None) -> None:
         raise SystemExit(130) from None
     finally:
         env.close()
-    written = [str(p) for p in (cfg.result_path, cfg.video) if p is not None]
-    if cfg.result_path is not None:
-        run_files.write_json(cfg.result_path, result)
-        if cfg.run_dir is not None and cfg.result_path == cfg.run_dir / EVALUATION_FILE:
-            tracking.track_evaluation(cfg.run_dir)  # a run trained with --track gets it too
+    result_path = cfg.result_path
+    written = [str(p) for p in (result_path, cfg.video) if p is not None]
+    if result_path is not None:
+        run_files.write_json(result_path, result)
+        if loaded.run_dir is not None and result_path == loaded.run_dir / EVALUATION_FILE:
+            tracking.track_evaluation(loaded.run_dir)  # a run trained with --track gets it too
     if cfg.ship:
-        assert cfg.run_dir is not None and loaded.shipped is not None
+        assert loaded.run_dir is not None and loaded.shipped is not None
         from d2sr.core.shipped_policy import write_policy
 
-        write_policy(cfg.run_dir / POLICY_FILE, loaded.shipped)  # the weights just evaluated
-        written.insert(1, str(cfg.run_dir / POLICY_FILE))
+        write_policy(loaded.run_dir / POLICY_FILE, loaded.shipped)  # the weights just evaluated
+        written.insert(1, str(loaded.run_dir / POLICY_FILE))
     if cfg.json:
         print(json.dumps(result))
     else:

@@ -16,7 +16,8 @@ import io
 import json
 import logging
 import sys
-from collections.abc import Callable
+import warnings
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Literal
@@ -58,6 +59,35 @@ def metadata(shipped: ShippedPolicy) -> dict[str, str]:
     }
 
 
+EXPORTER_LOGGER = "torch.onnx._internal.exporter._registration"
+"""Logs "torchvision is not installed. Skipping torchvision::nms" (and three more ops): torchvision's
+ops are not in a d2sr policy."""
+EXPORTER_WARNINGS: tuple[tuple[str, type[Warning]], ...] = (
+    (r"`isinstance\(treespec, LeafSpec\)` is deprecated", FutureWarning),
+    (r"# The axis name: batch will not be used, since it shares the same shape constraints", UserWarning),
+)
+"""What torch.onnx.export warns about itself on every d2sr policy: torch.export's own use of a
+deprecated pytree API, and that the two inputs share the `batch` axis (as they should)."""
+
+
+def _not_torchvision(record: logging.LogRecord) -> bool:
+    return not record.getMessage().startswith("torchvision is not installed")
+
+
+@contextlib.contextmanager
+def quiet_exporter() -> Iterator[None]:
+    """torch.onnx.export without the notices above; every other warning and log record passes."""
+    registration = logging.getLogger(EXPORTER_LOGGER)
+    registration.addFilter(_not_torchvision)
+    try:
+        with warnings.catch_warnings():
+            for message, category in EXPORTER_WARNINGS:
+                warnings.filterwarnings("ignore", message=message, category=category)
+            yield
+    finally:
+        registration.removeFilter(_not_torchvision)
+
+
 def write(shipped: ShippedPolicy, fmt: str, out: Path) -> None:
     """The folded policy as `fmt` in `out` (atomically: a temporary file, then renamed)."""
     import torch
@@ -76,7 +106,8 @@ def write(shipped: ShippedPolicy, fmt: str, out: Path) -> None:
             import onnx
 
             batch = torch.export.Dim("batch")
-            with contextlib.redirect_stdout(io.StringIO()):  # its progress lines are not the user's
+            # Its progress lines (stdout) and its notices about itself are not the user's.
+            with contextlib.redirect_stdout(io.StringIO()), quiet_exporter():
                 torch.onnx.export(
                     model,
                     example,
@@ -218,9 +249,7 @@ def export(cfg: ExportConfig) -> int:
     spec = ENVS[policy.env_id]
     observations, goals, where = recorded_inputs(policy.run_dir, spec)
     exported = act(observations, goals)
-    expected = np.stack(
-        [policy.predict({"observation": o, "desired_goal": g}) for o, g in zip(observations, goals, strict=True)]
-    )
+    expected, _ = policy.predict({"observation": observations, "desired_goal": goals})
     diff = float(np.max(np.abs(exported - expected)))
     if not diff <= TOLERANCE:
         out.unlink()

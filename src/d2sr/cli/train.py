@@ -302,7 +302,9 @@ def write_run_config(cfg: TrainConfig, services: Services, start: int) -> Path:
     for section in data.values():
         section.pop("config", None)
     earlier = run_files.starts(cfg.run_dir) if cfg.resume is not None else []
-    record = provenance.collect(start=start, resumed=cfg.resume is not None, branch_from=train["branch_from"])
+    record = provenance.collect(
+        device=services.learner.device, start=start, resumed=cfg.resume is not None, branch_from=train["branch_from"]
+    )
     return run_files.write_config(cfg.run_dir, data, [*earlier, record])
 
 

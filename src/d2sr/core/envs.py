@@ -7,6 +7,27 @@ from typing import Any
 
 import gymnasium as gym
 
+ADROIT_NOTICE = "AdroitHandRelocateDense-v1, AdroitHandHammerDense-v1, AdroitHandDoorDense-v1 "
+"""Start of the notice gymnasium-robotics 1.2.1 to 1.4.2 print on import (from
+farama_notifications): three Adroit envs changed their rewards. d2sr runs none of them."""
+
+
+def drop_adroit_notice() -> None:
+    """Drop the Adroit notice before gymnasium-robotics is imported, so no command and no actor
+    log prints it. Only that text: any other notice Farama publishes still prints. It is a print
+    to stderr, not a warning, so no warning filter can reach it."""
+    try:
+        from farama_notifications import notifications
+    except ImportError:  # gymnasium depends on it; without it there is nothing to drop
+        return
+    robotics = notifications.get("gymnasium_robotics")
+    if isinstance(robotics, dict):
+        for version in [v for v, text in robotics.items() if str(text).startswith(ADROIT_NOTICE)]:
+            del robotics[version]
+
+
+drop_adroit_notice()  # here, where d2sr imports gymnasium-robotics (the actors' forkserver too)
+
 FETCH_GRIPPER: tuple[int, int] = (0, 3)
 """Columns [start, stop) of the gripper position in every Fetch observation."""
 FETCH_DISTANCE_THRESHOLD = 0.05
@@ -54,10 +75,15 @@ def env_spec(env_id: str) -> EnvSpec:
         raise UnknownEnvError(f"unknown env {env_id!r}; supported: {', '.join(ENVS)}") from None
 
 
-def make_env(env_id: str, **kwargs: Any) -> gym.Env:
-    """A real Gymnasium-Robotics env (MuJoCo), after checking the id is supported."""
-    env_spec(env_id)
+def register_robotics_envs() -> None:
+    """Register gymnasium-robotics' envs with gymnasium (imported here, without the Adroit notice)."""
     import gymnasium_robotics
 
     gym.register_envs(gymnasium_robotics)
+
+
+def make_env(env_id: str, **kwargs: Any) -> gym.Env:
+    """A real Gymnasium-Robotics env (MuJoCo), after checking the id is supported."""
+    env_spec(env_id)
+    register_robotics_envs()
     return gym.make(env_id, **kwargs)

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import d2sr
+from d2sr.core import devices
 
 PACKAGES = ("torch", "mujoco", "gymnasium-robotics", "gymnasium", "eclipse-zenoh", "numpy")
 """Whose versions decide what a run computes."""
@@ -70,20 +71,24 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def _gpu() -> str | None:
-    """The first CUDA device's name, asked only of a torch that is already imported (the
-    learner's): the replay and the actors do not pay for importing it."""
+def _gpu(device: str | None) -> str | None:
+    """The name of the CUDA device the learner trains on (`cuda`, `cuda:N`; None for a CPU one or
+    none named), asked only of a torch that is already imported (the learner's, or `d2sr train`'s
+    after its device check): the replay and the actors do not pay for importing it."""
+    if device is None or not devices.is_cuda(device):
+        return None
     torch = sys.modules.get("torch")
     try:
         if torch is not None and torch.cuda.is_available():
-            return str(torch.cuda.get_device_name(0))
-    except RuntimeError:
+            return str(torch.cuda.get_device_name(int(device.partition(":")[2] or 0)))
+    except (RuntimeError, AssertionError):  # an index past the machine's devices
         return None
     return None
 
 
-def collect(**extra: Any) -> dict[str, Any]:
-    """One start's record: when, the code, the library versions, the machine; `extra` first."""
+def collect(*, device: str | None = None, **extra: Any) -> dict[str, Any]:
+    """One start's record: when, the code, the library versions, the machine and, for a learner
+    on `device`, its GPU; `extra` first."""
     return {
         **extra,
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -93,7 +98,8 @@ def collect(**extra: Any) -> dict[str, Any]:
         "host": socket.gethostname(),
         "cpu": _cpu_model(),
         "cores": os.cpu_count(),
-        "gpu": _gpu(),
+        **({"device": device} if device is not None else {}),
+        "gpu": _gpu(device),
     }
 
 

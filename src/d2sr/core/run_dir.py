@@ -22,7 +22,7 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import yaml
@@ -192,6 +192,56 @@ def write_json(path: Path, data: dict[str, Any]) -> Path:
     """branch.json or evaluation.json, atomically: a report may read it meanwhile."""
     atomic_file.write_text(Path(path), json.dumps(data, indent=2) + "\n")
     return Path(path)
+
+
+# --- the policy a path names -------------------------------------------------------------------
+
+PolicyKind = Literal["checkpoint", "shipped"]
+"""checkpoint: a learner checkpoint.pt (read with its run's config.yaml); shipped: a policy file."""
+
+
+@dataclass(frozen=True)
+class PolicyFile:
+    """Where a trained policy is read from: `d2sr.load_policy`, `d2sr evaluate` and `d2sr export`
+    all resolve a path through `locate_policy`, so they take the same paths."""
+
+    path: Path
+    """The file: a checkpoint.pt or a policy file."""
+    run_dir: Path | None
+    """Its run directory (config.yaml, evaluation.json and policy.pt beside it), where it has one: a
+    checkpoint.pt's or policy.pt's folder; None for a policy file under another name."""
+    kind: PolicyKind
+
+    @property
+    def what(self) -> str:
+        """How messages name it."""
+        return "checkpoint" if self.kind == "checkpoint" else "policy file"
+
+
+def locate_policy(path: Path, prefer: Literal["run", "checkpoint", "shipped"] = "run") -> PolicyFile:
+    """The policy `path` names: a run directory (its checkpoint.pt, else its policy.pt; `prefer`
+    asks for one of them), a checkpoint.pt, or a policy file of any name. Nothing is read yet (no
+    torch); ValueError naming the problem where the files it needs are not there."""
+    path = Path(path)
+    if path.is_dir():
+        has_checkpoint, has_policy = (path / CHECKPOINT_FILE).is_file(), (path / POLICY_FILE).is_file()
+        if prefer == "run" and not has_checkpoint and not has_policy:
+            raise ValueError(f"{path}: neither {CHECKPOINT_FILE} nor {POLICY_FILE} there (not a d2sr run directory)")
+        if prefer == "shipped" or (prefer == "run" and not has_checkpoint):
+            if not has_policy:
+                raise ValueError(f"{path}: no {POLICY_FILE} (write it with d2sr evaluate {path} --ship)")
+            return PolicyFile(path / POLICY_FILE, path, "shipped")
+        file, run_dir = path / CHECKPOINT_FILE, path
+    elif path.is_file():
+        if path.name != CHECKPOINT_FILE:
+            return PolicyFile(path, path.parent if path.name == POLICY_FILE else None, "shipped")
+        file, run_dir = path, path.parent
+    else:
+        raise ValueError(f"{path}: no such file or directory")
+    for name in (CHECKPOINT_FILE, CONFIG_FILE):  # the checkpoint's obs noise is in config.yaml
+        if not (run_dir / name).is_file():
+            raise ValueError(f"{run_dir}: no {name} (not a d2sr run directory)")
+    return PolicyFile(file, run_dir, "checkpoint")
 
 
 # --- metrics.csv, joined to a branch's prefix ---------------------------------------------------

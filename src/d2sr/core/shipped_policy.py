@@ -28,7 +28,7 @@ from d2sr.core.envs import ENVS
 from d2sr.core.logs import one_line
 from d2sr.core.networks import Actor, expected_shapes
 from d2sr.core.normalizer import Normalizer
-from d2sr.core.run_dir import CONFIG_FILE, POLICY_FILE
+from d2sr.core.run_dir import CONFIG_FILE, POLICY_FILE, PolicyFile
 from d2sr.learner import checkpoint
 
 KIND = "d2sr-policy"
@@ -222,6 +222,15 @@ def save_policy(run_dir: Path) -> Path:
     path = path_in(run_dir)
     write_policy(path, from_run(run_dir))
     return path
+
+
+def read_policy(file: PolicyFile) -> ShippedPolicy:
+    """The policy in a located file (`run_dir.locate_policy`): a checkpoint with its run's
+    config.yaml, or a policy file. ShippedPolicyError naming the file."""
+    if file.kind == "checkpoint":
+        assert file.run_dir is not None  # locate_policy gives a checkpoint its folder
+        return from_run(file.run_dir)
+    return load_policy(file.path)
 
 
 def load_policy(path: Path) -> ShippedPolicy:

@@ -113,7 +113,10 @@ class ExperimentConfig(TrainConfig):
         """--devices' first where they spread the runs (each run trains on one of them, so they must
         share a profile: ConfigError for cpu beside cuda), else --device."""
         spread = [d for item in self.devices for d in split_values(item)]
-        kinds = {devices.is_cuda(d) for d in spread if d != "auto"}
+        try:
+            kinds = {devices.is_cuda(devices.check_name(d)) for d in spread if d != "auto"}
+        except devices.DeviceError as err:
+            raise ConfigError(f"--devices: {err}") from None
         if len(kinds) > 1:
             raise ConfigError(
                 f"--devices {' '.join(spread)}: CPU and CUDA learners want different profiles; give --profile"

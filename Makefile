@@ -6,7 +6,7 @@ TORCH ?= torch==2.13.0
 STAMP := $(VENV)/.d2sr-installed
 ARGS ?=
 
-.PHONY: train test test-fast bench lint format proto clean
+.PHONY: train test test-fast bench gpu-check lint format proto clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -31,6 +31,9 @@ test-fast: $(STAMP)  ## lint, format check and the tests not marked slow (traini
 bench: $(STAMP)  ## benchmarks: each prints what it measured (about 35 min on 2 cores, README's Benchmarks; SB3 for the end-to-end one)
 	$(PY) -m pip install --quiet $(TORCH) -e ".[dev,sb3]"
 	$(PY) -m pytest -m bench -s tests/bench $(ARGS)
+
+gpu-check: $(STAMP)  ## on a GPU machine, under 10 min: placement, CUDA vs CPU, host syncs, checkpoints across devices, benchmarks, a short CUDA run; without CUDA one line, exit 0
+	$(PY) tools/gpu_check.py $(ARGS)
 
 format: $(STAMP)
 	$(PY) -m ruff format .

@@ -1,5 +1,6 @@
 """Unit tests of the learner's maths and bookkeeping: TD3 (smoothing, target clip per reward,
-policy delay, polyak, losses), the reset, the switch, batch decoding, counters, checkpoints."""
+policy delay, polyak, losses), the reset, the switch and its schedule, batch decoding, counters,
+the warm-up ledger, checkpoints."""
 
 from __future__ import annotations
 
@@ -21,12 +22,13 @@ from d2sr.core.normalizer import Normalizer
 from d2sr.core.rewards import reward
 from d2sr.core.target_clip import TargetClip
 from d2sr.core.transport import TransportError
-from d2sr.learner import checkpoint
+from d2sr.learner import checkpoint, startup
 from d2sr.learner.evaluation import aggregate, split_episodes
-from d2sr.learner.feeder import decode_batch
-from d2sr.learner.progress import Progress
+from d2sr.learner.feeder import RawBatch, decode_batch
+from d2sr.learner.learner import train_step
+from d2sr.learner.progress import Progress, ReplayQuality
 from d2sr.learner.startup import RefusalError, check_checkpoint
-from d2sr.learner.switch import SwitchResult, switch_to_sparse
+from d2sr.learner.switch import AUTO_SWITCH_RETRY_S, Due, Schedule, SwitchResult, reset_networks, switch_to_sparse
 from d2sr.learner.td3 import (
     TD3,
     Batch,
@@ -38,6 +40,7 @@ from d2sr.learner.td3 import (
     smoothed_target_action,
     td_target,
 )
+from d2sr.learner.warmup import WarmupLedger, Warmups
 from d2sr.v1.learner_pb2 import EvalResult
 from d2sr.v1.replay_pb2 import PhaseQuality, ReplayStats, SampleBatch
 
@@ -394,6 +397,181 @@ def test_switch_without_replay_acknowledgement_changes_nothing() -> None:
     assert not progress.switched and progress.phase == DENSE and feeder.expected == [] and published == []
 
 
+# --- behaviour pinned across the learner's split into parts (issue 36) ------------------------
+
+RECORDED_CURVE = Path(__file__).parent / "fixtures" / "curves" / "fetchpush-dense-r3-prefix.csv"
+RECORDED_COUNTS = Path(__file__).parent / "fixtures" / "curves" / "push-120-prefix-s1-quality.csv"
+SPARSE_TAIL = (
+    [0.0] * 3 + [math.nan] + [0.0] * 2 + [0.1, 0.3, 0.2, 0.3, 0.25, 0.3, 0.3, 0.28, 0.5, 0.6, 0.6, 0.55] + [0.6] * 5
+)
+"""A made-up sparse phase: a floor (one epoch without a test result), a first rise, a second, flat."""
+PINNED_LOSSES = [  # (critic_loss, actor_loss, mean_q, mean_target) per update
+    (2.358788013458252, math.nan, -0.1751794070005417, -0.2131044715642929),
+    (2.7087302207946777, 0.20352131128311157, -0.18904758989810944, -0.13124462962150574),
+    (2.9349236488342285, math.nan, -0.16684432327747345, -0.0457325279712677),
+    (1.95418381690979, math.nan, -0.160196453332901, -0.27197927236557007),  # the switch's reset before it
+    (2.5891194343566895, 0.1617988646030426, -0.14843414723873138, -0.06833764910697937),
+    (2.594973087310791, math.nan, -0.11929327249526978, -0.2378256618976593),  # a repeated reset before it
+    (2.7027487754821777, 0.16984796524047852, -0.13621409237384796, -0.1890268176794052),
+]
+"""Computed by the learner as it was before the split (its `_update`, `do_switch` and repeated reset)."""
+
+
+def recorded(path: Path, column: str) -> list[float]:
+    with open(path, newline="") as f:
+        return [float(row[column]) for row in csv.DictReader(f)]
+
+
+def replay_batch(seed: int, n: int = 32) -> RawBatch:
+    """A FetchReach-shaped batch as the feeder decodes it, half dense rows (R_d^3), half sparse."""
+    rng = np.random.default_rng(seed)
+    spec = env_spec("FetchReach-v4")
+    obs, goal, act = spec.obs_dim, spec.goal_dim, spec.act_dim
+    phases = np.array([DENSE, SPARSE] * (n // 2), np.uint8)
+    f = np.float32
+    return RawBatch(
+        obs=rng.normal(size=(n, obs)).astype(f),
+        action=rng.uniform(-1, 1, size=(n, act)).astype(f),
+        reward=np.where(phases == DENSE, rng.uniform(0, 2, n), -1.0).astype(f),
+        next_obs=rng.normal(size=(n, obs)).astype(f),
+        goal=rng.normal(size=(n, goal)).astype(f),
+        reward_phase=phases,
+        phase=DENSE,
+        phase_epoch=0,
+        inserted_episodes=0,
+        inserted_transitions=0,
+    )
+
+
+def test_the_first_updates_across_a_switch_and_a_reset_give_the_losses_pinned_before_the_split() -> None:
+    """The learner's step (normalisers, per-row target clip, TD3) on fixed batches from a fixed
+    seed, with the switch's reset after three updates and a repeated one after five: the same
+    losses as before, so the RNG draws, the normaliser updates and the clip come in the same order."""
+    cfg = LearnerConfig(env="FetchReach-v4", hidden_sizes=(16, 16), seed=3)
+    spec = env_spec(cfg.env)
+    torch.manual_seed(cfg.seed)
+    td3 = TD3(spec.obs_dim, spec.goal_dim, spec.act_dim, cfg.hidden_sizes, TD3Params.of(cfg))
+    obs_norm = Normalizer(spec.obs_dim, cfg.norm_eps, cfg.norm_clip)
+    goal_norm = Normalizer(spec.goal_dim, cfg.norm_eps, cfg.norm_clip)
+    target_clip = TargetClip.of(cfg.target_clip, cfg.dense_reward, cfg.gamma)
+    progress = Progress(phase=DENSE)
+
+    def steps(seeds: range) -> list[dict[str, float]]:
+        return [train_step(replay_batch(i), td3, obs_norm, goal_norm, target_clip) for i in seeds]
+
+    metrics = steps(range(3))
+    assert switch_to_sparse(method("d2sr"), progress, td3, FakeFeeder(), FakeReplay().set_phase, lambda: None).ok  # type: ignore[arg-type]
+    metrics += steps(range(3, 5))
+    reset_networks(progress, td3)
+    metrics += steps(range(5, 7))
+    got = [(m["critic_loss"], m["actor_loss"], m["mean_q"], m["mean_target"]) for m in metrics]
+    for update, (row, pinned) in enumerate(zip(got, PINNED_LOSSES, strict=True)):
+        assert row == pytest.approx(pinned, rel=1e-5, abs=1e-7, nan_ok=True), update
+    assert (progress.resets, progress.segment_start) == (2, 0)
+
+
+class StandInNetworks:
+    def reset(self) -> None:
+        pass
+
+
+def fired_by_schedule(
+    settings: dict[str, object],
+    success: list[float],
+    distance: list[float] | None = None,
+    dense_moved: list[float] | None = None,
+) -> list[tuple[int, str, int, int]]:
+    """Epoch by epoch as the learner ends them: what the schedule decides, carried out by the
+    switch and the reset (on stand-ins for the networks, feeder and replay); for each epoch where
+    something fired, (epoch, its `trigger` column, resets, segment start)."""
+    cfg = LearnerConfig(env="FetchPush-v4", **settings)  # type: ignore[arg-type]
+    run_method = method(cfg.method)
+    schedule, progress = Schedule(cfg, run_method), Progress(phase=run_method.initial_phase)
+    fired = []
+    for i, value in enumerate(success):
+        progress.epoch += 1
+        progress.success_history.append(value)
+        progress.distance_history.append(distance[i] if distance else math.nan)
+        if dense_moved is not None and not progress.switched:
+            progress.quality = ReplayQuality({DENSE: int(dense_moved[i])}, {})
+        due = schedule.at_epoch_end(progress, float(i))
+        if due is not None and due.action == "switch":
+            networks, feeder, replay = StandInNetworks(), FakeFeeder(), FakeReplay()
+            assert switch_to_sparse(run_method, progress, networks, feeder, replay.set_phase, lambda: None).ok  # type: ignore[arg-type]
+            progress.record(f"switch: {due.reason}")
+        elif due is not None:
+            reset_networks(progress, StandInNetworks())  # type: ignore[arg-type]
+            progress.record(f"reset {progress.resets}: {due.reason}")
+        if trigger := progress.take_fired():
+            fired.append((progress.epoch, trigger, progress.resets, progress.segment_start))
+    return fired
+
+
+def test_the_schedule_fires_on_recorded_sequences_as_the_learner_did_before_the_split() -> None:
+    """The recorded FetchPush dense curve and seed 1's moved-object counts of push-120 under each
+    trigger: the switch, the repeated resets (their window, their count, the segment each starts)
+    and nothing for a method that never switches or a switch left to the operator. Recorded with
+    the learner as it was before its switch and reset decisions moved into `Schedule`."""
+    dense = recorded(RECORDED_CURVE, "test_success")
+    distance = recorded(RECORDED_CURVE, "test_final_distance")
+    gain = "(needs a gain of more than 0.02)"
+    plateau = {"switch_trigger": "plateau", "switch_epoch": 0, "resets": 3}
+    assert fired_by_schedule(
+        {**plateau, "plateau_epochs": 4, "reset_plateau_epochs": 5, "min_switch_epoch": 8}, dense + SPARSE_TAIL
+    ) == [
+        (11, "switch: the dense phase plateaued: test success best 0.200 in the last 4 epochs vs 0.300 before "
+         f"{gain}", 1, 11),
+        (18, "reset 2: the sparse phase (reset 2 of at most 3) plateaued: test success best 0.100 in the last 5 "
+         f"epochs vs 0.100 before {gain}", 2, 18),
+        (24, "reset 3: the sparse phase (reset 3 of at most 3) plateaued: test success best 0.000 in the last 5 "
+         f"epochs vs 0.100 before {gain}", 3, 24),
+    ]  # fmt: skip
+    assert fired_by_schedule(
+        {**plateau, "method": "d2s", "plateau_epochs": 3, "min_switch_epoch": 2}, dense + SPARSE_TAIL
+    ) == [
+        (4, "switch: the dense phase plateaued: test success best 0.000 in the last 3 epochs vs 0.000 before "
+         f"{gain}", 0, 4),
+    ]  # fmt: skip
+    by_distance = {"switch_epoch": 10, "plateau_indicator": "distance", "plateau_epochs": 3, "plateau_smooth": 2}
+    assert fired_by_schedule({**by_distance, "resets": 2}, dense + dense, distance + distance) == [
+        (10, "switch: switch epoch 10 reached", 1, 10),
+        (17, "reset 2: the sparse phase (reset 2 of at most 2) plateaued: test distance (2-epoch mean) best 0.169 "
+         f"in the last 3 epochs vs 0.186 before {gain}", 2, 17),
+    ]  # fmt: skip
+    samples = {"switch_trigger": "samples", "switch_samples": 150, "min_switch_epoch": 5, "switch_epoch": 40}
+    samples.update(plateau_epochs=3, reset_plateau_epochs=5, resets=2)
+    moved = recorded(RECORDED_COUNTS, "moved_episodes")
+    assert fired_by_schedule(samples, [0.0] * 40, dense_moved=moved) == [
+        (17, "switch: the dense phase stored 151 episodes that moved the object (--switch-samples 150)", 1, 17),
+        (23, "reset 2: the sparse phase (reset 2 of at most 2) plateaued: test success best 0.000 in the last 5 "
+         f"epochs vs 0.000 before {gain}", 2, 23),
+    ]  # fmt: skip
+    assert fired_by_schedule({**plateau, "method": "dense", "plateau_epochs": 3, "switch_epoch": 5}, dense) == []
+    assert fired_by_schedule({"switch_trigger": "command", "plateau_epochs": 3, "resets": 3}, dense) == []
+
+
+def test_a_switch_due_between_epoch_ends_is_tried_at_most_every_five_seconds() -> None:
+    """A branch starts at its switch epoch, and a switch the replay does not acknowledge is tried
+    again: between epoch ends at most every AUTO_SWITCH_RETRY_S, counted from the last try, an
+    epoch end's included. The samples trigger is judged at epoch ends only."""
+    schedule = Schedule(LearnerConfig(env="FetchReach-v4", switch_epoch=3), method("d2sr"))
+    progress = Progress(phase=DENSE, epoch=3)
+    assert schedule.switch_retry(progress, 100.0) == "switch epoch 3 reached"
+    assert schedule.switch_retry(progress, 100.0 + AUTO_SWITCH_RETRY_S - 0.1) is None
+    assert schedule.switch_retry(progress, 100.0 + AUTO_SWITCH_RETRY_S) is not None
+    assert schedule.at_epoch_end(progress, 200.0) == Due("switch", "switch epoch 3 reached")
+    assert schedule.switch_retry(progress, 201.0) is None and schedule.switch_retry(progress, 205.0) is not None
+    progress.switched = True
+    assert schedule.switch_retry(progress, 300.0) is None and schedule.at_epoch_end(progress, 300.0) is None
+
+    cfg = LearnerConfig(env="FetchPush-v4", switch_trigger="samples", switch_samples=10, switch_epoch=0)
+    samples = Schedule(cfg, method("d2sr"))
+    progress = Progress(phase=DENSE, epoch=4, quality=ReplayQuality({DENSE: 12, SPARSE: 30}, {}))
+    assert samples.switch_retry(progress, 0.0) is None  # no epoch has ended in this session yet
+    due = samples.at_epoch_end(progress, 1.0)
+    assert due is not None and due.action == "switch" and "stored 12 episodes" in due.reason  # the dense phase's
+
+
 # --- batches, normalisation, counters, evaluation, checkpoints ----------------------------------
 
 
@@ -626,28 +804,87 @@ def test_the_warmup_ledger_ends_a_spent_grants_debt_and_keeps_an_unserved_one() 
     """What the learner still owes itself of a warm-up is asked for again at a resume: it must be
     the part the replay never served, not batches the replay served and the wire lost (else a
     resume long after the reset pauses the actors for them)."""
-    progress = Progress(phase=SPARSE)
-    grant = progress.next_warmup_grant()
-    progress.warmup_granted(grant, 5)
-    assert [progress.count_batch(True, grant) for _ in range(3)] == [0, 0, 0]  # two of five lost on the way
-    assert (progress.warmup_owed, progress.warmup_updates) == (2, 3)
-    assert progress.count_batch(False, 0) == 0 and progress.warmup_owed == 2  # a replay without the grant
-    assert progress.count_batch(False, grant) == 2  # the replay's grant is spent: the two were lost
-    assert (progress.warmup_owed, progress.warmup_lost) == (0, 2)
-    assert progress.count_batch(True, grant) == 0  # one overtaken on the way after all: not lost
-    assert (progress.warmup_owed, progress.warmup_lost, progress.warmup_updates) == (0, 1, 4)
-    assert progress.count_batch(False, grant) == 0  # no debt, nothing more lost
+    ledger = WarmupLedger()
+    grant = ledger.next_grant()
+    ledger.granted(grant, 5)
+    assert [ledger.count_batch(True, grant) for _ in range(3)] == [0, 0, 0]  # two of five lost on the way
+    assert (ledger.owed, ledger.updates) == (2, 3)
+    assert ledger.count_batch(False, 0) == 0 and ledger.owed == 2  # a replay without the grant
+    assert ledger.count_batch(False, grant) == 2  # the replay's grant is spent: the two were lost
+    assert (ledger.owed, ledger.lost) == (0, 2)
+    assert ledger.count_batch(True, grant) == 0  # one overtaken on the way after all: not lost
+    assert (ledger.owed, ledger.lost, ledger.updates) == (0, 1, 4)
+    assert ledger.count_batch(False, grant) == 0  # no debt, nothing more lost
 
     # A grant cut short by a stop keeps its debt, through the checkpoint; the next grant is numbered anew.
-    second = progress.next_warmup_grant()
-    progress.warmup_granted(second, 4)
-    progress.count_batch(True, second)
-    resumed = Progress.from_state(progress.state_dict())
-    assert (resumed.warmup_grant, resumed.warmup_owed, resumed.warmup_lost) == (2, 3, 1) and second == 2
-    assert resumed.count_batch(False, second - 1) == 0 and resumed.warmup_owed == 3  # an older grant's batch
-    # A checkpoint from before grants were numbered resumes with none.
-    old = {k: v for k, v in progress.state_dict().items() if k not in ("warmup_grant", "warmup_lost")}
-    assert Progress.from_state(old).next_warmup_grant() == 1
+    second = ledger.next_grant()
+    ledger.granted(second, 4)
+    ledger.count_batch(True, second)
+    resumed = WarmupLedger.from_checkpoint({"warmup": ledger.state_dict()})
+    assert (resumed.grant, resumed.owed, resumed.lost) == (2, 3, 1) and second == 2
+    assert resumed.count_batch(False, second - 1) == 0 and resumed.owed == 3  # an older grant's batch
+
+
+TODAYS_PROGRESS = {
+    "phase": SPARSE, "epoch": 12, "updates": 4800, "episodes": 130, "prefill_episodes": 2, "env_steps": 6500,
+    "weights_version": 250, "switched": True, "resets": 1, "switch_updates": 3900, "wall_time_s": 321.5,
+    "last_test_success": 0.4, "success_history": [0.0, 0.1], "distance_history": [0.2, 0.1], "segment_start": 10,
+    "warmup_updates": 700, "warmup_owed": 300, "warmup_grant": 1, "warmup_lost": 2, "fired": "",
+    "moved_at_epoch": 0, "reached_at_epoch": 14,
+}  # fmt: skip
+"""`Progress.state_dict()` as the learner wrote it before the warm-up ledger had a state of its own."""
+
+
+def test_a_checkpoint_from_before_the_ledger_resumes_with_its_warmup_debt(tmp_path: Path) -> None:
+    """A run checkpointed in the middle of a warm-up by the learner of before the split resumes
+    with the rest owed, its grant's number and its losses, and every other counter as it was."""
+    cfg = LearnerConfig(env="FetchReach-v4", hidden_sizes=(16, 16), out_dir=tmp_path)
+    spec = env_spec(cfg.env)
+    td3 = TD3(spec.obs_dim, spec.goal_dim, spec.act_dim, cfg.hidden_sizes, TD3Params.of(cfg))
+    state = {
+        "td3": td3.state_dict(),
+        "obs_norm": Normalizer(spec.obs_dim).state_dict(),
+        "goal_norm": Normalizer(spec.goal_dim).state_dict(),
+        "progress": dict(TODAYS_PROGRESS),
+        "rng": checkpoint.rng_state(),
+    }
+    progress, ledger, *_ = startup.build(cfg, spec, method("d2sr"), ReplayStats(), state)
+    assert ledger == WarmupLedger(updates=700, owed=300, grant=1, lost=2)
+    kept = {k: v for k, v in TODAYS_PROGRESS.items() if not k.startswith("warmup_")}
+    assert progress.state_dict() == kept
+    # Written again, it keeps its ledger apart; a checkpoint from before grants were numbered has none.
+    assert WarmupLedger.from_checkpoint({"progress": progress.state_dict(), "warmup": ledger.state_dict()}) == ledger
+    older = {k: v for k, v in TODAYS_PROGRESS.items() if k not in ("warmup_grant", "warmup_lost")}
+    assert WarmupLedger.from_checkpoint({"progress": older}) == WarmupLedger(updates=700, owed=300)
+    assert Progress.from_state(older).state_dict() == kept
+
+
+class FakeWarmupReplay:
+    def __init__(self, *answers: bool) -> None:
+        self.answers = list(answers)
+        self.asked: list[tuple[int, int]] = []
+
+    def request_warmup(self, updates: int, grant: int) -> ReplayStats:
+        self.asked.append((updates, grant))
+        if not self.answers.pop(0):
+            raise TransportError("no answer on d2sr/x/replay/warmup")
+        return ReplayStats()
+
+
+def test_warmups_ask_for_the_rest_of_a_cut_short_grant_and_owe_nothing_when_refused() -> None:
+    replay = FakeWarmupReplay(True, True, False)
+    warmups = Warmups(5, WarmupLedger(), replay.request_warmup)
+    assert warmups.after_reset() == ", warm-up of 5 updates" and warmups.ledger.owed == 5
+    for _ in range(2):
+        warmups.count_batch(True, 1)
+    assert warmups.status() == "; warm-up: 3 updates owed"
+    warmups.resume("the restart")  # a fresh replay: the rest, under a grant of its own
+    assert replay.asked == [(5, 1), (3, 2)] and (warmups.ledger.grant, warmups.ledger.owed) == (2, 3)
+    assert warmups.after_reset() == ", warm-up not granted" and warmups.ledger.owed == 0
+    assert replay.asked[-1] == (5, 3) and warmups.ledger.grant == 2  # a grant refused is not numbered
+    warmups.resume("the replay's restart")  # nothing owed: nothing asked
+    assert len(replay.asked) == 3 and warmups.status() == ""
+    assert Warmups(0, WarmupLedger(), replay.request_warmup).after_reset() == ""  # no warm-up set: none asked
 
 
 def test_epochs_count_from_after_the_replays_prefill() -> None:

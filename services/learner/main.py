@@ -20,7 +20,7 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
     """Train until `cfg.epochs` epochs are done (0) or `stop` is set / SIGTERM (checkpoint, 0)."""
     import torch  # here, not at import: `d2sr-learner --help` answers without it
 
-    from d2sr.learner.learner import EXIT_TRANSPORT, Learner
+    from d2sr.learner.learner import EXIT_TRANSPORT, run
 
     if stop is None:  # a caller's own `stop` keeps its signals to itself
         stop = threading.Event()
@@ -44,7 +44,7 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
         log.error("%s", err)
         return EXIT_TRANSPORT
     try:
-        return Learner(cfg, session, stop).run()
+        return run(cfg, session, stop)
     finally:
         session.close()
 

@@ -1,4 +1,5 @@
-"""The learner's counters, and how the replay's running totals become them."""
+"""The learner's counters, and how the replay's running totals become them (the warm-up's
+are in its ledger, `warmup.py`)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from d2sr.core.trigger import SamplesKind
+from d2sr.learner.warmup import PROGRESS_KEYS
 from d2sr.v1.replay_pb2 import PhaseQuality
 
 log = logging.getLogger(__name__)
@@ -71,15 +73,6 @@ class Progress:
     """Mean final distance of every epoch."""
     segment_start: int = 0
     """Epochs finished when the current segment began (the start, the switch or the last reset)."""
-    warmup_updates: int = 0
-    """Updates of warm-ups after resets (counted in `updates` too)."""
-    warmup_owed: int = 0
-    """Warm-up updates granted after the last reset whose batches have not come yet: asked for
-    again should the learner resume, or the replay restart, before they do."""
-    warmup_grant: int = 0
-    """The number of the last warm-up grant asked for (each a fresh one: 1, 2, ...)."""
-    warmup_lost: int = 0
-    """Warm-up batches the replay served but this learner never received (over the run)."""
     fired: str = ""
     """What switched or reset since the last epoch's row, for the next row's `trigger` column
     (checkpointed: a switch between two epoch ends, an operator's or a branch's, is not lost)."""
@@ -156,34 +149,6 @@ class Progress:
         self.moved_at_epoch, self.reached_at_epoch = moved, reached
         return row
 
-    def next_warmup_grant(self) -> int:
-        """The number the next warm-up grant goes by."""
-        return self.warmup_grant + 1
-
-    def warmup_granted(self, grant: int, updates: int) -> None:
-        """The replay acknowledged grant `grant` of `updates`: all of them owed until they come."""
-        self.warmup_grant, self.warmup_owed = grant, updates
-
-    def count_batch(self, warmup: bool, grant: int) -> int:
-        """Count a batch trained on: a warm-up one pays one owed update. A batch at the ratio
-        (not a warm-up one) from the replay that holds this learner's last grant means that grant
-        is spent, so what is still owed was served and lost on the way (a reply past its time-out,
-        a batch dropped as malformed): the debt ends there, else a resume much later would pause
-        the actors for it. A warm-up batch of that grant that still comes (replies can overtake
-        each other) was not lost after all. Returns the warm-up batches found lost (0 mostly)."""
-        if warmup:
-            self.warmup_updates += 1
-            if self.warmup_owed > 0:
-                self.warmup_owed -= 1
-            elif grant == self.warmup_grant and self.warmup_lost > 0:
-                self.warmup_lost -= 1
-            return 0
-        if self.warmup_owed == 0 or grant != self.warmup_grant:
-            return 0  # no debt, or a replay without this grant (restarted; the learner asks again)
-        lost, self.warmup_owed = self.warmup_owed, 0
-        self.warmup_lost += lost
-        return lost
-
     def record(self, what: str) -> None:
         """Note a switch or reset for the next epoch's `trigger` column."""
         self.fired = f"{self.fired}; {what}" if self.fired else what
@@ -198,4 +163,6 @@ class Progress:
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> Progress:
-        return cls(**state)
+        """The counters of a checkpoint's `progress`; the warm-up keys that older checkpoints kept
+        there are the ledger's (`WarmupLedger.from_checkpoint` reads them)."""
+        return cls(**{k: v for k, v in state.items() if k not in PROGRESS_KEYS})

@@ -1,43 +1,138 @@
 """The learner's start-up: the state it starts from (nothing, its own checkpoint with
---resume, a prefix's with --branch-from), and the handshake with the replay (wait for it,
-check it rewards as this learner expects, agree on the reward phase).
-
-`set_phase` is also how the switch and the re-assert after a replay restart tell the
-replay its phase.
+--resume, a prefix's with --branch-from), the handshake with the replay (wait for it, refuse a
+second learner, check it rewards as this learner expects, agree on the reward phase), and the
+parts built from them (`start`, whose `Start` the learner is wired from).
 """
 
 from __future__ import annotations
 
 import logging
-import math
+import random
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import torch
 import zenoh
 
-from d2sr.core import codec
 from d2sr.core import run_dir as run_files
 from d2sr.core.config import LearnerConfig
+from d2sr.core.envs import EnvSpec, env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.methods import SPARSE, Method, method, phase_name
 from d2sr.core.normalizer import Normalizer
-from d2sr.core.transport import TransportError, query_one
+from d2sr.core.transport import Rivals
 from d2sr.learner import checkpoint
 from d2sr.learner.progress import Progress
+from d2sr.learner.replay_client import ReplayClient
 from d2sr.learner.switch import SetPhaseFn
-from d2sr.learner.td3 import TD3
-from d2sr.v1.replay_pb2 import ReplayStats, SetPhase, Warmup
+from d2sr.learner.td3 import TD3, TD3Params
+from d2sr.learner.warmup import WarmupLedger
+from d2sr.v1.replay_pb2 import ReplayStats
 
 log = logging.getLogger("d2sr.learner")
-
-SET_PHASE_TIMEOUT_S = 5.0
-SET_PHASE_ATTEMPTS = 3
 
 
 class RefusalError(Exception):
     """A start-up check failed; the message says why (exit 2)."""
+
+
+# --- the start-up as a whole ---------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Start:
+    """What training starts from: the checkpoint's state (None: fresh) and whether it is a
+    prefix's, the replay's stats, the parts built from them, and the phase epoch from which the
+    replay's batches are valid."""
+
+    started: float
+    """The monotonic time the start-up began: the session's wall time counts the wait for a replay too."""
+    state: dict[str, Any] | None
+    branch: bool
+    stats: ReplayStats
+    progress: Progress
+    warmup: WarmupLedger
+    td3: TD3
+    obs_norm: Normalizer
+    goal_norm: Normalizer
+    min_phase_epoch: int
+
+
+def start(cfg: LearnerConfig, session: zenoh.Session, replay: ReplayClient, stop: threading.Event) -> Start | None:
+    """The start-up, in order (None if stopped while waiting for a replay); then the run directory
+    is made ready. RefusalError, CheckpointError, or TransportError when the replay does not
+    acknowledge the run's phase."""
+    started = time.monotonic()
+    run_method = method(cfg.method)
+    if cfg.reset_warmup_updates and not run_method.reset:
+        # Not refused: a --sweep over it reaches every variant of an experiment, Sparse's too.
+        log.warning(
+            "reset_warmup_updates %d has no effect: method %s never resets its networks",
+            cfg.reset_warmup_updates,
+            cfg.method,
+        )
+    rivals = Rivals(session, Keys(cfg.run), "learner")
+    try:
+        state, branch = initial_state(cfg)
+        stats = replay.wait_for_stats(stop)
+        if stats is None:
+            return None
+        # Before anything that touches the replay or the run directory: one learner a run.
+        if others := rivals.wait(stop=stop):
+            raise RefusalError(rivals.refusal(cfg.run, others))
+        check_replay(cfg, stats)
+        progress, warmup, td3, obs_norm, goal_norm = build(cfg, env_spec(cfg.env), run_method, stats, state)
+        min_epoch = agree_on_phase(cfg, stats, progress, run_method, replay.set_phase)
+    finally:
+        rivals.close()
+    begun = Start(started, state, branch, stats, progress, warmup, td3, obs_norm, goal_norm, min_epoch)
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if leftovers := checkpoint.remove_leftovers(run_dir):
+        log.info("removed %s, left by a checkpoint write cut short", ", ".join(p.name for p in leftovers))
+    if branch:
+        record_branch(cfg, begun)
+    return begun
+
+
+def build(
+    cfg: LearnerConfig, spec: EnvSpec, run_method: Method, stats: ReplayStats, state: dict[str, Any] | None
+) -> tuple[Progress, WarmupLedger, TD3, Normalizer, Normalizer]:
+    """Counters, warm-up ledger, networks and normalisers: fresh from the seed, or as `state` holds
+    them; the counters count from the replay's current totals."""
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    random.seed(cfg.seed)
+    progress = Progress.from_state(state["progress"]) if state else Progress(phase=run_method.initial_phase)
+    warmup = WarmupLedger.from_checkpoint(state) if state else WarmupLedger()
+    td3 = TD3(spec.obs_dim, spec.goal_dim, spec.act_dim, cfg.hidden_sizes, TD3Params.of(cfg), torch.device(cfg.device))
+    obs_norm = Normalizer(spec.obs_dim, cfg.norm_eps, cfg.norm_clip)
+    goal_norm = Normalizer(spec.goal_dim, cfg.norm_eps, cfg.norm_clip)
+    if state:
+        td3.load_state_dict(state["td3"])
+        obs_norm.load_state_dict(state["obs_norm"])
+        goal_norm.load_state_dict(state["goal_norm"])
+        checkpoint.set_rng_state(state["rng"])
+    # Versions published after the last checkpoint (a kill -9), or by an earlier learner of
+    # this run directory that actors still remember, stay below the ones published now.
+    progress.weights_version = max(progress.weights_version, checkpoint.read_version(Path(cfg.run_dir)))
+    progress.rebase(stats.inserted_episodes, stats.inserted_transitions)
+    progress.observe_quality(stats.quality)
+    if not state and (
+        prefill := progress.start_prefill(int(stats.min_size_to_sample), int(stats.transitions), spec.episode_steps)
+    ):
+        log.info(
+            "prefill: the replay's first %d episodes fill it to its minimum size (%d transitions) and are "
+            "owed no updates; epoch 1 counts %d episodes after them",
+            prefill,
+            stats.min_size_to_sample,
+            cfg.episodes_per_epoch,
+        )
+    return progress, warmup, td3, obs_norm, goal_norm
 
 
 # --- the state to start from ---------------------------------------------------------------
@@ -84,19 +179,18 @@ def check_checkpoint(cfg: LearnerConfig, state: dict[str, Any], path: Path, *, b
             )
 
 
-def record_branch(
-    cfg: LearnerConfig, stats: ReplayStats, progress: Progress, td3: TD3, obs_norm: Normalizer, goal_norm: Normalizer
-) -> None:
+def record_branch(cfg: LearnerConfig, begun: Start) -> None:
     """branch.json: what this branch started from, so branches of one prefix can be compared."""
+    norms = {"obs": begun.obs_norm.state_dict(), "goal": begun.goal_norm.state_dict()}
     record = {
         "branch_from": str(cfg.branch_from),
-        "epoch": progress.epoch,
-        "env_steps": progress.env_steps,
-        "updates": progress.updates,
-        "replay_episodes": int(stats.episodes),
-        "replay_transitions": int(stats.transitions),
-        "weights_sha256": checkpoint.fingerprint(td3.state_dict()),
-        "normalizer_sha256": checkpoint.fingerprint({"obs": obs_norm.state_dict(), "goal": goal_norm.state_dict()}),
+        "epoch": begun.progress.epoch,
+        "env_steps": begun.progress.env_steps,
+        "updates": begun.progress.updates,
+        "replay_episodes": int(begun.stats.episodes),
+        "replay_transitions": int(begun.stats.transitions),
+        "weights_sha256": checkpoint.fingerprint(begun.td3.state_dict()),
+        "normalizer_sha256": checkpoint.fingerprint(norms),
     }
     run_files.write_json(Path(cfg.run_dir) / run_files.BRANCH_FILE, record)
     log.info(
@@ -111,21 +205,6 @@ def record_branch(
 # --- the handshake with the replay ---------------------------------------------------------
 
 
-def wait_for_replay(session: zenoh.Session, cfg: LearnerConfig, stop: threading.Event) -> ReplayStats | None:
-    """The replay's stats, retrying (and saying so) until a replay answers or we are stopped."""
-    key = Keys(cfg.run).replay_stats
-    last_log = -math.inf
-    while not stop.is_set():
-        try:
-            return codec.parse(ReplayStats, query_one(session, key, timeout_s=2.0))
-        except (TransportError, codec.CodecError) as err:
-            if time.monotonic() - last_log >= 10.0:
-                log.info("waiting for a replay on run %r (%s)", cfg.run, err)
-                last_log = time.monotonic()
-            stop.wait(0.5)
-    return None
-
-
 def check_replay(cfg: LearnerConfig, stats: ReplayStats) -> None:
     """Refuse to train against a replay that rewards transitions differently."""
     if stats.method != cfg.method or stats.dense_reward != cfg.dense_reward:
@@ -138,32 +217,6 @@ def check_replay(cfg: LearnerConfig, stats: ReplayStats) -> None:
         raise RefusalError(
             f"the replay of run {cfg.run!r} stores {stats.env_id} episodes, this learner trains {cfg.env}"
         )
-
-
-def set_phase(session: zenoh.Session, key: str, phase: int, recompute: bool) -> ReplayStats:
-    """SetPhase to the replay and its acknowledgement, retried; TransportError if it never comes."""
-    payload = SetPhase(phase=phase, recompute=recompute).SerializeToString()  # type: ignore[arg-type]
-    return _acknowledged(session, key, payload, f"SetPhase({phase_name(phase)})", SET_PHASE_ATTEMPTS)
-
-
-def request_warmup(session: zenoh.Session, key: str, updates: int, grant: int) -> ReplayStats:
-    """Warmup(updates, grant) to the replay and its acknowledgement; TransportError if it never
-    comes (a warm-up is not retried: one given late would pause actors in the middle of the phase)."""
-    payload = Warmup(updates=updates, grant=grant).SerializeToString()
-    return _acknowledged(session, key, payload, f"Warmup({updates}, grant {grant})", 1)
-
-
-def _acknowledged(session: zenoh.Session, key: str, payload: bytes, what: str, attempts: int) -> ReplayStats:
-    """A request to the replay and its ReplayStats acknowledgement, tried `attempts` times;
-    TransportError if none comes."""
-    last: Exception | None = None
-    for attempt in range(1, attempts + 1):
-        try:
-            return codec.parse(ReplayStats, query_one(session, key, payload, SET_PHASE_TIMEOUT_S))
-        except (TransportError, codec.CodecError) as err:
-            last = err
-            log.warning("%s attempt %d/%d failed: %s", what, attempt, attempts, err)
-    raise TransportError(str(last))
 
 
 def agree_on_phase(

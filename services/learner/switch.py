@@ -1,6 +1,8 @@
-"""The D2SR switch, the paper's core, in one place.
+"""The D2SR switch, the paper's core, in one place: when it happens and when the networks
+reset again (`Schedule`), and what the switch does (`switch_to_sparse`) and the reset
+(`reset_networks`, the switch's and each repeated one's).
 
-At the switch (automatic at `switch_epoch`, or an operator's `switch` command), in order:
+At the switch (when a trigger says so, or on an operator's `switch` command), in order:
   1. the replay's reward phase becomes sparse (SetPhase; with `recompute` every stored
      transition is rewarded sparsely, else old episodes keep their dense reward), and the
      learner waits for the replay's acknowledgement;
@@ -21,11 +23,15 @@ It runs on the training thread, between two updates, so it never races an update
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Literal
 
-from d2sr.core.methods import SPARSE, Method, phase_name
+from d2sr.core.config import LearnerConfig
+from d2sr.core.methods import DENSE, SPARSE, Method, phase_name
 from d2sr.core.transport import TransportError
+from d2sr.core.trigger import PlateauRule, SamplesRule, reset_reason, switch_reason
 from d2sr.learner.feeder import Feeder
 from d2sr.learner.progress import Progress
 from d2sr.learner.td3 import TD3
@@ -35,6 +41,8 @@ log = logging.getLogger(__name__)
 
 SetPhaseFn = Callable[[int, bool], ReplayStats]
 """(phase, recompute) -> the replay's acknowledgement; raises TransportError if none comes."""
+AUTO_SWITCH_RETRY_S = 5.0
+"""An automatic switch the replay did not acknowledge is tried again after this long."""
 
 
 @dataclass(frozen=True)
@@ -89,12 +97,7 @@ def switch_to_sparse(
 
     # 4. The reset: fresh networks and optimizers; buffer and normalisers stay. The warm-up is
     #    asked for before the new weights go out, so actors pause before they collect with them.
-    warmed = ""
-    if method.reset:
-        td3.reset()
-        progress.resets += 1
-        if warm_up is not None:
-            warmed = warm_up()
+    warmed = reset_networks(progress, td3, warm_up) if method.reset else ""
 
     progress.phase = SPARSE
     progress.switched = True
@@ -110,3 +113,86 @@ def switch_to_sparse(
     )
     log.info("%s", message)
     return SwitchResult(True, message, reset_done=method.reset)
+
+
+def reset_networks(progress: Progress, td3: TD3, warm_up: Callable[[], str] | None = None) -> str:
+    """The reset, the switch's and each repeated one alike: fresh networks and optimizers (the
+    buffer, the normalisers and the rewards stay), a new segment for the triggers, then the
+    warm-up asked for; what the warm-up did, for the log line ("" without one)."""
+    td3.reset()
+    progress.resets += 1
+    progress.segment_start = progress.epoch
+    return warm_up() if warm_up is not None else ""
+
+
+@dataclass(frozen=True)
+class Due:
+    """What a trigger says the run does now, and why."""
+
+    action: Literal["switch", "reset"]
+    reason: str
+
+
+class Schedule:
+    """When the run switches and when it resets again (docs/design.md §2, "When" and "Repeated
+    resets"): the rules of `d2sr.core.trigger` judged on the run's counters, at each epoch's end
+    and, for a switch due between two of them, retried at most every `AUTO_SWITCH_RETRY_S`.
+    Pure but for the clock it is given."""
+
+    def __init__(self, cfg: LearnerConfig, run_method: Method) -> None:
+        self.method = run_method
+        self.trigger = cfg.switch_trigger
+        self.min_switch_epoch = cfg.min_switch_epoch
+        self.switch_epoch = cfg.switch_epoch
+        self.max_resets = cfg.resets
+        self.plateau = PlateauRule(cfg.plateau_delta, cfg.plateau_epochs, cfg.plateau_indicator, cfg.plateau_smooth)
+        self.reset_plateau = replace(self.plateau, epochs=cfg.reset_plateau_epochs or cfg.plateau_epochs)
+        self.samples = SamplesRule(cfg.switch_samples, cfg.switch_samples_kind)
+        self._samples_at_epoch_end: int | None = None
+        """The samples trigger's count at the last epoch's end: it is judged there, as the others are."""
+        self._last_switch_try = -math.inf
+
+    def at_epoch_end(self, progress: Progress, now: float) -> Due | None:
+        """What fires as epoch `progress.epoch` ends: the switch if a trigger says so, else a repeated
+        reset if the sparse phase plateaued, else nothing. `now`: the monotonic clock, from which a
+        switch the replay does not acknowledge is retried (`switch_retry`)."""
+        self._samples_at_epoch_end = progress.quality.count(self.samples.kind, DENSE)
+        reason = self._switch_due(progress)
+        if reason is not None:
+            self._last_switch_try = now
+            return Due("switch", reason)
+        if not (progress.switched and self.method.reset):
+            return None
+        reason = reset_reason(
+            self._indicator(progress), self.reset_plateau, resets=progress.resets, max_resets=self.max_resets
+        )
+        return None if reason is None else Due("reset", reason)
+
+    def switch_retry(self, progress: Progress, now: float) -> str | None:
+        """Why to switch between two epoch ends (a branch starting at its switch epoch, or a switch
+        the replay did not acknowledge, retried), at most once every `AUTO_SWITCH_RETRY_S`; or None."""
+        reason = self._switch_due(progress)
+        if reason is None or now - self._last_switch_try < AUTO_SWITCH_RETRY_S:
+            return None
+        self._last_switch_try = now
+        return reason
+
+    def _switch_due(self, progress: Progress) -> str | None:
+        """Why the run should switch now (the trigger's reason), or None."""
+        if not self.method.switches or progress.switched:
+            return None
+        return switch_reason(
+            self.trigger,
+            progress.epoch,
+            self._indicator(progress),
+            self.plateau,
+            min_epoch=self.min_switch_epoch,
+            switch_epoch=self.switch_epoch,
+            samples=self.samples,
+            stored=self._samples_at_epoch_end,
+        )
+
+    def _indicator(self, progress: Progress) -> list[float]:
+        """The plateau indicator of every epoch of the current segment."""
+        history = progress.success_history if self.plateau.indicator == "success" else progress.distance_history
+        return history[progress.segment_start :]

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-__version__ = "0.1.0"
+from d2sr.core.version import __version__
 
 __all__ = ["PolicyError", "TrainedPolicy", "__version__", "evaluate", "load_policy"]
 

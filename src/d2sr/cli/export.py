@@ -25,11 +25,11 @@ from typing import TYPE_CHECKING, Annotated, Literal
 import numpy as np
 import tyro
 
-from d2sr import __version__
 from d2sr.core import atomic_file
 from d2sr.core.config import ConfigError, parse_command
 from d2sr.core.envs import ENVS, EnvSpec
 from d2sr.core.logs import one_line
+from d2sr.core.version import __version__
 
 if TYPE_CHECKING:
     from d2sr.core.shipped_policy import ShippedPolicy

@@ -14,8 +14,8 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-import d2sr
 from d2sr.core import devices
+from d2sr.core.version import __version__
 
 PACKAGES = ("torch", "mujoco", "gymnasium-robotics", "gymnasium", "eclipse-zenoh", "numpy")
 """Whose versions decide what a run computes."""
@@ -41,7 +41,7 @@ def _git(checkout: Path, *args: str) -> str | None:
 
 def source_checkout() -> Path | None:
     """The git checkout d2sr runs from (an editable install), or None (an installed wheel)."""
-    package = Path(d2sr.__file__).resolve().parent  # <checkout>/src/d2sr
+    package = Path(__file__).resolve().parents[1]  # <checkout>/src/d2sr
     top = _git(package, "rev-parse", "--show-toplevel")
     if top is None or not (Path(top) / "pyproject.toml").is_file() or package.parents[1] != Path(top).resolve():
         return None
@@ -55,7 +55,7 @@ def code() -> dict[str, Any]:
     commit = _git(checkout, "rev-parse", "HEAD") if checkout else None
     status = _git(checkout, "status", "--porcelain", "--untracked-files=no") if checkout else None
     return {
-        "d2sr": d2sr.__version__,
+        "d2sr": __version__,
         "git_commit": commit,
         "git_dirty": None if status is None else bool(status),
     }

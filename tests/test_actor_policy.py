@@ -12,11 +12,11 @@ from support import CENTRE, expert_action, expert_weights, normalizer_state
 
 from d2sr.actor.policy import Exploration, Policy, WeightsError, explore, load_weights
 from d2sr.actor.supervisor import FIRST_BACKOFF_S, STABLE_S, next_backoff
-from d2sr.actor.worker import collect_episode
 from d2sr.core import codec
 from d2sr.core.envs import env_spec, make_env
 from d2sr.core.methods import DENSE
 from d2sr.core.networks import Actor
+from d2sr.core.rollout import collect_episode
 from d2sr.v1.learner_pb2 import PolicyWeights
 from d2sr.v1.tensor_pb2 import RewardPhase
 

@@ -18,6 +18,7 @@ import time
 from dataclasses import dataclass, field
 from multiprocessing.context import ForkServerProcess
 
+from d2sr.actor import EXIT_NO_SESSION
 from d2sr.core.config import ActorConfig
 
 log = logging.getLogger("d2sr.actor.supervisor")
@@ -25,9 +26,6 @@ log = logging.getLogger("d2sr.actor.supervisor")
 PRELOAD = ["numpy", "torch", "mujoco", "gymnasium", "d2sr.core.envs", "gymnasium_robotics", "d2sr.core.networks"]
 """Imported once by the forkserver; never zenoh (nor anything that imports it). d2sr.core.envs
 comes before gymnasium_robotics: it drops the Adroit notice that import would print in the log."""
-
-EXIT_NO_SESSION = 3
-"""Exit code of a worker that could not open its Zenoh session (the supervisor may give up)."""
 
 FIRST_BACKOFF_S = 0.5
 STABLE_S = 30.0

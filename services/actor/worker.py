@@ -16,21 +16,19 @@ import queue
 import threading
 import time
 from collections import Counter, deque
-from collections.abc import Callable
-from dataclasses import dataclass
 
-import gymnasium as gym
 import numpy as np
 import torch
 import zenoh
 
+from d2sr.actor import EXIT_NO_SESSION
 from d2sr.actor.policy import Exploration, Policy, WeightsError
-from d2sr.actor.supervisor import EXIT_NO_SESSION
 from d2sr.core import codec
 from d2sr.core.config import ActorConfig
-from d2sr.core.envs import EnvSpec, env_spec, make_env
+from d2sr.core.envs import env_spec, make_env
 from d2sr.core.keys import Keys
 from d2sr.core.logs import RateLimitedLog, setup_logging
+from d2sr.core.rollout import EpisodeArrays, collect_episode
 from d2sr.core.seeding import Purpose, stream
 from d2sr.core.shutdown import stop_on_signals, stop_with_parent
 from d2sr.core.transport import TransportError, fetch_latest, open_session, reliable_publisher, subscribe
@@ -50,28 +48,6 @@ IDLE_S = 0.05
 """Poll period while paused."""
 
 
-@dataclass
-class EpisodeArrays:
-    """One finished episode of T steps, as published."""
-
-    observation: np.ndarray  # [T+1, obs_dim]
-    achieved_goal: np.ndarray  # [T+1, goal_dim]
-    desired_goal: np.ndarray  # [T, goal_dim]
-    action: np.ndarray  # [T, act_dim]
-    is_success: np.ndarray  # [T]
-    seed: int
-
-    @property
-    def final_distance(self) -> float:
-        """||achieved goal - desired goal|| at the last step."""
-        return float(np.linalg.norm(self.achieved_goal[-1] - self.desired_goal[-1]))
-
-    @property
-    def success(self) -> bool:
-        """The paper's success: is_success at the episode's last step."""
-        return bool(self.is_success[-1] > 0.5)
-
-
 def worker_streams(
     cfg: ActorConfig, slot: int, restarts: int
 ) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
@@ -84,52 +60,6 @@ def worker_streams(
     )
     exploration, train_seeds, eval_seeds = (np.random.default_rng(s) for s in entropy.spawn(3))
     return exploration, train_seeds, eval_seeds
-
-
-def _noisy(x: np.ndarray, scale: float, rng: np.random.Generator) -> np.ndarray:
-    if scale <= 0.0:
-        return x.astype(np.float32)
-    return (x + rng.uniform(-scale, scale, x.shape)).astype(np.float32)
-
-
-def collect_episode(
-    env: gym.Env,
-    spec: EnvSpec,
-    act: Callable[[np.ndarray, np.ndarray], np.ndarray],
-    *,
-    seed: int,
-    obs_noise: float = 0.0,
-    rng: np.random.Generator | None = None,
-    should_stop: Callable[[], bool] | None = None,
-) -> EpisodeArrays | None:
-    """Run one episode of spec.episode_steps steps from `env.reset(seed=seed)`.
-
-    `act(observation, desired_goal)` gives the action. With obs_noise > 0, uniform noise in
-    [-obs_noise, obs_noise] is added to observation and achieved goal (the paper's noise
-    experiment): the policy sees the noisy values and they are what is recorded. Returns None
-    if `should_stop()` turns true midway: the partial episode is dropped.
-    """
-    rng = rng if rng is not None else np.random.default_rng(seed)
-    steps = spec.episode_steps
-    obs = np.empty((steps + 1, spec.obs_dim), np.float32)
-    achieved = np.empty((steps + 1, spec.goal_dim), np.float32)
-    desired = np.empty((steps, spec.goal_dim), np.float32)
-    actions = np.empty((steps, spec.act_dim), np.float32)
-    success = np.empty(steps, np.float32)
-    o, _ = env.reset(seed=seed)
-    obs[0] = _noisy(o["observation"], obs_noise, rng)
-    achieved[0] = _noisy(o["achieved_goal"], obs_noise, rng)
-    for t in range(steps):
-        if should_stop is not None and should_stop():
-            return None
-        desired[t] = o["desired_goal"]
-        a = np.clip(np.asarray(act(obs[t], desired[t]), np.float32), -1.0, 1.0)
-        actions[t] = a
-        o, _, _, _, info = env.step(a)
-        obs[t + 1] = _noisy(o["observation"], obs_noise, rng)
-        achieved[t + 1] = _noisy(o["achieved_goal"], obs_noise, rng)
-        success[t] = float(info["is_success"])
-    return EpisodeArrays(obs, achieved, desired, actions, success, seed)
 
 
 def episode_message(

@@ -473,7 +473,7 @@ def write_video(path: Path, frames: list[np.ndarray]) -> None:
 
 def evaluate_policy(cfg: EvaluateConfig, loaded: Loaded, env: gym.Env) -> dict[str, Any]:
     """Run the episodes; the result as the JSON object written to evaluation.json."""
-    from d2sr.actor.worker import collect_episode
+    from d2sr.core.rollout import collect_episode
 
     video_episodes = min(cfg.video_episodes, cfg.episodes) if cfg.video is not None else 0
     successes, distances = 0, []

@@ -660,7 +660,7 @@ def test_td3_state_dict_roundtrip_and_atomic_checkpoint(tmp_path: Path) -> None:
     for _ in range(3):
         td3.update(tiny_batch(8))
     path = checkpoint.path_in(tmp_path)
-    checkpoint.save(path, {"td3": td3.state_dict(), "rng": checkpoint.rng_state()})
+    checkpoint.save(path, {"td3": td3.state_dict(), "rng": checkpoint.rng_state("cpu")})
     assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]  # no temporary file left
     other = make_td3()
     other.reset()
@@ -673,15 +673,15 @@ def test_td3_state_dict_roundtrip_and_atomic_checkpoint(tmp_path: Path) -> None:
         and other.critic_opt.state_dict()["state"].keys() == td3.critic_opt.state_dict()["state"].keys()
     )
     # The RNG states come back: the same draws follow.
-    checkpoint.set_rng_state(state["rng"])
+    checkpoint.set_rng_state(state["rng"], "cpu")
     first = torch.rand(3)
-    checkpoint.set_rng_state(state["rng"])
+    checkpoint.set_rng_state(state["rng"], "cpu")
     assert torch.equal(first, torch.rand(3))
 
 
 def test_a_checkpoint_write_cut_short_leaves_a_file_the_next_learner_removes(tmp_path: Path) -> None:
     path = checkpoint.path_in(tmp_path)
-    checkpoint.save(path, {"rng": checkpoint.rng_state()})
+    checkpoint.save(path, {"rng": checkpoint.rng_state("cpu")})
     killed = atomic_file.temporary_path(path, 4194305)  # a learner killed between open and rename
     killed.write_bytes(b"half a checkpoint")
     mine = atomic_file.temporary_path(path)  # this process's own write in progress
@@ -846,7 +846,7 @@ def test_a_checkpoint_from_before_the_ledger_resumes_with_its_warmup_debt(tmp_pa
         "obs_norm": Normalizer(spec.obs_dim).state_dict(),
         "goal_norm": Normalizer(spec.goal_dim).state_dict(),
         "progress": dict(TODAYS_PROGRESS),
-        "rng": checkpoint.rng_state(),
+        "rng": checkpoint.rng_state("cpu"),
     }
     progress, ledger, *_ = startup.build(cfg, spec, method("d2sr"), ReplayStats(), state)
     assert ledger == WarmupLedger(updates=700, owed=300, grant=1, lost=2)

@@ -255,7 +255,7 @@ def learner_state(agent: Agent, meta: dict[str, Any]) -> dict[str, Any]:
         "td3": agent.td3.state_dict(),
         "obs_norm": agent.obs_norm.state_dict(),
         "goal_norm": agent.goal_norm.state_dict(),
-        "rng": checkpoint.rng_state(),
+        "rng": checkpoint.rng_state(agent.device),
         "gpu_check": meta,
     }
 
@@ -270,7 +270,7 @@ def load_agent(
     agent.td3.load_state_dict(state["td3"])
     agent.obs_norm.load_state_dict(state["obs_norm"])
     agent.goal_norm.load_state_dict(state["goal_norm"])
-    checkpoint.set_rng_state(state["rng"])
+    checkpoint.set_rng_state(state["rng"], agent.device)
     return agent
 
 

@@ -268,7 +268,7 @@ class Learner:
                 "goal_norm": self.goal_norm.state_dict(),
                 "progress": progress,
                 "warmup": self.warmups.ledger.state_dict(),
-                "rng": checkpoint.rng_state(),
+                "rng": checkpoint.rng_state(self.td3.device),
             },
         )
 

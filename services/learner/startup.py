@@ -116,7 +116,7 @@ def build(
         td3.load_state_dict(state["td3"])
         obs_norm.load_state_dict(state["obs_norm"])
         goal_norm.load_state_dict(state["goal_norm"])
-        checkpoint.set_rng_state(state["rng"])
+        checkpoint.set_rng_state(state["rng"], td3.device, trained_on=state.get("config", {}).get("device"))
     # Versions published after the last checkpoint (a kill -9), or by an earlier learner of
     # this run directory that actors still remember, stay below the ones published now.
     progress.weights_version = max(progress.weights_version, checkpoint.read_version(Path(cfg.run_dir)))

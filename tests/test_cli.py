@@ -53,8 +53,8 @@ def test_every_command_answers_help_before_loading_torch_or_mujoco(call: tuple[s
 def test_unknown_command_and_bad_arguments_fail_before_anything_starts(tmp_path: Path) -> None:
     result = run(str(BIN / "d2sr"), "trian")
     assert result.returncode == 2 and "unknown command 'trian'" in result.stderr
-    result = run(str(BIN / "d2sr"), "train", "--env", "FetchSlide-v4", "--runs-dir", str(tmp_path / "runs"))
-    assert result.returncode == 2 and "FetchSlide-v4" in result.stderr
+    result = run(str(BIN / "d2sr"), "train", "--env", "FetchStack-v4", "--runs-dir", str(tmp_path / "runs"))
+    assert result.returncode == 2 and "FetchStack-v4" in result.stderr
     assert not (tmp_path / "runs").exists()
     result = run(str(BIN / "d2sr"), "train", "--resume", str(tmp_path / "nothing"))
     assert result.returncode == 2 and "not a d2sr run directory" in result.stderr

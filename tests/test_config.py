@@ -130,7 +130,7 @@ def test_bad_file_settings_are_errors(tmp_path: Path, text: str, message: str) -
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--env", "FetchSlide-v4"], "invalid choice"),
+        (["--env", "FetchStack-v4"], "invalid choice"),
         (["--run", "a/b"], "invalid run name"),
         (["--batch-size", "0"], "batch_size must be > 0"),
         (["--gamma", "1.5"], "gamma must be in"),

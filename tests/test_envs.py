@@ -3,34 +3,58 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
-from d2sr.core.envs import ENVS, UnknownEnvError, env_spec, make_env
+from d2sr.core.envs import ENVS, PANDA, EnvSpec, MissingSuiteError, UnknownEnvError, env_spec, make_env
+
+
+def gripper_position(env: gym.Env, spec: EnvSpec) -> np.ndarray:
+    """Where the suite itself says the gripper is (not read from the observation)."""
+    sim = env.unwrapped
+    if spec.suite == PANDA:
+        return sim.robot.get_ee_position()
+    return sim._utils.get_site_xpos(sim.model, sim.data, "robot0:grip")
 
 
 @pytest.mark.parametrize("env_id", list(ENVS))
 def test_specs_match_the_real_envs(env_id: str) -> None:
     spec = env_spec(env_id)
+    if spec.suite == PANDA:
+        pytest.importorskip("panda_gym", reason="the panda extra is not installed")
     env = make_env(env_id)
     obs, _ = env.reset(seed=0)
     assert obs["observation"].shape == (spec.obs_dim,)
     assert obs["achieved_goal"].shape == obs["desired_goal"].shape == (spec.goal_dim,)
     assert env.action_space.shape == (spec.act_dim,)
     assert env.spec.max_episode_steps == spec.episode_steps
-    assert env.unwrapped.distance_threshold == spec.distance_threshold
-    # spec.gripper are the gripper's columns; FetchReach's achieved goal is the gripper itself.
-    grip = env.unwrapped._utils.get_site_xpos(env.unwrapped.model, env.unwrapped.data, "robot0:grip")
-    np.testing.assert_allclose(obs["observation"][slice(*spec.gripper)], grip, atol=1e-6)
-    assert spec.has_object == (not np.allclose(obs["achieved_goal"], grip))
+    threshold = env.unwrapped.task.distance_threshold if spec.suite == PANDA else env.unwrapped.distance_threshold
+    assert threshold == spec.distance_threshold
+    # spec.gripper are the gripper's columns; a Reach task's achieved goal is the gripper itself,
+    # and where there is an object its columns hold the achieved goal, a few steps in as well.
+    grip = gripper_position(env, spec)
+    for _ in range(3):
+        np.testing.assert_allclose(obs["observation"][slice(*spec.gripper)], grip, atol=1e-6)
+        assert spec.has_object == (not np.allclose(obs["achieved_goal"], grip))
+        if spec.object_columns is not None:
+            np.testing.assert_allclose(obs["observation"][slice(*spec.object_columns)], obs["achieved_goal"], atol=1e-6)
+        obs, *_ = env.step(env.action_space.sample())
+        grip = gripper_position(env, spec)
     env.close()
 
 
 def test_unknown_env_names_the_supported_ones() -> None:
-    with pytest.raises(UnknownEnvError, match="unknown env 'FetchSlide-v4'; supported: FetchReach-v4"):
-        env_spec("FetchSlide-v4")
+    with pytest.raises(UnknownEnvError, match="unknown env 'FetchStack-v4'; supported: FetchReach-v4"):
+        env_spec("FetchStack-v4")
     with pytest.raises(UnknownEnvError):
         make_env("CartPole-v1")
+
+
+def test_a_suite_that_is_not_installed_is_named_with_what_installs_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "panda_gym", None)  # an import of it fails, as without the extra
+    with pytest.raises(MissingSuiteError, match=r"PandaPush-v3 needs d2sr\[panda\] \(panda-gym, PyBullet\)"):
+        make_env("PandaPush-v3")
 
 
 ADROIT = "AdroitHandRelocateDense-v1, AdroitHandHammerDense-v1, AdroitHandDoorDense-v1"

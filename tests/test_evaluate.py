@@ -577,12 +577,12 @@ def test_evaluate_takes_every_file_load_policy_takes(tmp_path: Path, capsys: pyt
 
 def test_env_choices_are_the_table_in_order_without_none(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exit_info:
-        cli(["--policy", "zero", "--env", "FetchSlide-v4"])
+        cli(["--policy", "zero", "--env", "FetchStack-v4"])
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
-    assert "FetchSlide-v4" in err
-    assert re.findall(r"'(Fetch[\w-]+|None)'", err.split("Expected one of")[1]) == list(ENVS)
+    assert "FetchStack-v4" in err
+    assert re.findall(r"'((?:Fetch|Panda)[\w-]+|None)'", err.split("Expected one of")[1]) == list(ENVS)
     with pytest.raises(SystemExit):
         cli(["--help"])
     choices = re.search(r"--env \{([^}]*)\}", capsys.readouterr().out)
-    assert choices is not None and choices.group(1) == ",".join(ENVS)
+    assert choices is not None and re.sub(r"[\s│]+", "", choices.group(1)) == ",".join(ENVS)  # wrapped in the box

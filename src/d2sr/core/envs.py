@@ -1,7 +1,10 @@
-"""The Fetch tasks d2sr supports and what the services need to know about them."""
+"""The goal-conditioned tasks d2sr knows and what the services need to know about them: the env
+table (`ENVS`): Gymnasium-Robotics' four Fetch tasks and, with the `panda` extra, panda-gym's four
+Panda tasks. A spec names the suite whose import registers its env id with Gymnasium."""
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,36 +32,66 @@ def drop_adroit_notice() -> None:
 drop_adroit_notice()  # here, where d2sr imports gymnasium-robotics (the actors' forkserver too)
 
 FETCH_GRIPPER: tuple[int, int] = (0, 3)
-"""Columns [start, stop) of the gripper position in every Fetch observation."""
+"""Columns [start, stop) of the gripper position in every Fetch observation (and every Panda one)."""
+FETCH_OBJECT: tuple[int, int] = (3, 6)
+"""Columns [start, stop) of the object's position in a Fetch observation with an object."""
 FETCH_DISTANCE_THRESHOLD = 0.05
 """Fetch's `distance_threshold`: success (and the sparse reward's 0) within 5 cm of the goal."""
+ROBOTICS, PANDA = "gymnasium_robotics", "panda_gym"
+"""The suites: the module whose import registers the env ids, and (for the error that says how to
+get it) the pip requirement that installs it."""
+SUITE_REQUIREMENT = {ROBOTICS: "gymnasium-robotics", PANDA: "d2sr[panda] (panda-gym, PyBullet)"}
 
 
 @dataclass(frozen=True)
 class EnvSpec:
-    """Shapes and facts of one Fetch task: what the services and the rewards need to know."""
+    """Shapes and facts of one goal-conditioned task: what the services and the rewards need to know."""
 
     env_id: str
     obs_dim: int
     goal_dim: int
     act_dim: int
     episode_steps: int
-    has_object: bool
-    """False for FetchReach: the reward's gripper-object distance d1 is then 0."""
+    object_columns: tuple[int, int] | None
+    """Columns [start, stop) of the object's position in the observation, or None for a task
+    without an object (Reach: the reward's gripper-object distance d1 is then 0). Where there is
+    one, the achieved goal is its position."""
     distance_threshold: float = FETCH_DISTANCE_THRESHOLD
     """Success distance of the achieved goal to the goal: the env's is_success and the sparse reward."""
     gripper: tuple[int, int] = FETCH_GRIPPER
     """Columns [start, stop) of the gripper position in the observation (the dense rewards' d1).
     A tuple, not a slice: slices are not hashable before Python 3.12, and a frozen dataclass hashes."""
+    suite: str = ROBOTICS
+    """The module whose import registers `env_id` with Gymnasium."""
+
+    @property
+    def has_object(self) -> bool:
+        return self.object_columns is not None
 
 
-# Checked against gymnasium-robotics 1.4.2; tests/test_envs.py compares with real envs.
+def _fetch(env_id: str, obs_dim: int, has_object: bool) -> EnvSpec:
+    return EnvSpec(env_id, obs_dim, 3, 4, 50, FETCH_OBJECT if has_object else None)
+
+
+def _panda(env_id: str, obs_dim: int, act_dim: int, object_columns: tuple[int, int] | None) -> EnvSpec:
+    # panda-gym's observation: the end effector's position and velocity, the finger width where
+    # the gripper is not blocked (PickAndPlace: act_dim 4), then the object's position, rotation
+    # and velocities; its distance_threshold is 0.05 as Fetch's.
+    return EnvSpec(env_id, obs_dim, 3, act_dim, 50, object_columns, suite=PANDA)
+
+
+# Checked against gymnasium-robotics 1.4.2 and panda-gym 3.0.7; tests/test_envs.py compares with real envs.
 ENVS: dict[str, EnvSpec] = {
     spec.env_id: spec
     for spec in (
-        EnvSpec("FetchReach-v4", obs_dim=10, goal_dim=3, act_dim=4, episode_steps=50, has_object=False),
-        EnvSpec("FetchPush-v4", obs_dim=25, goal_dim=3, act_dim=4, episode_steps=50, has_object=True),
-        EnvSpec("FetchPickAndPlace-v4", obs_dim=25, goal_dim=3, act_dim=4, episode_steps=50, has_object=True),
+        _fetch("FetchReach-v4", 10, has_object=False),
+        _fetch("FetchPush-v4", 25, has_object=True),
+        _fetch("FetchSlide-v4", 25, has_object=True),
+        _fetch("FetchPickAndPlace-v4", 25, has_object=True),
+        _panda("PandaReach-v3", 6, 3, None),
+        _panda("PandaPush-v3", 18, 3, (6, 9)),
+        _panda("PandaSlide-v3", 18, 3, (6, 9)),
+        _panda("PandaPickAndPlace-v3", 19, 4, (7, 10)),
     )
 }
 
@@ -82,8 +115,25 @@ def register_robotics_envs() -> None:
     gym.register_envs(gymnasium_robotics)
 
 
+class MissingSuiteError(ImportError):
+    """The suite an env needs is not installed; the message says what to install."""
+
+
+def register_suite(spec: EnvSpec) -> None:
+    """Import the suite that registers `spec.env_id`, or say what to install."""
+    if spec.suite == ROBOTICS:
+        register_robotics_envs()
+        return
+    try:
+        module = importlib.import_module(spec.suite)
+    except ImportError as err:
+        need = SUITE_REQUIREMENT.get(spec.suite, spec.suite)
+        raise MissingSuiteError(f"{spec.env_id} needs {need}, which is not installed here ({err})") from err
+    gym.register_envs(module)
+
+
 def make_env(env_id: str, **kwargs: Any) -> gym.Env:
-    """A real Gymnasium-Robotics env (MuJoCo), after checking the id is supported."""
-    env_spec(env_id)
-    register_robotics_envs()
+    """A real env of the table (MuJoCo, or PyBullet for Panda), after checking the id is supported."""
+    spec = env_spec(env_id)
+    register_suite(spec)
     return gym.make(env_id, **kwargs)

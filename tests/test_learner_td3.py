@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -27,11 +28,13 @@ from d2sr.learner.evaluation import aggregate, split_episodes
 from d2sr.learner.feeder import RawBatch, decode_batch
 from d2sr.learner.learner import train_step
 from d2sr.learner.progress import Progress, ReplayQuality
+from d2sr.learner.reporting import EpochStats
 from d2sr.learner.startup import RefusalError, check_checkpoint
 from d2sr.learner.switch import AUTO_SWITCH_RETRY_S, Due, Schedule, SwitchResult, reset_networks, switch_to_sparse
 from d2sr.learner.td3 import (
     TD3,
     Batch,
+    BatchStager,
     TD3Params,
     actor_loss,
     critic_loss,
@@ -629,6 +632,157 @@ def test_make_batch_normalises_and_clips_without_grad() -> None:
     assert batch.obs.dtype == torch.float32 and not batch.obs.requires_grad
     assert batch.obs.abs().max().item() == pytest.approx(5.0)
     assert torch.allclose(batch.reward, torch.from_numpy(raw["reward"]))
+
+
+def test_the_cpu_stager_pins_nothing_and_copies_only_what_torch_cannot_share(monkeypatch: pytest.MonkeyPatch) -> None:
+    """On the CPU a batch's tensors are the float32 arrays themselves (`torch.from_numpy`): no
+    pinned memory and no copy of a field that is already a writable float32 array; a read-only
+    one (as decoded from the wire) is copied once, without torch's warning about it."""
+
+    def no_pinning(*args: object, **kwargs: object) -> None:
+        raise AssertionError("pinned memory on the CPU")
+
+    monkeypatch.setattr(torch.Tensor, "pin_memory", no_pinning)
+    raw = random_batch(32, OBS, GOAL, ACT, np.random.default_rng(1))
+    batch = BatchStager("cpu")(**raw, obs_norm=Normalizer(OBS), goal_norm=Normalizer(GOAL))
+    for name in ("action", "reward", "target_low", "target_high"):
+        assert np.shares_memory(getattr(batch, name).numpy(), raw[name]), name
+    wire = {name: np.frombuffer(a.tobytes(), np.float32).reshape(a.shape) for name, a in raw.items()}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # torch warns on a tensor over a read-only array
+        from_wire = BatchStager("cpu")(**wire, obs_norm=Normalizer(OBS), goal_norm=Normalizer(GOAL))
+    assert not np.shares_memory(from_wire.action.numpy(), wire["action"])
+    assert torch.equal(from_wire.action, batch.action) and torch.equal(from_wire.obs, batch.obs)
+
+
+class FakeEvent:
+    """torch.cuda.Event as the stager uses it; `done` says whether the copies before it have run."""
+
+    made: list[FakeEvent] = []
+
+    def __init__(self) -> None:
+        self.done = True
+        self.waited = 0
+        FakeEvent.made.append(self)
+
+    def record(self, stream: object = None) -> None:
+        pass
+
+    def query(self) -> bool:
+        return self.done
+
+    def synchronize(self) -> None:
+        self.waited += 1
+        self.done = True
+
+
+def test_the_cuda_stager_copies_each_batch_once_through_two_pinned_slots(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The CUDA path with the device faked (pinned memory is plain memory, the host-to-device copy
+    a clone): two pinned buffers made once and used in turn, one non-blocking copy a batch, the
+    fields views of it, and a slot refilled only after its last copy has run."""
+    pinned: list[torch.Tensor] = []
+    copies: list[bool] = []
+    empty, to = torch.empty, torch.Tensor.to
+
+    def fake_empty(*size: int, pin_memory: bool = False, **kwargs: object) -> torch.Tensor:
+        t = empty(*size, **kwargs)  # type: ignore[arg-type]
+        if pin_memory:
+            pinned.append(t)
+        return t
+
+    def fake_to(self: torch.Tensor, *args: object, **kwargs: object) -> torch.Tensor:
+        device = torch._C._nn._parse_to(*args, **kwargs)[0]
+        if device is not None and device.type == "cuda":
+            assert any(self.untyped_storage().data_ptr() == p.untyped_storage().data_ptr() for p in pinned)
+            copies.append(bool(kwargs.get("non_blocking")))
+            return self.clone()
+        return to(self, *args, **kwargs)
+
+    FakeEvent.made = []
+    monkeypatch.setattr(torch, "empty", fake_empty)
+    monkeypatch.setattr(torch.Tensor, "to", fake_to)
+    monkeypatch.setattr(torch.cuda, "Event", FakeEvent)
+    monkeypatch.setattr(torch.cuda, "current_stream", lambda device=None: None)
+    obs_norm, goal_norm = Normalizer(OBS), Normalizer(GOAL)
+    raws = [random_batch(16, OBS, GOAL, ACT, np.random.default_rng(i)) for i in range(4)]
+    obs_norm.update(raws[0]["obs"])
+    stager = BatchStager("cuda:1")
+    batches = [stager(**raws[0], obs_norm=obs_norm, goal_norm=goal_norm)]
+    FakeEvent.made[0].done = False  # the first batch's copy is still queued on the device
+    batches += [stager(**raw, obs_norm=obs_norm, goal_norm=goal_norm) for raw in raws[1:]]
+    assert len(pinned) == 2 and copies == [True] * 4  # one buffer a slot, one copy a batch
+    assert FakeEvent.made[0].waited == 1 and all(e.waited == 0 for e in FakeEvent.made[1:])  # slot 0 again
+    reference = BatchStager("cpu")
+    for raw, batch in zip(raws, batches, strict=True):
+        want = reference(**raw, obs_norm=obs_norm, goal_norm=goal_norm)
+        storage = batch.obs.untyped_storage().data_ptr()
+        for name in ("obs", "goal", "action", "reward", "next_obs", "target_low", "target_high"):
+            got = getattr(batch, name)
+            assert torch.equal(got, getattr(want, name)) and got.untyped_storage().data_ptr() == storage, name
+    bigger = random_batch(32, OBS, GOAL, ACT, np.random.default_rng(9))  # a larger batch grows its slot
+    assert torch.equal(
+        stager(**bigger, obs_norm=obs_norm, goal_norm=goal_norm).reward, torch.from_numpy(bigger["reward"])
+    )
+    assert len(pinned) == 3
+
+
+def host_reads(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """Every read of a tensor's value into Python or to the host from now on, by name (each would
+    wait for a CUDA device to finish the work queued before it)."""
+    reads: list[str] = []
+    to = torch.Tensor.to
+
+    def counted(name: str) -> object:
+        original = getattr(torch.Tensor, name)
+
+        def read(self: torch.Tensor, *args: object, **kwargs: object) -> object:
+            reads.append(name)
+            return original(self, *args, **kwargs)
+
+        return read
+
+    for name in ("item", "tolist", "numpy", "cpu", "__float__", "__int__", "__bool__", "__index__"):
+        monkeypatch.setattr(torch.Tensor, name, counted(name))
+
+    def to_host(self: torch.Tensor, *args: object, **kwargs: object) -> torch.Tensor:
+        device = torch._C._nn._parse_to(*args, **kwargs)[0]
+        if device is not None and device.type == "cpu":
+            reads.append("to(cpu)")
+        return to(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.Tensor, "to", to_host)
+    return reads
+
+
+def test_an_update_reads_nothing_back_and_the_epoch_reads_its_sums_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No host sync in an update (it read four floats, each a wait for a CUDA device) nor in adding
+    its statistics to the epoch's; the epoch's summary reads them once, with the values the
+    per-update floats gave: critic loss and mean Q over all updates, the actor loss over those
+    with an actor step."""
+    td3, batch = make_td3(policy_delay=2), tiny_batch(16)
+    monkeypatch.setattr(EpochStats, "STACK_EVERY", 2)  # blocks of two updates, and one left over
+    stats = EpochStats(wait_s=0.0, episodes=0)
+    reads = host_reads(monkeypatch)
+    metrics = []
+    for _ in range(5):  # critic only, with the actor step, ...
+        metrics.append(td3.update(batch))
+        stats.add(metrics[-1])
+    assert reads == []
+    assert all(isinstance(v, torch.Tensor) and v.dim() == 0 for m in metrics for v in m.values())
+    summary = stats.summary(wait_s=0.0, episodes=10)
+    assert reads == ["tolist"] and len(stats._blocks) == 2
+    monkeypatch.undo()
+    values = [{k: float(v) for k, v in m.items()} for m in metrics]
+    actor = [v["actor_loss"] for v in values if not math.isnan(v["actor_loss"])]
+    assert len(actor) == 2
+    critic_sum = mean_q_sum = 0.0
+    for v in values:  # summed as Python floats, as before
+        critic_sum += v["critic_loss"]
+        mean_q_sum += v["mean_q"]
+    assert summary["critic_loss"] == critic_sum / 5 and summary["mean_q"] == mean_q_sum / 5
+    assert summary["actor_loss"] == (actor[0] + actor[1]) / 2
+    empty = EpochStats(wait_s=0.0, episodes=0).summary(wait_s=0.0, episodes=0)
+    assert all(math.isnan(empty[k]) for k in ("critic_loss", "actor_loss", "mean_q", "updates_per_episode"))
 
 
 def test_progress_counts_episodes_relative_to_the_start() -> None:

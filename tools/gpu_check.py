@@ -10,21 +10,23 @@ and exits 0.
 
 Checks on each device (`--device`; default: the first and the last visible CUDA device):
 
-- placement: every field of a `make_batch` batch, every parameter, buffer and gradient of the six
-  networks and every tensor of both optimizers' state is on the device after updates.
+- placement: every field of a batch staged as the learner stages it (`BatchStager`), every
+  parameter, buffer and gradient of the six networks and every tensor of both optimizers' state
+  is on the device after updates.
 - agreement: the device against the CPU, same seed, same batches, 20 updates with the target-policy
   noise off (`target_noise` 0; exploration noise is the actors', never in an update): the actor's
   actions and the critics' and targets' values on a held-out batch agree within --tolerance.
-- sync (CUDA): `torch.cuda.set_sync_debug_mode("error")` around one `TD3.update` and, apart, one
-  `make_batch`; a sync fails the check, naming the call, and a second pass in "warn" mode over one
-  update of each kind (critic only, with the actor step) lists every syncing line.
+- sync (CUDA): `torch.cuda.set_sync_debug_mode("error")` around one `TD3.update`, and apart
+  around one batch staged (`BatchStager`) and one `EpochStats.add` of the update's statistics; a
+  sync fails the check, naming the call, and a second pass in "warn" mode over one update of each
+  kind (critic only, with the actor step) lists every syncing line.
 - checkpoint: saved with the learner's `checkpoint.save` on one device, read with `checkpoint.load`
   and loaded on the other as the learner's start-up does (networks, optimizers, normalisers, RNG):
   device -> CPU and CPU -> device, the same outputs, and after one more update on both, the same.
 - weights: the actor as `Learner.publish_weights` serialises it (`PolicyWeights`, normalisers
   inside), parsed by an actor worker's `load_weights` on the CPU: every tensor bit-equal to the
   device's, the normalisers equal, the worker's actions equal to the device's within --tolerance.
-- timing: ms per update (normaliser update, `make_batch`, `TD3.update`, as the learner's
+- timing: ms per update (normaliser update, `BatchStager`, `TD3.update`, as the learner's
   `train_step`) and, with torch.profiler, the CUDA kernels (and memcpy/memset) of one critic-only
   update and one with the actor step, at each of --timing-batch-sizes (on the CPU: the aten op calls).
 
@@ -84,7 +86,8 @@ from d2sr.core.networks import actor_to_proto
 from d2sr.core.normalizer import Normalizer
 from d2sr.core.target_clip import TargetClip
 from d2sr.learner import checkpoint
-from d2sr.learner.td3 import TD3, Batch, TD3Params, make_batch
+from d2sr.learner.reporting import EpochStats
+from d2sr.learner.td3 import TD3, Batch, BatchStager, TD3Params
 from d2sr.v1.learner_pb2 import PolicyWeights
 
 REPO = Path(__file__).resolve().parent.parent
@@ -197,15 +200,20 @@ class Agent:
     td3: TD3
     obs_norm: Normalizer
     goal_norm: Normalizer
+    stager: BatchStager = dataclasses.field(init=False)
+    """Its batches' way to the device, one for the agent as the learner keeps one."""
+
+    def __post_init__(self) -> None:
+        self.stager = BatchStager(self.td3.device)
 
     @property
     def device(self) -> torch.device:
         return self.td3.device
 
     def batch(self, raw: Raw) -> Batch:
-        return make_batch(**raw, obs_norm=self.obs_norm, goal_norm=self.goal_norm, device=self.device)
+        return self.stager(**raw, obs_norm=self.obs_norm, goal_norm=self.goal_norm)
 
-    def step(self, raw: Raw) -> dict[str, float]:
+    def step(self, raw: Raw) -> dict[str, torch.Tensor]:
         """One update as the learner's `train_step` does it: normalisers, batch, `TD3.update`."""
         self.obs_norm.update(raw["obs"])
         self.goal_norm.update(raw["goal"])
@@ -427,7 +435,7 @@ def check_agreement(ctx: Context, device: str) -> Outcome:
     probe = ctx.batches(1, salt=3)[0]
     diff, where = worst_difference(dev.outputs(probe), ref.outputs(probe))
     params_diff = parameter_difference(ref, dev)
-    loss_dev, loss_ref = last_dev["critic_loss"], last_ref["critic_loss"]
+    loss_dev, loss_ref = float(last_dev["critic_loss"]), float(last_ref["critic_loss"])
     ok = start == 0.0 and diff <= ctx.cfg.tolerance
     return ok, (
         f"after {ctx.cfg.updates} noise-free updates at B={ctx.cfg.batch_size}: outputs max |{device} - cpu| "
@@ -486,7 +494,8 @@ def sync_warnings(fn: Callable[[], Any]) -> collections.Counter[str]:
 
 
 def check_sync(ctx: Context, device: str) -> Outcome:
-    """No host sync inside one update (CUDA): set_sync_debug_mode("error") around make_batch and TD3.update."""
+    """No host sync inside one update (CUDA): set_sync_debug_mode("error") around the batch's
+    staging, TD3.update and the epoch's sums of its statistics (the learner's per-update path)."""
     agent = ctx.new_agent(device)
     raws = ctx.batches(3 + agent.td3.params.policy_delay, salt=4)
     for raw in raws[:2]:  # warm-up outside the probe: cuBLAS handles, allocator pools, pinned buffers
@@ -497,11 +506,17 @@ def check_sync(ctx: Context, device: str) -> Outcome:
     batch_site, batch = first_sync(lambda: agent.batch(raws[2]))
     if batch is None:
         batch = agent.batch(raws[2])
-    update_site, _ = first_sync(lambda: agent.td3.update(batch))
+    update_site, metrics = first_sync(lambda: agent.td3.update(batch))
+    if metrics is None:
+        metrics = agent.td3.update(agent.batch(raws[2]))
+    stats = EpochStats(0.0, 0)
+    stats.add(metrics)  # its first sums allocated outside the probe
+    stats_site, _ = first_sync(lambda: stats.add(metrics))
     sync(device)
     parts = [
-        f"make_batch: {'synced at ' + batch_site if batch_site else 'no sync'}",
+        f"BatchStager: {'synced at ' + batch_site if batch_site else 'no sync'}",
         f"TD3.update: {'synced at ' + update_site if update_site else 'no sync'}",
+        f"EpochStats.add: {'synced at ' + stats_site if stats_site else 'no sync'}",
     ]
     if update_site:
         delay = agent.td3.params.policy_delay
@@ -509,10 +524,10 @@ def check_sync(ctx: Context, device: str) -> Outcome:
         counts = sync_warnings(lambda: [agent.td3.update(agent.batch(raw)) for raw in rest])
         listed = ", ".join(f"{where} x{n}" for where, n in counts.most_common())
         parts.append(
-            f"warn mode, {delay} updates (one with the actor step, make_batch included): "
+            f"warn mode, {delay} updates (one with the actor step, its staging included): "
             f"{sum(counts.values())} syncs: {listed or 'none seen'}"
         )
-    return not batch_site and not update_site, "; ".join(parts)
+    return not batch_site and not update_site and not stats_site, "; ".join(parts)
 
 
 def check_checkpoint(ctx: Context, device: str) -> Outcome:

@@ -20,6 +20,7 @@ import threading
 import time
 from pathlib import Path
 
+import torch
 import zenoh
 
 from d2sr.core.config import LearnerConfig, to_dict
@@ -39,7 +40,7 @@ from d2sr.learner.replay_client import ReplayClient
 from d2sr.learner.reporting import EpochStats, Reporter
 from d2sr.learner.startup import RefusalError, Start
 from d2sr.learner.switch import AUTO_SWITCH_RETRY_S, Schedule, SwitchResult, reset_networks, switch_to_sparse
-from d2sr.learner.td3 import TD3, make_batch
+from d2sr.learner.td3 import TD3, BatchStager
 from d2sr.learner.warmup import Warmups
 from d2sr.v1.learner_pb2 import PolicyWeights
 
@@ -66,17 +67,22 @@ def run(cfg: LearnerConfig, session: zenoh.Session, stop: threading.Event) -> in
 
 
 def train_step(
-    raw: RawBatch, td3: TD3, obs_norm: Normalizer, goal_norm: Normalizer, target_clip: TargetClip
-) -> dict[str, float]:
-    """One TD3 update on a replay batch, its losses: the normalisers first learn from what the
-    learner trains on (obs and goals after HER), and each row's TD target is clipped to the range
-    of the reward that produced it."""
+    raw: RawBatch,
+    td3: TD3,
+    obs_norm: Normalizer,
+    goal_norm: Normalizer,
+    target_clip: TargetClip,
+    stager: BatchStager | None = None,
+) -> dict[str, torch.Tensor]:
+    """One TD3 update on a replay batch, its statistics (tensors on the device, `TD3.update`): the
+    normalisers first learn from what the learner trains on (obs and goals after HER), and each
+    row's TD target is clipped to the range of the reward that produced it. `stager` puts the
+    batch on the device (the learner's own; None: one for this batch alone)."""
     obs_norm.update(raw.obs)
     goal_norm.update(raw.goal)
     low, high = target_clip.bounds(raw.reward_phase)
-    batch = make_batch(
-        raw.obs, raw.goal, raw.action, raw.reward, raw.next_obs, low, high, obs_norm, goal_norm, td3.device
-    )
+    stage = stager if stager is not None else BatchStager(td3.device)
+    batch = stage(raw.obs, raw.goal, raw.action, raw.reward, raw.next_obs, low, high, obs_norm, goal_norm)
     return td3.update(batch)
 
 
@@ -99,6 +105,8 @@ class Learner:
         """How this session began, for the log."""
         self.progress = begun.progress
         self.td3 = begun.td3
+        self.stager = BatchStager(self.td3.device)
+        """Puts each batch on the device (on CUDA through its two pinned buffers, made once)."""
         self.obs_norm, self.goal_norm = begun.obs_norm, begun.goal_norm
         self.target_clip = TargetClip.of(cfg.target_clip, cfg.dense_reward, cfg.gamma)
         self.warmups = Warmups(cfg.reset_warmup_updates, begun.warmup, replay.request_warmup)
@@ -166,7 +174,7 @@ class Learner:
             raw = self.feeder.get(timeout_s=0.05)
             if raw is None:
                 continue
-            metrics = train_step(raw, self.td3, self.obs_norm, self.goal_norm, self.target_clip)
+            metrics = train_step(raw, self.td3, self.obs_norm, self.goal_norm, self.target_clip, self.stager)
             p.updates += 1
             self.warmups.count_batch(raw.warmup, raw.warmup_grant)
             epoch.add(metrics, warmup=raw.warmup)

@@ -11,9 +11,11 @@ import csv
 import logging
 import math
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import torch
 import zenoh
 
 from d2sr.core import atomic_file
@@ -62,7 +64,17 @@ TB_SCALARS = (
 
 
 class EpochStats:
-    """Running sums of one epoch's updates."""
+    """Running counts of one epoch's updates, and their statistics, read once at its end.
+
+    The updates' statistics (`TD3.update`: 0-d tensors on the learner's device) stay there: kept
+    in order and stacked on the device every `STACK_EVERY` updates (one op for the block, not a
+    few per update), then read in one copy by `summary`, since every read waits for the device to
+    finish what it was given. The summary sums them in update order as Python floats, as the
+    per-update reads did before (the same values, bit for bit): critic_loss and mean_q over every
+    update, actor_loss over those with an actor step (the others' is NaN)."""
+
+    STACK_EVERY = 64
+    STATISTICS = ("critic_loss", "mean_q", "actor_loss")
 
     def __init__(self, wait_s: float, episodes: int) -> None:
         self.start = time.monotonic()
@@ -71,33 +83,41 @@ class EpochStats:
         self.updates = 0
         self.warmup_updates = 0
         """Of `updates`, those of a warm-up: beyond the rate, so not in updates_per_episode."""
-        self.critic_loss = 0.0
-        self.actor_loss = 0.0
-        self.actor_updates = 0
-        self.mean_q = 0.0
+        self._pending: list[torch.Tensor] = []
+        """The `STATISTICS` of the updates since the last block, in order."""
+        self._blocks: list[torch.Tensor] = []
+        """Earlier updates' `STATISTICS`, stacked on the device, in order."""
 
-    def add(self, metrics: dict[str, float], *, warmup: bool = False) -> None:
+    def add(self, metrics: Mapping[str, torch.Tensor], *, warmup: bool = False) -> None:
+        """Count one update and keep its statistics where they are (nothing is read from the device)."""
         self.updates += 1
         self.warmup_updates += int(warmup)
-        self.critic_loss += metrics["critic_loss"]
-        self.mean_q += metrics["mean_q"]
-        if not math.isnan(metrics["actor_loss"]):
-            self.actor_loss += metrics["actor_loss"]
-            self.actor_updates += 1
+        self._pending.extend(metrics[name] for name in self.STATISTICS)
+        if len(self._pending) >= self.STACK_EVERY * len(self.STATISTICS):
+            self._blocks.append(torch.stack(self._pending))
+            self._pending = []
 
     def summary(self, wait_s: float, episodes: int) -> dict[str, float]:
         """The epoch's columns of a metrics row (losses, mean Q, wait share, rates)."""
         elapsed = max(time.monotonic() - self.start, 1e-9)
         new_episodes = episodes - self.start_episodes
         at_the_rate = self.updates - self.warmup_updates
+        values = self._read()
+        critic, mean_q, actor = (values[i :: len(self.STATISTICS)] for i in range(len(self.STATISTICS)))
+        actor = [x for x in actor if not math.isnan(x)]
         return {
             "updates_per_episode": at_the_rate / new_episodes if new_episodes > 0 else math.nan,
-            "critic_loss": self.critic_loss / self.updates if self.updates else math.nan,
-            "actor_loss": self.actor_loss / self.actor_updates if self.actor_updates else math.nan,
-            "mean_q": self.mean_q / self.updates if self.updates else math.nan,
+            "critic_loss": sum(critic, 0.0) / len(critic) if critic else math.nan,
+            "actor_loss": sum(actor, 0.0) / len(actor) if actor else math.nan,
+            "mean_q": sum(mean_q, 0.0) / len(mean_q) if mean_q else math.nan,
             "wait_share": min(1.0, (wait_s - self.start_wait_s) / elapsed),
             "updates_per_s": self.updates / elapsed,
         }
+
+    def _read(self) -> list[float]:
+        """Every update's `STATISTICS`, flat and in order, in one copy from the device."""
+        parts = [*self._blocks, torch.stack(self._pending)] if self._pending else self._blocks
+        return torch.cat(parts).tolist() if parts else []
 
 
 class Reporter:

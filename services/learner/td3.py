@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -65,6 +66,89 @@ class Batch:
     target_high: torch.Tensor  # [B] upper bound (+inf: none)
 
 
+FIELDS = ("obs", "goal", "action", "reward", "next_obs", "target_low", "target_high")
+"""Batch's fields, in the order a staged batch lays them out."""
+
+
+class BatchStager:
+    """Builds each update's Batch on `device` from the replay's numpy arrays: obs, goal and
+    next_obs normalised (numpy, no gradient through the normaliser), the other fields as given.
+
+    On the CPU nothing is pinned and nothing copied that need not be: each field becomes a tensor
+    over its float32 array (`torch.from_numpy`), so a batch may share memory with the arrays
+    passed in; a read-only array (the wire's) or another dtype is copied once.
+
+    On CUDA the fields are written, one numpy copy each, into one of two persistent pinned host
+    buffers (the slots alternate), and the whole buffer goes to the device in one non-blocking
+    copy into fresh device memory, which the Batch's fields are views of. The copy is queued on
+    the device's current stream, so it runs after the kernels of the update before it, not beside
+    them; what overlaps is the host's work on this batch (decoding, normalising, filling the other
+    slot) with the device's on the last one, since the update waits for nothing on the device. A
+    slot is refilled only once its last copy is done (a CUDA event; normally long since, else
+    the host waits: it is then two batches ahead of the device)."""
+
+    SLOTS = 2
+
+    def __init__(self, device: torch.device | str = "cpu") -> None:
+        self.device = torch.device(device)
+        self.cuda = self.device.type == "cuda"
+        self._host: list[torch.Tensor | None] = [None] * self.SLOTS
+        """Each slot's pinned float32 buffer, grown to the largest batch seen (CUDA only)."""
+        self._copied: list[torch.cuda.Event | None] = [None] * self.SLOTS
+        """Each slot's event recorded after its last copy was queued."""
+        self._next = 0
+
+    def __call__(
+        self,
+        obs: np.ndarray,
+        goal: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        next_obs: np.ndarray,
+        target_low: np.ndarray,
+        target_high: np.ndarray,
+        obs_norm: Normalizer,
+        goal_norm: Normalizer,
+    ) -> Batch:
+        arrays = (obs_norm(obs), goal_norm(goal), action, reward, obs_norm(next_obs), target_low, target_high)
+        if not self.cuda:
+            return Batch(**{name: _host_tensor(a) for name, a in zip(FIELDS, arrays, strict=True)})
+        return self._to_device(arrays)
+
+    def _to_device(self, arrays: Sequence[np.ndarray]) -> Batch:
+        sizes = [a.size for a in arrays]
+        total = sum(sizes)
+        slot = self._next
+        self._next = (slot + 1) % self.SLOTS
+        copied = self._copied[slot]
+        if copied is not None and not copied.query():
+            copied.synchronize()  # the slot's last copy has not run yet: do not overwrite it
+        host = self._host[slot]
+        if host is None or host.numel() < total:
+            host = self._host[slot] = torch.empty(total, dtype=torch.float32, pin_memory=True)
+        flat = host.numpy()
+        offset = 0
+        for a, n in zip(arrays, sizes, strict=True):
+            np.copyto(flat[offset : offset + n].reshape(a.shape), a)
+            offset += n
+        on_device = host[:total].to(self.device, non_blocking=True)
+        event = torch.cuda.Event()
+        event.record(torch.cuda.current_stream(self.device))
+        self._copied[slot] = event
+        fields, offset = {}, 0
+        for name, a, n in zip(FIELDS, arrays, sizes, strict=True):
+            fields[name] = on_device[offset : offset + n].view(a.shape)
+            offset += n
+        return Batch(**fields)
+
+
+def _host_tensor(a: np.ndarray) -> torch.Tensor:
+    """`a` as a float32 CPU tensor: over its memory where torch can take it as it is, else copied once."""
+    if a.dtype == np.float32 and a.flags.c_contiguous and a.flags.writeable:
+        return torch.from_numpy(a)
+    return torch.from_numpy(np.array(a, dtype=np.float32))  # torch refuses to share a read-only array
+
+
 def make_batch(
     obs: np.ndarray,
     goal: np.ndarray,
@@ -77,24 +161,11 @@ def make_batch(
     goal_norm: Normalizer,
     device: torch.device | str = "cpu",
 ) -> Batch:
-    """Normalise raw numpy inputs (no gradient flows through the normaliser) and move them to
-    `device`. On CUDA each array goes through pinned host memory with a non-blocking copy, so the
-    transfer overlaps the previous update's kernels."""
-    cuda = torch.device(device).type == "cuda"
-
-    def t(x: np.ndarray) -> torch.Tensor:
-        host = torch.from_numpy(np.array(x, dtype=np.float32))
-        return host.pin_memory().to(device, non_blocking=True) if cuda else host
-
-    return Batch(
-        obs=t(obs_norm(obs)),
-        goal=t(goal_norm(goal)),
-        action=t(action),
-        reward=t(reward),
-        next_obs=t(obs_norm(next_obs)),
-        target_low=t(target_low),
-        target_high=t(target_high),
-    )
+    """One batch on `device` by a `BatchStager` of its own: the same tensors as the learner's
+    stager makes, for tests and tools that stage a batch now and then. The learner keeps one
+    stager for the run (on CUDA its pinned buffers are made once, not per batch)."""
+    stage = BatchStager(device)
+    return stage(obs, goal, action, reward, next_obs, target_low, target_high, obs_norm, goal_norm)
 
 
 # --- the maths -------------------------------------------------------------------------
@@ -130,8 +201,9 @@ def critic_loss(
     target_critic1: nn.Module,
     target_critic2: nn.Module,
     params: TD3Params,
-) -> tuple[torch.Tensor, dict[str, float]]:
-    """Twin-critic TD loss against the smoothed, clipped target."""
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Twin-critic TD loss against the smoothed, clipped target, and the batch's mean Q1 and
+    mean target (0-d tensors on the device: not read here)."""
     with torch.no_grad():
         next_action = smoothed_target_action(
             target_actor, batch.next_obs, batch.goal, params.target_noise, params.target_noise_clip
@@ -147,7 +219,7 @@ def critic_loss(
     q1 = critic1(batch.obs, batch.goal, batch.action)
     q2 = critic2(batch.obs, batch.goal, batch.action)
     loss = (q1 - y).pow(2).mean() + (q2 - y).pow(2).mean()
-    return loss, {"mean_q": float(q1.detach().mean()), "mean_target": float(y.mean())}
+    return loss, {"mean_q": q1.detach().mean(), "mean_target": y.mean()}
 
 
 def actor_loss(batch: Batch, actor: nn.Module, critic1: nn.Module, action_l2: float) -> torch.Tensor:
@@ -206,8 +278,13 @@ class TD3:
         )
         self.updates = 0
 
-    def update(self, batch: Batch) -> dict[str, float]:
-        """One critic step; every `policy_delay`-th also an actor step and the target updates."""
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """One critic step; every `policy_delay`-th also an actor step and the target updates.
+
+        Its statistics (critic_loss, mean_q, mean_target, and actor_loss: NaN without an actor
+        step) are 0-d tensors on the device. Nothing here reads one: a read waits for the device
+        to finish the update, so the learner sums them there and reads an epoch's sums once
+        (`EpochStats`)."""
         loss_q, info = critic_loss(
             batch,
             self.critic1,
@@ -221,7 +298,7 @@ class TD3:
         loss_q.backward()
         self.critic_opt.step()
         self.updates += 1
-        metrics = {"critic_loss": float(loss_q.detach()), **info, "actor_loss": float("nan")}
+        metrics = {"critic_loss": loss_q.detach(), **info}
         if self.updates % self.params.policy_delay == 0:
             # The critics do not move during the actor step; only the actor's grads are used.
             loss_pi = actor_loss(batch, self.actor, self.critic1, self.params.action_l2)
@@ -231,7 +308,9 @@ class TD3:
             polyak_update(self.target_actor, self.actor, self.params.polyak)
             polyak_update(self.target_critic1, self.critic1, self.params.polyak)
             polyak_update(self.target_critic2, self.critic2, self.params.polyak)
-            metrics["actor_loss"] = float(loss_pi.detach())
+            metrics["actor_loss"] = loss_pi.detach()
+        else:
+            metrics["actor_loss"] = torch.full((), math.nan, device=self.device)
         return metrics
 
     def state_dict(self) -> dict[str, Any]:

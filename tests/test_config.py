@@ -131,6 +131,9 @@ def test_bad_file_settings_are_errors(tmp_path: Path, text: str, message: str) -
     ("argv", "message"),
     [
         (["--env", "FetchStack-v4"], "invalid choice"),
+        (["--dense-reward", "r9"], "unknown reward 'r9'; one of: r1, r2, r3, r4, sparse, or a plug-in"),
+        (["--dense-reward", "sparse"], "dense_reward 'sparse' is the sparse reward"),
+        (["--dense-reward", "no_such_module:shaped"], "module 'no_such_module' does not import"),
         (["--run", "a/b"], "invalid run name"),
         (["--batch-size", "0"], "batch_size must be > 0"),
         (["--gamma", "1.5"], "gamma must be in"),

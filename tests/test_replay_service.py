@@ -426,3 +426,46 @@ def test_real_actor_episodes_rewarded_and_paused(
     (counts,) = stats.actors.values()
     assert counts.episodes == stats.inserted_episodes and counts.next_index == counts.episodes
     assert (counts.gaps, counts.out_of_order, counts.sequence_restarts, counts.restarts) == (0, 0, 0, 0)
+
+
+FAILING_PLUGIN = """
+import numpy as np
+
+def fragile(*, observation, achieved_goal, desired_goal):
+    if len(observation) > 100:  # the probe and small batches pass; a large one finds the bug
+        raise ZeroDivisionError("a bug in the user's reward")
+    return -np.linalg.norm(achieved_goal - desired_goal, axis=-1)
+"""
+
+
+def test_a_dense_reward_plugin_that_raises_stops_the_replay_with_status_2_and_serves_no_batch(
+    service: Callable[..., ServiceProcess],
+    connect_args: list[str],
+    hub: zenoh.Session,
+    endpoint: str,
+    run_name: str,
+    tmp_path: Path,
+) -> None:
+    plugins = tmp_path / "plugins"
+    plugins.mkdir()
+    (plugins / "fragile_rewards.py").write_text(FAILING_PLUGIN)
+    replay = service(
+        "d2sr.replay.main", "--run", run_name, *connect_args, "--dense-reward", "fragile_rewards:fragile",
+        "--env", "FetchPush-v4", "--no-rate-limit", "--min-size-to-sample", "0",
+        env={"PYTHONPATH": str(plugins)},
+    )  # fmt: skip
+    replay.wait_for_log("replay ready")
+    rng = np.random.default_rng(5)
+    items = [
+        (Keys(run_name).episodes("p"), make_episode(random_arrays(rng), actor_id="p", index=i).SerializeToString())
+        for i in range(3)
+    ]
+    publish_from_process(tmp_path, endpoint, items)
+    wait_inserted(hub, run_name, 3)
+    assert len(sample(hub, run_name, 64).reward.data) > 0  # its rewards serve while they work
+    with pytest.raises(TransportError):
+        sample(hub, run_name, 256, timeout_s=5.0)  # no batch without the rewards it failed to compute
+    assert replay.wait_or_kill(30.0) == 2
+    log = replay.log()
+    assert "dense reward 'fragile_rewards:fragile' raised: ZeroDivisionError: a bug in the user's reward" in log
+    assert "stopping: the run resumes from its checkpoint once the plug-in is fixed" in log

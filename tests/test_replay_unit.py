@@ -182,6 +182,32 @@ def test_rewards_on_read_match_independent_formula(env_id: str, name: str) -> No
             assert set(np.unique(b["reward"])) == {-1.0, 0.0}
 
 
+PLUGIN = """
+import numpy as np
+
+def weighted(*, observation, achieved_goal, desired_goal):
+    # the object's height, which no table reward reads, and the goal distance
+    return observation[:, 5] - 2.0 * np.linalg.norm(achieved_goal - desired_goal, axis=-1)
+"""
+
+
+def test_a_plugin_dense_reward_is_what_the_replay_computes_on_read_of_relabelled_goals_too(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    (tmp_path / "replay_rewards.py").write_text(PLUGIN)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    core = ReplayCore(replay_cfg(dense_reward="replay_rewards:weighted", method="d2sr"))
+    rng = np.random.default_rng(4)
+    for i in range(6):
+        assert ingest(core, make_episode(random_arrays(rng, "FetchPush-v4"), env_id="FetchPush-v4", index=i))
+    b = batch_of(core, 4096)
+    assert b["relabeled"].any() and not b["relabeled"].all()
+    want = b["next_observation"][:, 5] - 2.0 * np.linalg.norm(b["next_achieved_goal"] - b["goal"], axis=-1)
+    np.testing.assert_allclose(b["reward"], want, rtol=1e-5, atol=1e-5)
+    core.set_phase(SetPhase(phase=SPARSE, recompute=True).SerializeToString())
+    assert set(np.unique(batch_of(core, 512)["reward"])) <= {-1.0, 0.0}  # the switch is to the table's sparse
+
+
 def test_sampler_takes_gripper_columns_and_threshold_from_the_env_facts() -> None:
     """Rewards on read use the storage's gripper columns and success distance (from the EnvSpec),
     not a fixed observation[:, 0:3] and 5 cm."""

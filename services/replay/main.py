@@ -24,6 +24,8 @@ from d2sr.replay.server import ReplayServer
 
 log = logging.getLogger("d2sr.replay")
 
+EXIT_BAD_SETTINGS = 2
+"""Settings it cannot run with, or a dense reward plug-in that failed on a batch: not retried."""
 EXIT_REFUSED = 3
 """Another replay of the run is alive."""
 
@@ -36,7 +38,7 @@ def main(cfg: ReplayConfig, stop: threading.Event | None = None) -> int:
         core = ReplayCore(cfg)
     except ValueError as err:
         log.error("replay: refusing to start: %s", err)
-        return 2
+        return EXIT_BAD_SETTINGS
     try:
         session = open_session(cfg)
     except TransportError as err:
@@ -103,6 +105,8 @@ def _serve(cfg: ReplayConfig, core: ReplayCore, session: zenoh.Session, stop: th
         if core.record is not None:
             core.record.close()
             log.info("record: %d episodes in %s", core.record.written, core.record.path)
+    if server.failure is not None:
+        return EXIT_BAD_SETTINGS
     log.info("replay stopped")
     return 0
 

@@ -4,8 +4,8 @@ A transition (e, t) is drawn uniformly over the stored ones (every episode has T
 episode and step are drawn independently). With probability 1 - 1/(1+k) its goal is replaced
 by the achieved goal at t' uniform in [t+1, T] of the same episode (rows of achieved_goal are
 s_0 .. s_T). The reward is the one of the episode's stored phase (methods.reward_name),
-evaluated at s_{t+1}: the gripper columns of its observation (`EnvSpec.gripper`) and its
-achieved goal. The sampler only draws indices; the storage gathers the arrays (storage.py).
+evaluated at s_{t+1} (`Reward.of_states`: its observation, achieved goal and the goal; the
+table's rewards read the gripper columns, `EnvSpec.gripper`, a plug-in gets all of it). The sampler only draws indices; the storage gathers the arrays (storage.py).
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ class HerSampler:
             raise ValueError(f"her_k must be >= 0, got {her_k}")
         if reward_noise < 0:
             raise ValueError(f"reward_noise must be >= 0, got {reward_noise}")
-        reward(dense_reward)  # fail early on an unknown name
+        reward(dense_reward)  # fail early on an unknown name or a bad plug-in
         self.dense_reward = dense_reward
         self.her_k = her_k
         self.relabel_p = relabel_probability(her_k)
@@ -76,9 +76,7 @@ class HerSampler:
         tr = storage.gather(ep, t)
         goal = tr.desired_goal  # a fresh gather: relabelled in place
         goal[relabeled] = storage.gather_achieved_goals(ep[relabeled], future[relabeled])
-        shapes = storage.shapes
-        gripper = tr.next_observation[:, slice(*shapes.gripper)]
-        rewards = self.rewards(gripper, tr.next_achieved_goal, goal, tr.phase, shapes)
+        rewards = self.rewards(tr.next_observation, tr.next_achieved_goal, goal, tr.phase, storage.shapes)
         if self.reward_noise > 0:
             rewards += rng.uniform(-self.reward_noise, self.reward_noise, size=batch_size).astype(np.float32)
         return Batch(
@@ -96,17 +94,17 @@ class HerSampler:
         )
 
     def rewards(
-        self, gripper: np.ndarray, achieved: np.ndarray, goal: np.ndarray, phases: np.ndarray, shapes: Shapes
+        self, observation: np.ndarray, achieved: np.ndarray, goal: np.ndarray, phases: np.ndarray, shapes: Shapes
     ) -> np.ndarray:
-        """Reward of each row by the reward of its phase (float32), with the env's facts from `shapes`."""
-        env = {"has_object": shapes.has_object, "threshold": shapes.distance_threshold}
+        """Reward of each row (float32) by the reward of its phase, from its next `observation`,
+        `achieved` goal and `goal`, with the env's facts from `shapes`."""
         present = np.unique(phases)
         if len(present) == 1:  # the common case: no masking copies
             fn = reward(reward_name(int(present[0]), self.dense_reward))
-            return fn(gripper, achieved, goal, **env)
+            return fn.of_states(observation, achieved, goal, shapes)
         out = np.empty(len(phases), np.float32)
         for phase in present:
             rows = phases == phase
             fn = reward(reward_name(int(phase), self.dense_reward))
-            out[rows] = fn(gripper[rows], achieved[rows], goal[rows], **env)
+            out[rows] = fn.of_states(observation[rows], achieved[rows], goal[rows], shapes)
         return out

@@ -28,6 +28,7 @@ from typing import NamedTuple
 import zenoh
 
 from d2sr.core.methods import phase_name
+from d2sr.core.plugins import PluginError
 from d2sr.core.transport import process_ident, reliable_publisher
 from d2sr.replay.core import ReplayCore, RequestError
 
@@ -107,6 +108,10 @@ class ReplayServer:
         self._queries: deque[_SampleIn] = deque()
         """Sample queries that found the core busy: served before the next queued event, so a
         flood of episodes cannot delay the learner (a batch needs no ordering against puts)."""
+        self.failure: PluginError | None = None
+        """The dense reward plug-in's error that stopped the service (no batch is served without
+        the rewards it did not compute; the run stops, resumable)."""
+        self._failed = threading.Event()
 
     # -- Zenoh side: copy and enqueue, never block long ----------------------------------
 
@@ -135,6 +140,9 @@ class ReplayServer:
                 data = self._admit(query, payload, since)
                 limiter = self.core.limiter
                 flips = (not limiter.can_insert(self.core.stored_transitions)) != limiter.paused
+            except PluginError as err:
+                self._fail(err)
+                return
             except Exception:
                 # As in the worker: a bug must not escape into Zenoh's thread; the query ends unanswered.
                 log.exception("replay: serving a sample query failed")
@@ -182,7 +190,7 @@ class ReplayServer:
     def run(self, stop: threading.Event) -> None:
         """The worker loop: until `stop`, handle events, serve held queries, signal flow."""
         self._publish_flow()
-        while not stop.is_set():
+        while not stop.is_set() and not self._failed.is_set():
             try:
                 event = self._events.get(timeout=0.05)
             except queue.Empty:
@@ -230,9 +238,19 @@ class ReplayServer:
                 else:
                     self._reply(event.query, key, stats.SerializeToString())
                     self._update_flow()
+        except PluginError as err:
+            self._fail(err)
         except Exception:
             # A bug must not take the replay down with its data; it is logged with its trace.
             log.exception("replay: handling a %s event failed", type(event).__name__)
+
+    def _fail(self, err: PluginError) -> None:
+        """The dense reward plug-in failed on a batch: that batch is not served, and the service
+        stops (`run` returns; the replay exits with status 2, which no supervisor retries)."""
+        if self.failure is None:
+            self.failure = err
+            log.error("replay: %s; stopping: the run resumes from its checkpoint once the plug-in is fixed", err)
+        self._failed.set()
 
     def _admit(self, query: zenoh.Query, payload: bytes, since: float) -> bytes | None:
         """A serialised SampleBatch to reply now, or None: refused (error replied) or held for

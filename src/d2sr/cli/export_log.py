@@ -42,7 +42,7 @@ from d2sr.core.config import ConfigError, DenseReward, parse_command
 from d2sr.core.envs import ENVS, EnvSpec, register_robotics_envs
 from d2sr.core.episode_log import CONFIG_METADATA, read_episodes, read_metadata
 from d2sr.core.methods import DENSE, SPARSE, phase_name, reward_name
-from d2sr.core.rewards import REWARDS, distances, reward
+from d2sr.core.rewards import distances, reward
 from d2sr.v1.episode_pb2 import Episode
 
 RewardChoice = Literal["stored", "sparse", "dense"]
@@ -123,7 +123,6 @@ def step_arrays(episode: Episode, spec: EnvSpec, dense_reward: str, rewards: Rew
     stored = int(episode.stored_phase) or SPARSE
     phase = {"stored": stored, "sparse": SPARSE, "dense": DENSE}[rewards]
     name = reward_name(phase, dense_reward)
-    env = {"threshold": spec.distance_threshold, "has_object": spec.has_object}
     d1, d2 = distances(gripper, achieved[1:], goal, has_object=spec.has_object)
     return StepArrays(
         observation=obs,
@@ -131,7 +130,7 @@ def step_arrays(episode: Episode, spec: EnvSpec, dense_reward: str, rewards: Rew
         desired_goal=goal,
         action=codec.decode(episode.action, "action", dtype=np.float32),
         success=codec.decode(episode.is_success, "is_success", dtype=np.float32),
-        reward=reward(name)(gripper, achieved[1:], goal, **env),
+        reward=reward(name).of_states(obs[1:], achieved[1:], goal, spec),
         gripper_object_distance=d1,
         object_goal_distance=d2,
         phase=phase,
@@ -276,7 +275,7 @@ def write_minari(
     reward_type = REWARD_TYPES.get(next(iter(counts))) if len(counts) == 1 else None
     if reward_type is not None:  # the env's own reward: its spec says so, and rebuilds it
         spec = dataclasses.replace(spec, kwargs={**spec.kwargs, "reward_type": reward_type})
-    formulas = {name: REWARDS[name].formula for name in sorted(counts)}
+    formulas = {name: reward(name).formula for name in sorted(counts)}
     per_reward = "; ".join(f"{name} = {formulas[name]} for {_episodes(n)}" for name, n in sorted(counts.items()))
     description = (
         f"Episodes of d2sr episode logs: {', '.join(str(p) for p in logs)}. Rewards (--reward {rewards}):"

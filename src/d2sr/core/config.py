@@ -27,7 +27,7 @@ from d2sr.core import devices
 from d2sr.core.envs import ENVS, UnknownEnvError, env_spec
 from d2sr.core.keys import KeyNameError, check_chunk
 from d2sr.core.methods import METHODS
-from d2sr.core.rewards import DENSE_REWARDS
+from d2sr.core.rewards import reward
 from d2sr.core.target_clip import TargetClipMode
 from d2sr.core.trigger import (
     BACKSTOPPED_TRIGGERS,
@@ -43,7 +43,8 @@ ProfileChoice = Literal["auto", "paper", "cpu"]
 # The choices come from the tables themselves (Literal of a tuple = Literal of its items), so
 # a new method, reward or env is a flag choice without a second list to keep in step.
 MethodName = Literal[tuple(METHODS)]  # type: ignore[valid-type]
-DenseReward = Literal[DENSE_REWARDS]  # type: ignore[valid-type]
+DenseReward = str
+"""A dense reward's name: the table's (r1-r4) or a plug-in's (MODULE:NAME, or an entry point NAME)."""
 EnvId = Literal[tuple(ENVS)]  # type: ignore[valid-type]
 LogLevel = Literal["debug", "info", "warning", "error"]
 
@@ -170,7 +171,17 @@ class MethodSettings:
     method: MethodName = "d2sr"
     """Method of the paper's table: dense, sparse, d2s, d2s-recompute, d2s-reset, d2sr."""
     dense_reward: DenseReward = "r3"
-    """Dense reward before the switch: r1 -d2, r2 -d1-d2, r3 (1-tanh d1)+(1-tanh d2), r4 1-d1-d2."""
+    """Dense reward before the switch: r1 -d2, r2 -d1-d2, r3 (1-tanh d1)+(1-tanh d2), r4 1-d1-d2; or
+    a plug-in, MODULE:NAME or an installed package's entry point NAME (docs/design.md §1)."""
+
+    def validate_dense_reward(self) -> None:
+        """Refuse a dense reward that is not in the table, or a plug-in that does not load."""
+        if self.dense_reward == "sparse":
+            raise ConfigError("dense_reward 'sparse' is the sparse reward; for Sparse all the way use --method sparse")
+        try:
+            reward(self.dense_reward)
+        except ValueError as err:  # PluginError included
+            raise ConfigError(str(err)) from None
 
 
 @dataclass
@@ -306,6 +317,7 @@ class ReplayConfig(ServiceConfig, MethodSettings, RateSettings, StreamSettings):
     def validate(self) -> None:
         super().validate()
         _check_env(self.env)
+        self.validate_dense_reward()
         _positive(self, "capacity", "max_batch_size", "max_payload_bytes")
         self.validate_rate()
         self.validate_streams()
@@ -425,6 +437,7 @@ class LearnerConfig(ServiceConfig, MethodSettings, SwitchSettings):
     def validate(self) -> None:
         super().validate()
         _check_env(self.env)
+        self.validate_dense_reward()
         if self.branch_from is not None and not (Path(self.branch_from) / "checkpoint.pt").is_file():
             raise ConfigError(f"--branch-from {self.branch_from}: no checkpoint.pt there (not a finished prefix run)")
         self.validate_switch()

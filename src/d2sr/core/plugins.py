@@ -65,6 +65,11 @@ def is_reference(ref: str) -> bool:
     return ":" in ref
 
 
+def has_entry_point(name: str, group: str) -> bool:
+    """Whether an installed package offers an entry point `name` in `group`."""
+    return any(ep.name == name for ep in metadata.entry_points(group=group))
+
+
 def find(ref: str, group: str, option: str) -> Found:
     """The object `ref` names: `MODULE:NAME` imported, or the entry point NAME of `group`.
     PluginError (naming `option`, the flag it came by) if there is none."""

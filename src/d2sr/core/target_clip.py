@@ -10,17 +10,23 @@ produced r, so clipping to it only removes critic over- and under-shoot. Which r
   the authors' released code does (DRLib, D2SSR/td3_per_her.py). With a positive dense reward
   (R_d^3, R_d^4) that cuts every dense target at 0.
 - `none`: no clip.
+
+A dense reward plug-in bounds its rows only if it says how (its `low` and `high` attributes,
+d2sr.core.plugins); without them its rows are not clipped, and `TargetClip.of` logs so.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
 from d2sr.core.methods import DENSE, SPARSE, reward_name
-from d2sr.core.rewards import reward
+from d2sr.core.rewards import PluginReward, reward
+
+log = logging.getLogger(__name__)
 
 TargetClipMode = Literal["reward", "sparse", "none"]
 TARGET_CLIP_MODES: tuple[str, ...] = TargetClipMode.__args__  # type: ignore[attr-defined]
@@ -44,7 +50,14 @@ class TargetClip:
             if mode == "none":
                 continue
             name = "sparse" if mode == "sparse" else reward_name(phase, dense_reward)
-            low[phase], high[phase] = reward(name).return_range(gamma)
+            fn = reward(name)
+            low[phase], high[phase] = fn.return_range(gamma)
+            if isinstance(fn, PluginReward) and not fn.plugin.bounded:
+                log.warning(
+                    "dense reward %s gives no bounds (no low or high attribute): the TD targets of its rows are "
+                    "not clipped",
+                    name,
+                )
         return cls(mode, low, high)
 
     def bounds(self, reward_phase: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -27,7 +27,7 @@ from support import (
     wait_until,
 )
 
-from d2sr.core.episode_log import read_episodes
+from d2sr.core.episode_log import PLUGINS_METADATA, read_episodes, read_metadata
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE, METHODS, SPARSE
 from d2sr.core.transport import TransportError, query_one, reliable_publisher
@@ -451,7 +451,7 @@ def test_a_dense_reward_plugin_that_raises_stops_the_replay_with_status_2_and_se
     (plugins / "fragile_rewards.py").write_text(FAILING_PLUGIN)
     replay = service(
         "d2sr.replay.main", "--run", run_name, *connect_args, "--dense-reward", "fragile_rewards:fragile",
-        "--env", "FetchPush-v4", "--no-rate-limit", "--min-size-to-sample", "0",
+        "--env", "FetchPush-v4", "--no-rate-limit", "--min-size-to-sample", "0", "--record", str(tmp_path / "ep.mcap"),
         env={"PYTHONPATH": str(plugins)},
     )  # fmt: skip
     replay.wait_for_log("replay ready")
@@ -469,3 +469,10 @@ def test_a_dense_reward_plugin_that_raises_stops_the_replay_with_status_2_and_se
     log = replay.log()
     assert "dense reward 'fragile_rewards:fragile' raised: ZeroDivisionError: a bug in the user's reward" in log
     assert "stopping: the run resumes from its checkpoint once the plug-in is fixed" in log
+    assert read_metadata(tmp_path / "ep.mcap")[PLUGINS_METADATA] == {
+        "dense_reward": "fragile_rewards:fragile",
+        "dense_reward.plugin": "fragile_rewards:fragile",
+        "dense_reward.package": "",  # a module on the path, not an installed package
+        "dense_reward.version": "",
+    }
+    assert len(list(read_episodes(tmp_path / "ep.mcap"))) == 3  # what it stored is kept

@@ -12,10 +12,11 @@ import zenoh
 
 from d2sr.core import provenance
 from d2sr.core.config import ReplayConfig, parse_args, to_dict
-from d2sr.core.episode_log import CONFIG_METADATA, PROVENANCE_METADATA, EpisodeLog
+from d2sr.core.episode_log import CONFIG_METADATA, PLUGINS_METADATA, PROVENANCE_METADATA, EpisodeLog
 from d2sr.core.keys import Keys
 from d2sr.core.logs import setup_logging
 from d2sr.core.methods import phase_name
+from d2sr.core.rewards import PluginReward, reward
 from d2sr.core.run_dir import CONFIG_FILE
 from d2sr.core.shutdown import stop_on_signals, stop_with_parent
 from d2sr.core.transport import Rivals, TransportError, open_session
@@ -80,6 +81,10 @@ def _serve(cfg: ReplayConfig, core: ReplayCore, session: zenoh.Session, stop: th
         if run_config.is_file():  # d2sr train wrote it for this start before starting the replay
             settings[CONFIG_FILE] = run_config.read_text()
         core.record.add_metadata(CONFIG_METADATA, settings)
+        if isinstance(dense := reward(cfg.dense_reward), PluginReward):
+            found = dense.plugin.found
+            record = {"dense_reward": found.ref, **{f"dense_reward.{k}": v for k, v in found.provenance().items()}}
+            core.record.add_metadata(PLUGINS_METADATA, record)
         log.info("recording accepted episodes to %s", core.record.path)
     server = ReplayServer(core, session)
     try:

@@ -34,10 +34,13 @@ log = logging.getLogger(__name__)
 
 EPISODE_SCHEMA = Episode.DESCRIPTOR.full_name
 PROVENANCE_METADATA = "d2sr.provenance"
+"""Name of the metadata record with what made the log: the run, its start, the code, the machine."""
 CONFIG_METADATA = "d2sr.config"
 """Metadata record of the settings a log was written under: `replay` (the replay's own,
 YAML) and, where the log lies in a run directory, `config.yaml` (the run's, as that start wrote it)."""
-"""Name of the metadata record with what made the log: the run, its start, the code, the machine."""
+PLUGINS_METADATA = "d2sr.plugins"
+"""Metadata record of the plug-ins the log's rewards came from (absent without any): for the dense
+reward `dense_reward` (as given), `dense_reward.plugin` (MODULE:NAME), `.package` and `.version`."""
 
 
 def free_path(path: Path) -> Path:

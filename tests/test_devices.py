@@ -123,3 +123,26 @@ def test_runs_spread_over_gpus_get_the_gpu_profile_without_device_cuda(two_gpus:
     with pytest.raises(SystemExit) as refused:
         parse_args(ExperimentConfig, ["baselines", "--devices", "cpu", "cuda:0"], prog="t")
     assert refused.value.code == 2
+
+
+@pytest.mark.parametrize(
+    ("cores", "parallel", "want"),
+    [(1, 1, 1), (2, 1, 1), (3, 1, 2), (16, 1, 15), (16, 4, 3), (16, 0, 15), (8, 3, 2), (4, 8, 1), (64, 2, 31)],
+)
+def test_a_cpu_learner_takes_the_cores_less_one_split_among_the_runs(cores: int, parallel: int, want: int) -> None:
+    """The rule `d2sr train` and `d2sr experiment` have given CPU learners (`learner_threads`)."""
+    assert devices.learner_torch_threads("cpu", cores, parallel) == want
+
+
+@pytest.mark.parametrize("device", ["cuda", "cuda:0", "cuda:3"])
+@pytest.mark.parametrize(("cores", "parallel"), [(2, 1), (16, 1), (64, 4)])
+def test_a_gpu_learner_takes_one_thread_and_leaves_the_cores_to_the_actors(
+    device: str, cores: int, parallel: int
+) -> None:
+    assert devices.learner_torch_threads(device, cores, parallel) == devices.CUDA_LEARNER_THREADS == 1
+
+
+@pytest.mark.parametrize("device", ["auto", "gpu"])
+def test_learner_threads_need_a_resolved_device(device: str) -> None:
+    with pytest.raises(devices.DeviceError):
+        devices.learner_torch_threads(device, 16, 1)

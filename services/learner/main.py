@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import sys
@@ -26,17 +27,13 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
         stop = threading.Event()
         stop_on_signals(stop)
         stop_with_parent(stop, log)
-    try:
-        devices.resolve(cfg.device)
-    except devices.DeviceError as err:  # a config built in code, not through validate()
+    try:  # a config built in code, not through validate(), may say `auto` or name a missing GPU
+        cfg = dataclasses.replace(cfg, device=devices.resolve(cfg.device))
+    except devices.DeviceError as err:
         log.error("%s", err)
         return 2
-    if cfg.torch_threads is not None:
-        torch.set_num_threads(cfg.torch_threads)
-    elif cfg.device == "cpu" and "OMP_NUM_THREADS" not in os.environ:
-        # Actors and the replay share the cores: an oversubscribed torch thread pool is many
-        # times slower than one thread (measured 83 ms vs 11 ms per batch-256 update on 2 cores).
-        torch.set_num_threads(max(1, (os.cpu_count() or 1) // 4))
+    if (threads := torch_threads(cfg)) is not None:
+        torch.set_num_threads(threads)
     log.debug("torch threads: %d", torch.get_num_threads())
     try:
         session = open_session(cfg)
@@ -47,6 +44,22 @@ def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
         return run(cfg, session, stop)
     finally:
         session.close()
+
+
+def torch_threads(cfg: LearnerConfig) -> int | None:
+    """The torch threads a standalone learner sets (None: torch's own, from OMP_NUM_THREADS):
+    --torch-threads, else OMP_NUM_THREADS, else on a GPU `devices.learner_torch_threads` (one:
+    the cores go to the actors) and on the CPU a quarter of the cores. Actors and the replay share
+    the cores: an oversubscribed torch thread pool is many times slower than one thread (measured
+    83 ms vs 11 ms per batch-256 update on 2 cores). `cfg.device` is resolved."""
+    if cfg.torch_threads is not None:
+        return cfg.torch_threads
+    if "OMP_NUM_THREADS" in os.environ:
+        return None
+    cores = os.cpu_count() or 1
+    if devices.is_cuda(cfg.device):
+        return devices.learner_torch_threads(cfg.device, cores, 1)
+    return max(1, cores // 4)
 
 
 def cli(argv: list[str] | None = None) -> None:

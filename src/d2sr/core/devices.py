@@ -52,3 +52,22 @@ def resolve(name: str) -> str:
 def round_robin(devices: tuple[str, ...], index: int) -> str | None:
     """The device of the `index`-th run when runs are spread over `devices` (None: no list)."""
     return devices[index % len(devices)] if devices else None
+
+
+CUDA_LEARNER_THREADS = 1
+"""Torch CPU threads of a learner on a GPU. Every tensor op of its update runs on the device; its
+host side is one Python thread launching kernels plus the normalisers' numpy, neither of which
+torch's intra-op pool runs, so more threads only spin beside the actors that need the cores."""
+
+
+def learner_torch_threads(device: str, cores: int, parallel: int) -> int:
+    """Torch CPU threads for each of `parallel` learners on `device` (resolved: cpu, cuda or
+    cuda:N) sharing a machine of `cores` cores. On a GPU `CUDA_LEARNER_THREADS`, the cores going
+    to the actors; on the CPU one core stays with the actors and replays (at 40 updates per
+    episode they use a small share of it) and the rest is split among the learners."""
+    check_name(device)
+    if device == "auto":
+        raise DeviceError("learner_torch_threads needs a resolved device (cpu, cuda or cuda:N), got 'auto'")
+    if is_cuda(device):
+        return CUDA_LEARNER_THREADS
+    return max(1, (cores - 1) // max(parallel, 1))

@@ -57,13 +57,21 @@ def expected_shapes(in_dim: int, hidden_sizes: Sequence[int], out_dim: int) -> d
 
 
 def actor_to_proto(actor: Actor, weights: PolicyWeights) -> None:
-    """Write the actor's architecture and state dict (float32, in order) into `weights`."""
+    """Write the actor's architecture and state dict (float32, in order) into `weights`.
+
+    The tensors leave the actor's device in one copy: flattened and joined there, copied to the
+    host once (each blocking copy waits for the device), then split into views of that copy."""
     del weights.hidden_sizes[:]
     weights.hidden_sizes.extend(actor.hidden_sizes)
     del weights.actor[:]
-    for name, tensor in actor.state_dict().items():
+    state = actor.state_dict()
+    if not state:
+        return
+    on_host = torch.cat([t.detach().reshape(-1).to(torch.float32) for t in state.values()]).cpu()
+    parts = torch.split(on_host, [t.numel() for t in state.values()])
+    for (name, tensor), part in zip(state.items(), parts, strict=True):
         item = weights.actor.add(name=name)
-        codec.encode(tensor.detach().to("cpu", torch.float32).numpy(), item.tensor)
+        codec.encode(part.view(tensor.shape).numpy(), item.tensor)
 
 
 def actor_from_proto(weights: PolicyWeights, obs_dim: int, goal_dim: int, act_dim: int) -> Actor:

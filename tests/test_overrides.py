@@ -12,9 +12,9 @@ import yaml
 from support import run_d2sr as d2sr
 from support import tiny_experiment_args as tiny_args
 
+from d2sr.analysis.results import collect
 from d2sr.cli.experiment import ExperimentConfig, plan
 from d2sr.cli.experiment.reuse import planned_settings
-from d2sr.cli.report import collect
 from d2sr.cli.train import TrainConfig, service_configs
 from d2sr.core.config import ConfigError, LearnerConfig, ReplayConfig, parse_args, parse_overrides
 

@@ -20,8 +20,9 @@ import numpy as np
 import pytest
 import yaml
 
-from d2sr.cli.plot import display_name, group_order, plot_curve, plot_run, plot_runs
-from d2sr.cli.report import report
+from d2sr.analysis.labels import display_name, group_order
+from d2sr.analysis.plots import plot_curve, plot_run, plot_runs
+from d2sr.analysis.report import report
 from d2sr.core.run_dir import read_run_curve
 
 BIN = Path(sys.executable).parent
@@ -214,7 +215,7 @@ def test_one_run_curves_are_written(exp: Path, tmp_path: Path) -> None:
 
 def test_the_updates_axis_is_the_learners_count_joined_to_the_prefix(exp: Path) -> None:
     """`--x updates`: a warm-up's compute shows on it, where env steps stand still."""
-    from d2sr.cli.plot import x_values
+    from d2sr.analysis.plots import x_values
 
     curve = read_run_curve(exp / "d2sr-s0")
     want = [float(r["updates"]) for r in joined(exp / "d2sr-s0")]
@@ -450,7 +451,7 @@ def test_the_comparison_statistics_match_an_independent_computation(tmp_path: Pa
 
 
 def test_one_seed_has_no_interval_over_seeds() -> None:
-    from d2sr.cli.comparison import method_scores, versus
+    from d2sr.analysis.comparison import method_scores, versus
 
     one, two = method_scores({"D2SR": [0.95], "Sparse": [0.2, 0.4]})
     assert one.mean == 0.95 and all(math.isnan(v) for v in (*one.mean_ci, *one.iqm_ci))
@@ -463,7 +464,7 @@ def test_the_intervals_are_the_same_at_every_regeneration_and_leave_numpys_state
     """rliable's bootstrap draws its resamples from numpy's global generator (the random_state it
     takes is not used for them): the report seeds that generator for its bootstraps, so five seeds
     a side, whose intervals depend on the draws, print the same intervals from any state."""
-    from d2sr.cli.comparison import method_scores, versus
+    from d2sr.analysis.comparison import method_scores, versus
 
     groups = {"D2SR": [0.95, 0.98, 0.99, 0.97, 0.90], "Sparse": [0.19, 0.07, 0.96, 0.05, 0.21]}  # overlapping
     results = []
@@ -482,7 +483,7 @@ def test_the_bootstraps_statistics_are_rliables_own() -> None:
     floor), unequal seed counts, one seed, identical methods, and several tasks."""
     from rliable import metrics
 
-    from d2sr.cli.comparison import interquartile_mean, probability_of_improvement
+    from d2sr.analysis.comparison import interquartile_mean, probability_of_improvement
 
     rng = np.random.default_rng(7)
     for _ in range(200):
@@ -582,7 +583,7 @@ def test_a_branch_recovers_on_its_curve_joined_to_its_prefix(exp: Path) -> None:
 
 
 def test_a_moving_mean_of_exactly_the_threshold_reaches_it() -> None:
-    from d2sr.cli.comparison import first_reaching_row
+    from d2sr.analysis.comparison import first_reaching_row
 
     # 75 of 150 test episodes over five epochs of 30 is one half, though numpy's mean of these
     # five rates is 0.4999999999999999.
@@ -593,7 +594,7 @@ def test_a_moving_mean_of_exactly_the_threshold_reaches_it() -> None:
 
 
 def test_the_band_leaves_out_epochs_one_seed_tested_and_counts_a_repeated_epoch_once() -> None:
-    from d2sr.cli.comparison import band_width
+    from d2sr.analysis.comparison import band_width
 
     epochs = np.array([1, 2, 3, 4])
     a = (epochs, np.array([0.0, 0.2, np.nan, 0.4]))
@@ -675,7 +676,7 @@ def _exact_sign_flip_less(differences: list[float]) -> float:
 
 
 def test_the_paired_sign_flip_test_is_exact() -> None:
-    from d2sr.cli.comparison import paired_permutation_p
+    from d2sr.analysis.comparison import paired_permutation_p
 
     rng = np.random.default_rng(3)
     for n in (2, 3, 5):

@@ -1,6 +1,6 @@
 """Benchmark: one bootstrap of `d2sr report`'s statistics (2,000 resamples, five seeds a side,
 rliable's `get_interval_estimates`), with the per-resample statistic computed in numpy
-(d2sr.cli.comparison) against rliable's own scipy-backed one, interleaved in one run. Prints
+(d2sr.analysis.comparison) against rliable's own scipy-backed one, interleaved in one run. Prints
 seconds a bootstrap and the ratio; asserts only that both give the same estimates.
 """
 
@@ -14,7 +14,7 @@ import pytest
 from rliable import library as rly
 from rliable import metrics
 
-from d2sr.cli.comparison import BOOTSTRAP_REPS, SEED, interquartile_mean, probability_of_improvement
+from d2sr.analysis.comparison import BOOTSTRAP_REPS, SEED, interquartile_mean, probability_of_improvement
 
 pytestmark = pytest.mark.bench
 

@@ -22,7 +22,7 @@ from typing import Annotated, Any
 import tyro
 import zenoh
 
-from d2sr.cli.plot import plot_run
+from d2sr.analysis.plots import plot_run
 from d2sr.core import devices, provenance, tracking
 from d2sr.core import run_dir as run_files
 from d2sr.core.codec import CodecError, parse

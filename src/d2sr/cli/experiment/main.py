@@ -8,6 +8,9 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from d2sr.analysis.labels import run_label
+from d2sr.analysis.report import report
+from d2sr.analysis.results import Selection, run_dirs
 from d2sr.cli.experiment.config import ExperimentConfig
 from d2sr.cli.experiment.local import run_local
 from d2sr.cli.experiment.plans import EXPERIMENTS, PlannedRun, plan
@@ -15,8 +18,6 @@ from d2sr.cli.experiment.reuse import resolved_settings, reuse_conflicts
 from d2sr.cli.experiment.runs import PLAN_DIR, evaluate_finished, finished, is_prefix
 from d2sr.cli.experiment.slurm import run_submitit
 from d2sr.cli.experiment.status import print_status
-from d2sr.cli.plot import run_label
-from d2sr.cli.report import Selection, report, run_dirs
 from d2sr.core.config import ConfigError, parse_args
 from d2sr.core.logs import setup_logging
 

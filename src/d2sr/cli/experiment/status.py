@@ -39,11 +39,11 @@ from typing import Any, Literal
 
 import numpy as np
 
+from d2sr.analysis.results import read_evaluation
 from d2sr.cli.experiment.config import ExperimentConfig
 from d2sr.cli.experiment.plans import EXPERIMENTS, PlannedRun
 from d2sr.cli.experiment.runs import plan_file, run_curve
 from d2sr.cli.experiment.slurm import recorded_job
-from d2sr.cli.report import read_evaluation
 from d2sr.core import provenance
 from d2sr.core import run_dir as run_files
 from d2sr.core.run_dir import Curve, lock_held

@@ -4,6 +4,7 @@ mcap library's own reader and compared number for number with the episodes and t
 from __future__ import annotations
 
 import json
+import os
 import warnings
 from pathlib import Path
 
@@ -250,3 +251,36 @@ def test_export_log_refuses_bad_inputs(tmp_path: Path) -> None:
     assert out.returncode == 2 and "give --foxglove OUT.mcap, --minari DATASETS_DIR, or both" in out.stderr
     out = d2sr("export-log", str(tmp_path / "e.mcap"), "--minari", str(tmp_path), "--dataset-id", "bad id")
     assert out.returncode == 2 and "expected NAMESPACE/NAME-vN" in out.stderr
+
+
+def test_a_log_rewarded_by_a_plugin_is_recomputed_with_it_and_said_plainly_when_it_is_not_here(
+    tmp_path: Path,
+) -> None:
+    plugins = tmp_path / "plugins"
+    plugins.mkdir()
+    (plugins / "log_rewards.py").write_text(
+        "def height(*, observation, achieved_goal, desired_goal):\n    return 1.0 * observation[:, 5]\n"
+    )
+    log = EpisodeLog(tmp_path / "episodes.mcap")
+    log.add_metadata(CONFIG_METADATA, {"replay": yaml.safe_dump({"dense_reward": "log_rewards:height"})})
+    arrays = random_arrays(np.random.default_rng(6))
+    episode = make_episode(arrays, actor_id="a-1", index=0)
+    episode.stored_phase = DENSE
+    log.write("d2sr/x/episodes/a-1", episode, log_time_ns=10_000_000_000)
+    log.close()
+    view = tmp_path / "view.mcap"
+    here = d2sr("export-log", str(tmp_path / "episodes.mcap"), "--foxglove", str(view), env=with_path(plugins))
+    assert here.returncode == 0, here.stderr
+    with open(view, "rb") as f:
+        rows = [json.loads(m.data) for _, _, m in make_reader(f).iter_messages()]
+    np.testing.assert_allclose([r["reward"] for r in rows], arrays["observation"][1:, 5], rtol=1e-6)
+    assert {r["reward_name"] for r in rows} == {"log_rewards:height"}
+    view.unlink()
+    elsewhere = d2sr("export-log", str(tmp_path / "episodes.mcap"), "--foxglove", str(view))
+    assert elsewhere.returncode == 1 and not view.exists()
+    assert "the log's run's dense reward 'log_rewards:height' cannot be computed here" in elsewhere.stderr
+    assert "module 'log_rewards' does not import" in elsewhere.stderr
+
+
+def with_path(folder: Path) -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(folder)}

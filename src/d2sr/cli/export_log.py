@@ -173,6 +173,21 @@ def logged_dense_reward(path: Path) -> str | None:
         return None
 
 
+def dense_reward_of(path: Path, dense_reward: str | None) -> str:
+    """The dense reward that rewards `path`'s episodes: `dense_reward`, else the log's run's, else
+    r3; ValueError, naming the log, if it cannot be computed here (a plug-in not installed)."""
+    name = dense_reward or logged_dense_reward(path) or "r3"
+    try:
+        reward(name)
+    except ValueError as err:  # PluginError included
+        given = "--dense-reward" if dense_reward else "the log's run's dense reward"
+        raise ValueError(
+            f"{path}: {given} {name!r} cannot be computed here: {err} (install the package that provides it, "
+            "or give --dense-reward)"
+        ) from None
+    return name
+
+
 def write_view(
     logs: list[Path], out: Path, dense_reward: str | None, rewards: RewardChoice = "stored"
 ) -> tuple[int, int]:
@@ -184,7 +199,7 @@ def write_view(
         schema = writer.register_schema("d2sr.Step", "jsonschema", json.dumps(STEP_SCHEMA).encode())
         channel = writer.register_channel(TOPIC, "json", schema)
         for path in logs:
-            rewarded_by = dense_reward or logged_dense_reward(path) or "r3"
+            rewarded_by = dense_reward_of(path, dense_reward)
             for episode, end, _ in logged_episodes([path], dense_reward):
                 rows = list(steps(episode, episodes, ENVS[episode.env_id], rewarded_by, rewards))
                 for row in rows:
@@ -201,7 +216,7 @@ def logged_episodes(
     """(episode, log time, its arrays) of every valid episode of the logs, in order. Dense rewards
     are `dense_reward`, else the one the log's run was configured with, else r3 (the default)."""
     for path in logs:
-        rewarded_by = dense_reward or logged_dense_reward(path) or "r3"
+        rewarded_by = dense_reward_of(path, dense_reward)
         for logged in read_episodes(path):
             try:
                 episode = codec.parse(Episode, logged.data)
@@ -349,7 +364,11 @@ class ExportLogConfig:
 def cli(argv: list[str] | None = None) -> None:
     cfg = parse_command(ExportLogConfig, argv, prog="d2sr export-log")
     if cfg.foxglove is not None:
-        episodes, messages = write_view(list(cfg.logs), cfg.foxglove, cfg.dense_reward, cfg.reward)
+        try:
+            episodes, messages = write_view(list(cfg.logs), cfg.foxglove, cfg.dense_reward, cfg.reward)
+        except ValueError as err:
+            print(f"d2sr export-log: error: {err}", file=sys.stderr)
+            sys.exit(1)
         print(f"wrote {cfg.foxglove}: {messages:,} steps of {episodes:,} episodes on {TOPIC}")
     if cfg.minari is not None:
         try:

@@ -26,11 +26,13 @@ import yaml
 from support import fake_run, free_port
 
 from d2sr.actor.policy import Exploration, explore
-from d2sr.cli.evaluate import VIDEO_FPS, cli, episode_seeds, wilson_interval, write_video
+from d2sr.cli.evaluate import cli
 from d2sr.core.config import ActorConfig
 from d2sr.core.envs import ENVS
 from d2sr.core.run_dir import POLICY_FILE
 from d2sr.core.shipped_policy import ShippedPolicyError, load_policy, save_policy
+from d2sr.evaluation.episodes import episode_seeds, wilson_interval
+from d2sr.evaluation.rendering import VIDEO_FPS, write_video
 from d2sr.learner import checkpoint
 
 BIN = Path(sys.executable).parent

@@ -107,7 +107,7 @@ def test_export_and_evaluate_refuse_what_they_cannot_use(tmp_path: Path) -> None
 def test_the_onnx_exporter_keeps_its_notices_about_itself_and_lets_real_warnings_through(tmp_path: Path) -> None:
     pytest.importorskip("onnxscript")
     from d2sr.api import load_policy
-    from d2sr.cli.export import EXPORTER_LOGGER, quiet_exporter, write
+    from d2sr.export.formats import EXPORTER_LOGGER, quiet_exporter, write
 
     records: list[logging.LogRecord] = []
     handler = logging.Handler()

@@ -23,19 +23,15 @@ from typing import Any
 import numpy as np
 
 from d2sr.actor.policy import Exploration, explore
-from d2sr.cli.evaluate import (
-    EXPORTED,
-    EvaluateConfig,
-    EvaluateError,
-    Loaded,
-    evaluate_policy,
-    make_env,
-    worker_policy,
-)
 from d2sr.core.config import ActorConfig
 from d2sr.core.envs import ENVS, register_robotics_envs
 from d2sr.core.run_dir import CHECKPOINT_FILE, locate_policy
 from d2sr.core.shipped_policy import ShippedPolicy, ShippedPolicyError, read_policy
+from d2sr.evaluation.config import EvaluateConfig, EvaluateError
+from d2sr.evaluation.episodes import evaluate_policy
+from d2sr.evaluation.policies import Loaded, worker_policy
+from d2sr.evaluation.rendering import make_env
+from d2sr.export.formats import EXPORTED
 
 State = tuple[np.ndarray, ...] | None
 """Stable-Baselines3's recurrent state: this policy keeps none, and hands back what it is given."""

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from d2sr.core import config
+from d2sr.core import config, envs
 from d2sr.core.config import (
     ActorConfig,
     ConfigError,
@@ -130,7 +130,7 @@ def test_bad_file_settings_are_errors(tmp_path: Path, text: str, message: str) -
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--env", "FetchStack-v4"], "invalid choice"),
+        (["--env", "FetchStack-v4"], "unknown env 'FetchStack-v4'; supported: FetchReach-v4"),
         (["--dense-reward", "r9"], "unknown reward 'r9'; one of: r1, r2, r3, r4, sparse, or a plug-in"),
         (["--dense-reward", "sparse"], "dense_reward 'sparse' is the sparse reward"),
         (["--dense-reward", "no_such_module:shaped"], "module 'no_such_module' does not import"),
@@ -184,3 +184,24 @@ def test_an_earlier_no_multicast_setting_is_read_as_multicast(tmp_path: Path) ->
     flat = tmp_path / "flat.yaml"
     flat.write_text("no_multicast: true\n")
     assert resolve(ActorConfig, config_file=flat).multicast is False
+
+
+EXAMPLE_TASK = Path(__file__).resolve().parent.parent / "examples" / "own-task" / "src"
+
+
+def test_an_env_spec_plugin_makes_its_env_the_runs_and_a_contradicting_env_is_refused(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.syspath_prepend(str(EXAMPLE_TASK))
+    monkeypatch.setattr("d2sr.core.envs.ENVS", dict(envs.ENVS))
+    monkeypatch.setattr("d2sr.core.plugins.ENVS", envs.ENVS)
+    learner = config.parse_args(LearnerConfig, ["--env-spec", "d2sr_pointmass:SPEC"], prog="t")
+    assert learner.env == "PointMassReach-v0" and envs.env_spec("PointMassReach-v0").obs_dim == 6
+    same = config.parse_args(
+        LearnerConfig, ["--env-spec", "d2sr_pointmass:SPEC", "--env", "PointMassReach-v0"], prog="t"
+    )
+    assert same.env == "PointMassReach-v0"
+    with pytest.raises(ConfigError, match=r"--env FetchReach-v4 is not the env of --env-spec d2sr_pointmass:SPEC"):
+        LearnerConfig(env="FetchReach-v4", env_spec="d2sr_pointmass:SPEC").validate()
+    with pytest.raises(ConfigError, match="--env-spec 'd2sr_pointmass:NOPE': module 'd2sr_pointmass' has no 'NOPE'"):
+        LearnerConfig(env_spec="d2sr_pointmass:NOPE").validate()

@@ -28,6 +28,7 @@ from d2sr.core.config import ActorConfig
 from d2sr.core.envs import env_spec, make_env
 from d2sr.core.keys import Keys
 from d2sr.core.logs import RateLimitedLog, setup_logging
+from d2sr.core.plugins import load_env_spec
 from d2sr.core.rollout import EpisodeArrays, collect_episode
 from d2sr.core.seeding import Purpose, stream
 from d2sr.core.shutdown import stop_on_signals, stop_with_parent
@@ -167,6 +168,8 @@ class Worker:
         self.session = session
         self.keys = Keys(cfg.run)
         self.actor_id = cfg.actor_id(slot)
+        if cfg.env_spec is not None:  # a worker is a fresh process: the plug-in joins its env table too
+            load_env_spec(cfg.env_spec)
         self.spec = env_spec(cfg.env)
         self.env = make_env(cfg.env)
         self.rng, self.train_seeds, self.eval_seeds = worker_streams(cfg, slot, restarts)

@@ -27,6 +27,7 @@ from d2sr.core import devices
 from d2sr.core.envs import ENVS, UnknownEnvError, env_spec
 from d2sr.core.keys import KeyNameError, check_chunk
 from d2sr.core.methods import METHODS
+from d2sr.core.plugins import PluginError, load_env_spec
 from d2sr.core.rewards import reward
 from d2sr.core.target_clip import TargetClipMode
 from d2sr.core.trigger import (
@@ -45,7 +46,9 @@ ProfileChoice = Literal["auto", "paper", "cpu"]
 MethodName = Literal[tuple(METHODS)]  # type: ignore[valid-type]
 DenseReward = str
 """A dense reward's name: the table's (r1-r4) or a plug-in's (MODULE:NAME, or an entry point NAME)."""
-EnvId = Literal[tuple(ENVS)]  # type: ignore[valid-type]
+EnvId = str
+"""An env id of the table (d2sr.core.envs.ENVS), or of an --env-spec plug-in."""
+DEFAULT_ENV = "FetchPush-v4"
 LogLevel = Literal["debug", "info", "warning", "error"]
 
 # Paper profile = the dataclass defaults. `cpu` sizes the update for a 2-core machine. The
@@ -120,6 +123,9 @@ class ServiceConfig(TransportSettings):
     """TOML or YAML file of settings; command-line flags override it."""
     log_level: LogLevel = "info"
     """Logging level."""
+    env_spec: str | None = None
+    """A goal-conditioned Gymnasium env the table does not know: its EnvSpec as MODULE:NAME, or an
+    installed package's entry point NAME (group d2sr.envs); the env is then its id (docs/design.md §1)."""
 
     def override_tables(self) -> dict[str, dict[str, Any]]:
         """Settings given as `--set` overrides, by table (a command that takes them says so)."""
@@ -141,6 +147,22 @@ class ServiceConfig(TransportSettings):
         except KeyNameError as err:
             raise ConfigError(str(err)) from None
         self.validate_transport()
+        self.validate_env_spec()
+
+    def validate_env_spec(self) -> None:
+        """Load the --env-spec plug-in into the env table (its env the run's: --env, if given, must
+        be that env); ConfigError naming what is wrong with it."""
+        if self.env_spec is None:
+            return
+        try:
+            spec, _ = load_env_spec(self.env_spec)
+        except PluginError as err:
+            raise ConfigError(str(err)) from None
+        env = getattr(self, "env", spec.env_id)
+        if env in (None, DEFAULT_ENV) and hasattr(self, "env"):
+            self.env = spec.env_id  # type: ignore[attr-defined]
+        elif env != spec.env_id:
+            raise ConfigError(f"--env {env} is not the env of --env-spec {self.env_spec} ({spec.env_id})")
 
 
 def _check_env(env: str | None) -> None:
@@ -337,7 +359,7 @@ class ActorConfig(ServiceConfig, StreamSettings):
 
     section: ClassVar[str] = "actor"
 
-    env: EnvId = "FetchPush-v4"
+    env: EnvId = DEFAULT_ENV
     """Gymnasium-Robotics Fetch env id."""
     n: int = 2
     """Number of env worker processes."""
@@ -385,7 +407,7 @@ class LearnerConfig(ServiceConfig, MethodSettings, SwitchSettings):
 
     section: ClassVar[str] = "learner"
 
-    env: EnvId = "FetchPush-v4"
+    env: EnvId = DEFAULT_ENV
     """Gymnasium-Robotics Fetch env id (for shapes and evaluation)."""
     device: str = "cpu"
     """Torch device of the networks: cpu, cuda, cuda:N or auto (a GPU if there is one)."""

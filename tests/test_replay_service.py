@@ -476,3 +476,20 @@ def test_a_dense_reward_plugin_that_raises_stops_the_replay_with_status_2_and_se
         "dense_reward.version": "",
     }
     assert len(list(read_episodes(tmp_path / "ep.mcap"))) == 3  # what it stored is kept
+
+
+def test_a_dense_reward_plugin_that_fails_its_probe_is_refused_before_the_replay_starts(
+    service: Callable[..., ServiceProcess], connect_args: list[str], run_name: str, tmp_path: Path
+) -> None:
+    plugins = tmp_path / "plugins"
+    plugins.mkdir()
+    (plugins / "flat_rewards.py").write_text(
+        "def columns(*, observation, achieved_goal, desired_goal):\n    return observation[:, :2]\n"
+    )
+    replay = service(
+        "d2sr.replay.main", "--run", run_name, *connect_args, "--dense-reward", "flat_rewards:columns",
+        "--env", "FetchReach-v4", env={"PYTHONPATH": str(plugins)},
+    )  # fmt: skip
+    assert replay.wait_or_kill(60.0) == 2
+    assert "refusing to start: dense reward 'flat_rewards:columns' returned shape (16, 2) for 16 rows" in replay.log()
+    assert "replay ready" not in replay.log()

@@ -12,10 +12,12 @@ import zenoh
 
 from d2sr.core import provenance
 from d2sr.core.config import ReplayConfig, parse_args, to_dict
+from d2sr.core.envs import make_env
 from d2sr.core.episode_log import CONFIG_METADATA, PLUGINS_METADATA, PROVENANCE_METADATA, EpisodeLog
 from d2sr.core.keys import Keys
 from d2sr.core.logs import setup_logging
 from d2sr.core.methods import phase_name
+from d2sr.core.plugins import probe_reward
 from d2sr.core.rewards import PluginReward, reward
 from d2sr.core.run_dir import CONFIG_FILE
 from d2sr.core.shutdown import stop_on_signals, stop_with_parent
@@ -37,7 +39,8 @@ def main(cfg: ReplayConfig, stop: threading.Event | None = None) -> int:
     stop_with_parent(stop, log)
     try:
         core = ReplayCore(cfg)
-    except ValueError as err:
+        probe_dense_reward(cfg)
+    except ValueError as err:  # PluginError included
         log.error("replay: refusing to start: %s", err)
         return EXIT_BAD_SETTINGS
     try:
@@ -61,6 +64,19 @@ def main(cfg: ReplayConfig, stop: threading.Event | None = None) -> int:
         return _serve(cfg, core, session, stop)
     finally:
         session.close()
+
+
+def probe_dense_reward(cfg: ReplayConfig) -> None:
+    """A dense reward plug-in is called once on states drawn from the env's own observation space
+    before anything is stored (PluginError if its result is not as promised); the table's are not."""
+    dense = reward(cfg.dense_reward)
+    if isinstance(dense, PluginReward) and cfg.env is not None:
+        env = make_env(cfg.env)
+        try:
+            probe_reward(dense.plugin, env.observation_space)
+        finally:
+            env.close()
+        log.info("dense reward %s (%s) passed its probe", dense.name, dense.formula)
 
 
 def _serve(cfg: ReplayConfig, core: ReplayCore, session: zenoh.Session, stop: threading.Event) -> int:

@@ -47,7 +47,7 @@ def test_cpu_profile_changes_only_the_batch() -> None:
 def test_batch_size_alone_keeps_the_updates_per_episode(tmp_path: Path) -> None:
     """`d2sr train --batch-size 512` must not change the paper's 40 updates per episode: the
     replay's limiter counts batches, whatever their size."""
-    from d2sr.cli.train import TrainConfig, service_configs
+    from d2sr.training.config import TrainConfig, service_configs
 
     toml = tmp_path / "b.toml"
     toml.write_text("[learner]\nbatch_size = 512\n")
@@ -64,7 +64,7 @@ def test_every_command_defaults_to_the_profile_of_its_device() -> None:
     """One rule everywhere: `auto`, which is `paper` on a CUDA device and `cpu` otherwise. The
     replay needs none (its limiter counts batches), so services started apart pace alike."""
     from d2sr.cli.experiment.config import ExperimentConfig
-    from d2sr.cli.train import TrainConfig
+    from d2sr.training.config import TrainConfig
 
     commands = (ReplayConfig, ActorConfig, LearnerConfig, TrainConfig, ExperimentConfig)
     assert {cls.__name__: cls().profile for cls in commands} == {cls.__name__: "auto" for cls in commands}
@@ -87,7 +87,7 @@ def test_auto_reads_the_device_the_config_file_gives(tmp_path: Path, monkeypatch
 
 
 def test_train_profile_follows_the_device() -> None:
-    from d2sr.cli.train import TrainConfig
+    from d2sr.training.config import TrainConfig
 
     assert parse_args(TrainConfig, [], prog="t").profile == "cpu"
     assert parse_args(TrainConfig, ["--profile", "paper"], prog="t").profile == "paper"

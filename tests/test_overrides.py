@@ -15,8 +15,8 @@ from support import tiny_experiment_args as tiny_args
 from d2sr.analysis.results import collect
 from d2sr.cli.experiment import ExperimentConfig, plan
 from d2sr.cli.experiment.reuse import planned_settings
-from d2sr.cli.train import TrainConfig, service_configs
 from d2sr.core.config import ConfigError, LearnerConfig, ReplayConfig, parse_args, parse_overrides
+from d2sr.training.config import TrainConfig, service_configs
 
 CLASSES = {"train": TrainConfig, "replay": ReplayConfig, "learner": LearnerConfig}
 FIXTURES = Path(__file__).parent / "fixtures" / "comparison"

@@ -117,8 +117,8 @@ def test_inspect_and_replay_log_into_a_fresh_replay(
 def test_a_resumed_branch_keeps_its_prefix_whatever_settings_file_it_reads(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from d2sr.cli.train import TrainConfig
     from d2sr.core.config import parse_args
+    from d2sr.training.config import TrainConfig
 
     def run_dir(name: str, branch_from: Path | None) -> Path:
         d = tmp_path / name

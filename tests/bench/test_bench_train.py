@@ -44,11 +44,11 @@ import yaml
 import zenoh
 from support import REPO, free_port, proc_stats
 
-from d2sr.cli.train import learner_threads
 from d2sr.core import codec
 from d2sr.core.config import ServiceConfig
 from d2sr.core.keys import Keys
 from d2sr.core.transport import TransportError, open_session, query_one
+from d2sr.training.config import learner_threads
 from d2sr.v1.replay_pb2 import ReplayStats
 
 pytestmark = pytest.mark.bench

@@ -24,9 +24,9 @@ from d2sr.cli.experiment.runs import (
     train_argv,
     unfinished,
 )
-from d2sr.cli.train import learner_threads
 from d2sr.core.run_dir import METRICS_FILE
 from d2sr.core.shutdown import stop_on_signals
+from d2sr.training.config import learner_threads
 
 
 class LocalPool:

@@ -15,9 +15,9 @@ import yaml
 
 from d2sr.cli.experiment.config import ExperimentConfig
 from d2sr.cli.experiment.plans import PlannedRun
-from d2sr.cli.train import TrainConfig, service_configs
 from d2sr.core.config import ConfigError, plain, read_file, resolve, to_dict
 from d2sr.core.run_dir import CONFIG_FILE, read_config
+from d2sr.training.config import TrainConfig, service_configs
 
 EXPERIMENT_ONLY = {f.name for f in dataclasses.fields(ExperimentConfig)} - {
     f.name for f in dataclasses.fields(TrainConfig)

@@ -35,7 +35,7 @@ from d2sr.cli.experiment.runs import (
     train_argv,
     unfinished,
 )
-from d2sr.cli.train import learner_threads
+from d2sr.training.config import learner_threads
 
 SQUEUE_TIMEOUT_S = 60.0
 

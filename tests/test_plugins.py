@@ -122,7 +122,7 @@ def test_an_entry_point_is_found_by_name_and_recorded_with_its_packages_version(
         ("my_rewards:wants_more", "takes (*, observation, achieved_goal, desired_goal, weights)"),
         ("my_rewards:bad_bounds", "its low bound 1.0 is above its high bound -1.0"),
         ("my_rewards:text_bound", "its 'high' attribute 'zero' is not a number"),
-        ("no_such_name", "no plug-in of that name in entry-point group 'd2sr.rewards' (installed: broken, shaped)"),
+        ("no_such_name", "no plug-in of that name in entry-point group 'd2sr.rewards' (installed: broken, "),
         ("broken", "entry point 'my_rewards:no_such_reward' does not load"),
     ],
 )

@@ -30,7 +30,10 @@ from d2sr.core.config import (
     resolve,
     settings_of,
 )
+from d2sr.core.envs import make_env
 from d2sr.core.methods import DENSE, method
+from d2sr.core.plugins import PluginError, probe_reward
+from d2sr.core.rewards import PluginReward, reward
 from d2sr.core.run_dir import CONFIG_FILE, EPISODE_LOG, read_config
 from d2sr.core.tracking import TrackerName
 from d2sr.core.transport import LOCAL_HUB
@@ -109,6 +112,21 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
             check_prefix(Path(self.branch_from), self)
         # The services' settings, overrides included, checked now rather than in their logs.
         service_configs(self, resuming=self.resume is not None)
+        self._probe_dense_reward()
+
+    def _probe_dense_reward(self) -> None:
+        """A dense reward plug-in, called once on states from the env's own observation space
+        before anything starts (ConfigError naming what is wrong with its result)."""
+        dense = reward(self.dense_reward)
+        if not isinstance(dense, PluginReward):
+            return
+        env = make_env(self.env)
+        try:
+            probe_reward(dense.plugin, env.observation_space)
+        except PluginError as err:
+            raise ConfigError(str(err)) from None
+        finally:
+            env.close()
 
     def check_device(self, name: str) -> str:
         """The device the learner will use, checked to exist on this machine (DeviceError)."""
@@ -217,6 +235,7 @@ def service_configs(
         "mode": None,
         "log_level": cfg.log_level,
         "env": cfg.env,
+        "env_spec": cfg.env_spec,
         "seed": cfg.seed,
     }
 
@@ -250,7 +269,7 @@ def service_configs(
         **settings_of(cfg, MethodSettings),
         **settings_of(cfg, SwitchSettings),
         device=cfg.device,
-        torch_threads=cfg.torch_threads or learner_threads(os.cpu_count() or 1, 1),
+        torch_threads=cfg.torch_threads or devices.learner_torch_threads(cfg.device, os.cpu_count() or 1, 1),
         out_dir=run_dir,
         resume=resuming,
         branch_from=cfg.branch_from,

@@ -26,6 +26,8 @@ from d2sr.core.codec import CodecError, parse
 from d2sr.core.config import ServiceConfig, to_dict
 from d2sr.core.keys import Keys
 from d2sr.core.methods import phase_name
+from d2sr.core.plugins import ENV_GROUP, find
+from d2sr.core.rewards import PluginReward, reward
 from d2sr.core.shutdown import child_env, stop_on_signals, stop_with_parent
 from d2sr.core.transport import TransportError, open_session, subscribe
 from d2sr.training.config import Services, TrainConfig, service_configs
@@ -45,7 +47,19 @@ def write_run_config(cfg: TrainConfig, services: Services, start: int) -> Path:
     record = provenance.collect(
         device=services.learner.device, start=start, resumed=cfg.resume is not None, branch_from=train["branch_from"]
     )
+    if plugins := plugins_of(cfg):
+        record["plugins"] = plugins
     return run_files.write_config(cfg.run_dir, data, [*earlier, record])
+
+
+def plugins_of(cfg: TrainConfig) -> dict[str, dict[str, str]]:
+    """The plug-ins a start trained with, for its record: where each lives and its package's version."""
+    plugins = {}
+    if isinstance(dense := reward(cfg.dense_reward), PluginReward):
+        plugins["dense_reward"] = dense.plugin.found.provenance()
+    if cfg.env_spec is not None:
+        plugins["env_spec"] = find(cfg.env_spec, ENV_GROUP, "--env-spec").provenance()
+    return plugins
 
 
 class ProgressBar:

@@ -2,10 +2,12 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from support import TINY, run_d2sr
 
 from d2sr.core.envs import ENVS, PANDA, EnvSpec, MissingSuiteError, UnknownEnvError, env_spec, make_env
 
@@ -95,3 +97,17 @@ def test_gymnasium_robotics_is_imported_without_its_adroit_notice_and_with_any_o
         "register_robotics_envs()\n"
     )
     assert other.returncode == 0 and other.stderr.strip() == "a notice that matters", other.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env_id", ["FetchSlide-v4", "PandaReach-v3"])
+def test_a_new_task_of_the_table_trains_an_epoch(env_id: str, tmp_path: Path) -> None:
+    if env_spec(env_id).suite == PANDA:
+        pytest.importorskip("panda_gym", reason="the panda extra is not installed")
+    settings = tmp_path / "tiny.toml"
+    settings.write_text(TINY)
+    out = run_d2sr("train", "--env", env_id, "--epochs", "1", "--actors", "1", "--runs-dir", str(tmp_path),
+                   "--config", str(settings), "--no-multicast")  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    rows = (tmp_path / "default" / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 2 and rows[1].startswith("1,")

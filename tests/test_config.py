@@ -63,7 +63,7 @@ def test_batch_size_alone_keeps_the_updates_per_episode(tmp_path: Path) -> None:
 def test_every_command_defaults_to_the_profile_of_its_device() -> None:
     """One rule everywhere: `auto`, which is `paper` on a CUDA device and `cpu` otherwise. The
     replay needs none (its limiter counts batches), so services started apart pace alike."""
-    from d2sr.cli.experiment.config import ExperimentConfig
+    from d2sr.experiments.config import ExperimentConfig
     from d2sr.training.config import TrainConfig
 
     commands = (ReplayConfig, ActorConfig, LearnerConfig, TrainConfig, ExperimentConfig)

@@ -9,9 +9,9 @@ import pytest
 import torch
 from support import run_d2sr
 
-from d2sr.cli.experiment import ExperimentConfig, plan, resolved_settings
 from d2sr.core import devices
 from d2sr.core.config import parse_args
+from d2sr.experiments import ExperimentConfig, plan, resolved_settings
 
 
 @pytest.fixture
@@ -60,7 +60,7 @@ def test_an_experiment_spreads_its_runs_round_robin_in_launch_order(two_gpus: No
 
 
 def test_the_planned_settings_carry_each_runs_device(two_gpus: None) -> None:
-    from d2sr.cli.experiment.reuse import planned_settings
+    from d2sr.experiments.reuse import planned_settings
 
     cfg = parse_args(ExperimentConfig, ["ablation", "--seeds", "1", "--devices", "cuda:1"], prog="t")
     assert {planned_settings(cfg, r)["train"]["device"] for r in plan(cfg)} == {"cuda:1"}
@@ -109,7 +109,7 @@ def test_a_gpu_experiment_is_planned_on_a_machine_without_one(tmp_path: Path) ->
 def test_runs_spread_over_gpus_get_the_gpu_profile_without_device_cuda(two_gpus: None, tmp_path: Path) -> None:
     """`--devices cuda:0 cuda:1` alone once trained every run at the cpu profile's batch 256:
     `--profile auto` is chosen for the devices the runs get."""
-    from d2sr.cli.experiment import resolved_settings, train_argv
+    from d2sr.experiments import resolved_settings, train_argv
 
     args = ["baselines", "--seeds", "1", "--devices", "cuda:0", "cuda:1", "--runs-dir", str(tmp_path)]
     cfg = parse_args(ExperimentConfig, args, prog="t")

@@ -18,11 +18,11 @@ import yaml
 from support import run_d2sr as d2sr
 from support import tiny_experiment_args as tiny_args
 
-from d2sr.cli.experiment import EXPERIMENTS, ExperimentConfig, plan
 from d2sr.core.codec import parse
 from d2sr.core.config import parse_args
 from d2sr.core.episode_log import read_episodes
 from d2sr.core.run_dir import episode_logs
+from d2sr.experiments import EXPERIMENTS, ExperimentConfig, plan
 from d2sr.v1.episode_pb2 import Episode
 
 LINE = re.compile(
@@ -120,7 +120,7 @@ def test_plan_covers_every_variant_of_every_table() -> None:
 def test_adaptive_gains_the_samples_and_warmup_variants_and_variants_picks_some() -> None:
     """The two variants of the sample-quality trigger and the reset warm-up, on 3 seeds; a subset
     branches from the prefixes the whole experiment would (here shared by D2SR and D2SR-warmup)."""
-    from d2sr.cli.experiment.reuse import planned_settings
+    from d2sr.experiments.reuse import planned_settings
 
     args = ["adaptive", "--seeds", "4", "--epochs", "120", "--switch-epoch", "40"]
     cfg = parse_args(ExperimentConfig, [*args, "--variants", "d2sr-samples", "d2sr-warmup"], prog="t")
@@ -327,7 +327,7 @@ def test_slurm_without_srun_is_refused_before_anything_is_submitted(tmp_path: Pa
 
 
 def test_an_existing_run_with_other_settings_is_refused_before_anything_starts(tmp_path: Path) -> None:
-    from d2sr.cli.experiment import resolved_settings
+    from d2sr.experiments import resolved_settings
 
     args = ["adaptive", "--seeds", "1", *tiny_args(tmp_path)]
     cfg = parse_args(ExperimentConfig, [*args], prog="t")
@@ -368,7 +368,7 @@ def test_a_config_file_setting_no_service_has_fails_before_anything_starts(tmp_p
 def _stored_run(cfg: ExperimentConfig, name: str, epochs: int, *large: str) -> Path:
     """A run directory as a fresh clone of a results folder holds it: the planned settings and
     `epochs` rows of metrics.csv, plus only the large files named (checkpoint.pt, episodes.mcap)."""
-    from d2sr.cli.experiment import resolved_settings
+    from d2sr.experiments import resolved_settings
 
     run = next(r for r in plan(cfg) if r.name == name)
     run_dir = cfg.experiment_dir / name
@@ -382,8 +382,8 @@ def _stored_run(cfg: ExperimentConfig, name: str, epochs: int, *large: str) -> P
 
 
 def test_a_stopped_run_without_its_large_files_is_set_aside_and_starts_again(tmp_path: Path) -> None:
-    from d2sr.cli.experiment import train_argv
     from d2sr.core.run_dir import missing_to_resume
+    from d2sr.experiments import train_argv
 
     cfg = parse_args(ExperimentConfig, ["baselines", "--seeds", "1", *tiny_args(tmp_path)], prog="t")
     runs = {r.name: r for r in plan(cfg)}
@@ -505,7 +505,7 @@ def test_a_named_plan_brings_its_protocol_and_options_override_it(
     """`d2sr experiment pick-200` alone trains what docs/results.md specifies (batch 256, the
     switch after 40, 30 test episodes, 100-episode evaluations); a flag, the --config file and
     --set each win over the plan."""
-    from d2sr.cli.experiment import planned_settings, resolved_settings
+    from d2sr.experiments import planned_settings, resolved_settings
 
     cfg = parse_args(ExperimentConfig, [name, "--runs-dir", str(tmp_path)], prog="t")
     assert (cfg.env, cfg.epochs, cfg.switch_epoch, cfg.seeds, cfg.profile) == (env, epochs, 40, seeds, "cpu")

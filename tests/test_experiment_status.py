@@ -20,10 +20,10 @@ from support import TINY, frozen, wait_until
 from support import run_d2sr as d2sr
 from support import tiny_experiment_args as tiny_args
 
-from d2sr.cli.experiment import ExperimentConfig, plan, print_status
 from d2sr.core import provenance
 from d2sr.core import run_dir as run_files
 from d2sr.core.config import parse_args
+from d2sr.experiments import ExperimentConfig, plan, print_status
 
 COLUMNS = ("run", "state", "epoch", "test", "eval", "steps", "commit", "eta")
 

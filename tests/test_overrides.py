@@ -13,9 +13,9 @@ from support import run_d2sr as d2sr
 from support import tiny_experiment_args as tiny_args
 
 from d2sr.analysis.results import collect
-from d2sr.cli.experiment import ExperimentConfig, plan
-from d2sr.cli.experiment.reuse import planned_settings
 from d2sr.core.config import ConfigError, LearnerConfig, ReplayConfig, parse_args, parse_overrides
+from d2sr.experiments import ExperimentConfig, plan
+from d2sr.experiments.reuse import planned_settings
 from d2sr.training.config import TrainConfig, service_configs
 
 CLASSES = {"train": TrainConfig, "replay": ReplayConfig, "learner": LearnerConfig}

@@ -13,12 +13,12 @@ import yaml
 from support import SMALL_RUN, free_port
 from support import run_d2sr as d2sr
 
-from d2sr.cli.experiment import ExperimentConfig, plan
-from d2sr.cli.experiment.reuse import planned_settings
 from d2sr.core import provenance
 from d2sr.core import run_dir as run_files
 from d2sr.core.config import parse_args
 from d2sr.core.tracking import flat_params, numeric_row
+from d2sr.experiments import ExperimentConfig, plan
+from d2sr.experiments.reuse import planned_settings
 
 
 def test_config_tables_become_dotted_hyper_parameters() -> None:

@@ -42,7 +42,7 @@ def test_the_wheel_installs_into_a_fresh_venv_and_runs(tmp_path: Path) -> None:
         info = f"d2sr-{d2sr.__version__}.dist-info"
         metadata = archive.read(f"{info}/METADATA").decode()
     assert {"d2sr/py.typed", f"{info}/licenses/LICENSE", "d2sr/v1/episode_pb2.pyi"} <= names
-    for package in ("d2sr/actor/", "d2sr/learner/", "d2sr/replay/", "d2sr/cli/experiment/", "d2sr/core/"):
+    for package in ("d2sr/actor/", "d2sr/learner/", "d2sr/replay/", "d2sr/experiments/", "d2sr/core/"):
         assert any(n.startswith(package) for n in names), package
     assert "Author: The d2sr developers" in metadata and "License-Expression: MIT" in metadata
     assert "Classifier: Typing :: Typed" in metadata

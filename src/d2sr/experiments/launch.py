@@ -1,5 +1,5 @@
-"""`d2sr experiment NAME`: check the plan against what exists, then launch it (or print it, or
-its status), then the figure and report.md."""
+"""`d2sr experiment NAME`'s work: the plan checked against what exists, then launched (or
+printed, or its status shown), then the figure and report.md of its own finished runs."""
 
 from __future__ import annotations
 
@@ -11,15 +11,15 @@ from typing import Any
 from d2sr.analysis.labels import run_label
 from d2sr.analysis.report import report
 from d2sr.analysis.results import Selection, run_dirs
-from d2sr.cli.experiment.config import ExperimentConfig
-from d2sr.cli.experiment.local import run_local
-from d2sr.cli.experiment.plans import EXPERIMENTS, PlannedRun, plan
-from d2sr.cli.experiment.reuse import resolved_settings, reuse_conflicts
-from d2sr.cli.experiment.runs import PLAN_DIR, evaluate_finished, finished, is_prefix
-from d2sr.cli.experiment.slurm import run_submitit
-from d2sr.cli.experiment.status import print_status
-from d2sr.core.config import ConfigError, parse_args
-from d2sr.core.logs import setup_logging
+from d2sr.core.config import ConfigError
+from d2sr.experiments.config import ExperimentConfig
+from d2sr.experiments.local import run_local
+from d2sr.experiments.plans import PlannedRun, plan
+from d2sr.experiments.reuse import resolved_settings, reuse_conflicts
+from d2sr.experiments.runs import PLAN_DIR, evaluate_finished, finished, is_prefix
+from d2sr.experiments.slurm import run_submitit
+from d2sr.experiments.status import print_status
+from d2sr.experiments.tables import EXPERIMENTS
 
 log = logging.getLogger("d2sr.experiment")
 
@@ -103,9 +103,3 @@ def experiment_report(cfg: ExperimentConfig, runs: list[PlannedRun]) -> Path:
     except ValueError as err:  # no run of its own has finished yet
         log.warning("no report: %s", err)
     return out
-
-
-def cli(argv: list[str] | None = None) -> None:
-    cfg = parse_args(ExperimentConfig, argv, prog="d2sr experiment", description=ExperimentConfig.__doc__)
-    setup_logging("warning", "d2sr")
-    sys.exit(run_experiment(cfg))

@@ -22,9 +22,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from d2sr.cli.experiment.config import ExperimentConfig
-from d2sr.cli.experiment.plans import PlannedRun
-from d2sr.cli.experiment.runs import (
+from d2sr.experiments.config import ExperimentConfig
+from d2sr.experiments.plans import PlannedRun
+from d2sr.experiments.runs import (
     finished,
     kept,
     needs_evaluation,

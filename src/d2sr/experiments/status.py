@@ -5,7 +5,7 @@ runs, after a stop, and on a Slurm login node.
 States, decided in this order:
 
 - done: the run (joined to its prefix) has trained its planned epochs.
-- running: a live `d2sr train` holds the run directory's `.lock` (an flock, `cli/train._lock`):
+- running: a live `d2sr train` holds the run directory's `.lock` (an flock, `d2sr.training.local`):
   a shared non-blocking flock on it fails. (Across machines this needs a file system whose flock
   locks all nodes see: NFS, Lustre mounted with `flock`.)
 - pending: no run started yet (no `config.yaml`), and none failed to start; a branch whose prefix
@@ -40,13 +40,14 @@ from typing import Any, Literal
 import numpy as np
 
 from d2sr.analysis.results import read_evaluation
-from d2sr.cli.experiment.config import ExperimentConfig
-from d2sr.cli.experiment.plans import EXPERIMENTS, PlannedRun
-from d2sr.cli.experiment.runs import plan_file, run_curve
-from d2sr.cli.experiment.slurm import recorded_job
 from d2sr.core import provenance
 from d2sr.core import run_dir as run_files
 from d2sr.core.run_dir import Curve, lock_held
+from d2sr.experiments.config import ExperimentConfig
+from d2sr.experiments.plans import PlannedRun
+from d2sr.experiments.runs import plan_file, run_curve
+from d2sr.experiments.slurm import recorded_job
+from d2sr.experiments.tables import EXPERIMENTS
 
 State = Literal["done", "running", "stopped", "failed", "pending"]
 STATES: tuple[State, ...] = ("done", "running", "stopped", "failed", "pending")

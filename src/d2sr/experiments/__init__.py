@@ -1,6 +1,6 @@
-"""`d2sr experiment`: the paper's comparisons (section VI), one run directory per (variant,
-seed), resumable, branched at the switch, run N at a time here or as Slurm jobs, then the
-paper-style figure and report; `--status` shows where each run is.
+"""The experiments of `d2sr experiment`: the paper's comparisons (section VI), one run
+directory per (variant, seed), resumable, branched at the switch, run N at a time here or as
+Slurm jobs, then the paper-style figure and report; `--status` shows where each run is.
 
 Branching: Dense, D2S, D2S + recompute, D2S + Reset and D2SR are the same run until the switch
 epoch. Per seed (and dense reward and noise), that prefix trains once (`prefix-...-s<seed>`,
@@ -8,16 +8,17 @@ method dense, `switch_epoch` epochs); every such variant then continues from its
 and episode log (`d2sr train --branch-from`), so all start from the identical buffer,
 networks, normaliser and RNG state. Sparse shares no prefix and trains from scratch.
 
-Rooms: `plans` (the tables and the plan), `config` (ExperimentConfig), `reuse` (a run's
-settings and how an existing one differs), `runs` (a run on disk and as a `d2sr train`
-command), `local` and `slurm` (the launchers), `status` (`--status`), `main` (the command).
+Modules: `tables` (the experiments' variants and protocols), `config` (ExperimentConfig),
+`plans` (the plan: its runs and prefixes), `reuse` (a run's settings and how an existing one
+differs), `runs` (a run on disk and as a `d2sr train` command), `local` and `slurm` (the
+launchers), `status` (`--status`), `launch` (the experiment from plan to report).
 """
 
-from d2sr.cli.experiment.config import ExperimentConfig, Launcher
-from d2sr.cli.experiment.local import LocalPool, run_local
-from d2sr.cli.experiment.main import cli, run_experiment
-from d2sr.cli.experiment.plans import EXPERIMENTS, PAPER_NOISE, Experiment, ExperimentName, PlannedRun, Variant, plan
-from d2sr.cli.experiment.reuse import (
+from d2sr.experiments.config import ExperimentConfig, Launcher
+from d2sr.experiments.launch import run_experiment
+from d2sr.experiments.local import LocalPool, run_local
+from d2sr.experiments.plans import PlannedRun, plan
+from d2sr.experiments.reuse import (
     EXPERIMENT_ONLY,
     NOT_IN_FILE,
     REUSE_IGNORES,
@@ -25,7 +26,7 @@ from d2sr.cli.experiment.reuse import (
     resolved_settings,
     reuse_conflicts,
 )
-from d2sr.cli.experiment.runs import (
+from d2sr.experiments.runs import (
     PLAN_DIR,
     evaluate_finished,
     finished,
@@ -34,8 +35,9 @@ from d2sr.cli.experiment.runs import (
     start_evaluation,
     train_argv,
 )
-from d2sr.cli.experiment.slurm import run_submitit, submit_slurm
-from d2sr.cli.experiment.status import RunStatus, experiment_status, print_status
+from d2sr.experiments.slurm import run_submitit, submit_slurm
+from d2sr.experiments.status import RunStatus, experiment_status, print_status
+from d2sr.experiments.tables import EXPERIMENTS, PAPER_NOISE, Experiment, ExperimentName, Variant
 
 __all__ = [
     "EXPERIMENTS",
@@ -52,7 +54,6 @@ __all__ = [
     "PlannedRun",
     "RunStatus",
     "Variant",
-    "cli",
     "evaluate_finished",
     "experiment_status",
     "finished",

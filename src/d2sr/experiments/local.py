@@ -10,9 +10,11 @@ import threading
 import time
 from typing import Any
 
-from d2sr.cli.experiment.config import ExperimentConfig
-from d2sr.cli.experiment.plans import PlannedRun
-from d2sr.cli.experiment.runs import (
+from d2sr.core.run_dir import METRICS_FILE
+from d2sr.core.shutdown import stop_on_signals
+from d2sr.experiments.config import ExperimentConfig
+from d2sr.experiments.plans import PlannedRun
+from d2sr.experiments.runs import (
     finished,
     kept,
     needs_evaluation,
@@ -24,8 +26,6 @@ from d2sr.cli.experiment.runs import (
     train_argv,
     unfinished,
 )
-from d2sr.core.run_dir import METRICS_FILE
-from d2sr.core.shutdown import stop_on_signals
 from d2sr.training.config import learner_threads
 
 

@@ -12,9 +12,6 @@ from pathlib import Path
 
 import yaml
 
-from d2sr.cli.experiment.config import ExperimentConfig
-from d2sr.cli.experiment.plans import PlannedRun
-from d2sr.cli.experiment.reuse import planned_settings
 from d2sr.core.run_dir import (
     CONFIG_FILE,
     EVALUATION_FILE,
@@ -25,6 +22,9 @@ from d2sr.core.run_dir import (
     read_run_curve,
 )
 from d2sr.core.shutdown import child_env
+from d2sr.experiments.config import ExperimentConfig
+from d2sr.experiments.plans import PlannedRun
+from d2sr.experiments.reuse import planned_settings
 
 log = logging.getLogger("d2sr.experiment")
 

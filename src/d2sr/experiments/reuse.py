@@ -13,10 +13,10 @@ from typing import Any
 
 import yaml
 
-from d2sr.cli.experiment.config import ExperimentConfig
-from d2sr.cli.experiment.plans import PlannedRun
 from d2sr.core.config import ConfigError, plain, read_file, resolve, to_dict
 from d2sr.core.run_dir import CONFIG_FILE, read_config
+from d2sr.experiments.config import ExperimentConfig
+from d2sr.experiments.plans import PlannedRun
 from d2sr.training.config import TrainConfig, service_configs
 
 EXPERIMENT_ONLY = {f.name for f in dataclasses.fields(ExperimentConfig)} - {

@@ -11,10 +11,10 @@ from typing import Annotated, Any, Literal
 
 import tyro
 
-from d2sr.cli.experiment.plans import EXPERIMENTS, ExperimentName
 from d2sr.core import devices
 from d2sr.core.config import ConfigError, DenseReward, LearnerConfig, MethodName, Profile, ServiceConfig
 from d2sr.core.trigger import SwitchTrigger
+from d2sr.experiments.tables import EXPERIMENTS, ExperimentName
 from d2sr.training.config import TrainConfig, service_configs
 
 Launcher = Literal["local", "slurm", "submitit-local"]

@@ -64,6 +64,10 @@ def test_the_planned_settings_carry_each_runs_device(two_gpus: None) -> None:
 
     cfg = parse_args(ExperimentConfig, ["ablation", "--seeds", "1", "--devices", "cuda:1"], prog="t")
     assert {planned_settings(cfg, r)["train"]["device"] for r in plan(cfg)} == {"cuda:1"}
+    # A CPU learner's share of the machine (3 threads here) is no GPU learner's: it takes one.
+    assert {planned_settings(cfg, r, threads=3)["train"]["torch_threads"] for r in plan(cfg)} == {1}
+    on_cpu = parse_args(ExperimentConfig, ["ablation", "--seeds", "1", "--profile", "cpu"], prog="t")
+    assert {planned_settings(on_cpu, r, threads=3)["train"]["torch_threads"] for r in plan(on_cpu)} == {3}
 
 
 def test_train_without_cuda_says_so_before_anything_starts(tmp_path: Path) -> None:

@@ -46,9 +46,9 @@ from support import REPO, free_port, proc_stats
 
 from d2sr.core import codec
 from d2sr.core.config import ServiceConfig
+from d2sr.core.devices import learner_torch_threads
 from d2sr.core.keys import Keys
 from d2sr.core.transport import TransportError, open_session, query_one
-from d2sr.training.config import learner_threads
 from d2sr.v1.replay_pb2 import ReplayStats
 
 pytestmark = pytest.mark.bench
@@ -374,7 +374,7 @@ def spread(values: list[float]) -> str:
 def test_train_run_cost(tmp_path: Path) -> None:
     """Today's learner threads against the new default (or 2), interleaved; figures printed."""
     cores = os.cpu_count() or 1
-    default = learner_threads(cores, 1)
+    default = learner_torch_threads("cpu", cores, 1)
     today = ("today: --torch-threads 1", ["--torch-threads", "1"])
     if default != 1:
         new = (f"new: default ({default} threads)", [])

@@ -10,6 +10,7 @@ import threading
 import time
 from typing import Any
 
+from d2sr.core import devices
 from d2sr.core.run_dir import METRICS_FILE
 from d2sr.core.shutdown import stop_on_signals
 from d2sr.experiments.config import ExperimentConfig
@@ -26,7 +27,6 @@ from d2sr.experiments.runs import (
     train_argv,
     unfinished,
 )
-from d2sr.training.config import learner_threads
 
 
 class LocalPool:
@@ -38,7 +38,7 @@ class LocalPool:
         self.cfg = cfg
         self.root = cfg.experiment_dir
         self.slots = cfg.parallel
-        self.threads = learner_threads(os.cpu_count() or 1, cfg.parallel)
+        self.threads = devices.learner_torch_threads("cpu", os.cpu_count() or 1, cfg.parallel)
         self.tqdm = tqdm
         self.running: dict[str, tuple[PlannedRun, subprocess.Popen, Any]] = {}
         self.seen: dict[str, tuple[int, int]] = {}

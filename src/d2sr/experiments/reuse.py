@@ -13,6 +13,7 @@ from typing import Any
 
 import yaml
 
+from d2sr.core import devices
 from d2sr.core.config import ConfigError, plain, read_file, resolve, to_dict
 from d2sr.core.run_dir import CONFIG_FILE, read_config
 from d2sr.experiments.config import ExperimentConfig
@@ -49,7 +50,9 @@ def planned_settings(cfg: ExperimentConfig, run: PlannedRun, threads: int | None
     own.update(switch_trigger=run.switch_trigger, resets=run.resets)
     own.update({k: plain(v) for k, v in overrides.get("train", {}).items()})  # swept train settings
     own["switch_epoch"] = own["switch_epoch"] * run.backstop  # as --set or the file left it
-    own["torch_threads"] = cfg.torch_threads or threads
+    device = run.device or cfg.device
+    # `threads` is a CPU learner's share of the machine; a GPU learner takes the GPU's one.
+    own["torch_threads"] = cfg.torch_threads or (devices.CUDA_LEARNER_THREADS if devices.is_cuda(device) else threads)
     if run.device is not None:
         own["device"] = run.device
     theirs = {k: v for k, v in (data.get("train") or {}).items() if k.replace("-", "_") not in EXPERIMENT_ONLY}

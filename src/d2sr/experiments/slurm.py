@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from d2sr.core import devices
 from d2sr.experiments.config import ExperimentConfig
 from d2sr.experiments.plans import PlannedRun
 from d2sr.experiments.runs import (
@@ -35,7 +36,6 @@ from d2sr.experiments.runs import (
     train_argv,
     unfinished,
 )
-from d2sr.training.config import learner_threads
 
 SQUEUE_TIMEOUT_S = 60.0
 
@@ -131,7 +131,7 @@ def submit_slurm(cfg: ExperimentConfig, runs: list[PlannedRun]) -> int:
     except RuntimeError as err:  # SlurmError, or submitit finding no srun
         print(f"d2sr experiment: error: --launcher slurm: {err}", file=sys.stderr)
         return 2
-    threads = learner_threads(cfg.slurm_cpus, 1)
+    threads = devices.learner_torch_threads("cpu", cfg.slurm_cpus, 1)
     jobs: dict[str, str] = {}
     failed: list[str] = []
     for run in runs:
@@ -177,7 +177,7 @@ def run_submitit_local(cfg: ExperimentConfig, runs: list[PlannedRun]) -> int:
     """The jobs through submitit's LocalExecutor, here, in waves: the runs that can start, then,
     once they are done, the branches of every prefix that finished."""
     root = cfg.experiment_dir
-    threads = learner_threads(os.cpu_count() or 1, 1)
+    threads = devices.learner_torch_threads("cpu", os.cpu_count() or 1, 1)
     local = executor(cfg)
     failed: set[str] = set()
     pending = [r for r in runs if not kept(root, r)]

@@ -177,12 +177,6 @@ def check_prefix(prefix: Path, cfg: TrainConfig) -> None:
             raise ConfigError(f"--branch-from {prefix}: the prefix has {name}={was!r}, this run {name}={now!r}")
 
 
-def learner_threads(cores: int, runs: int) -> int:
-    """Torch threads for each of `runs` learners on `cores` cores: one core stays with the actors
-    and replays (at 40 updates per episode they use a small share of it), the rest is split."""
-    return max(1, (cores - 1) // max(runs, 1))
-
-
 @dataclass
 class Services:
     replay: ReplayConfig

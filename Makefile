@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet $(TORCH)  # unquoted: TORCH may carry pip options (--index-url)
-	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet -e ".[dev,panda]"  # panda: the Panda tasks are tested too
 	touch $(STAMP)
 
 train: $(STAMP)  ## train D2SR on FetchPush-v4 on this machine (embedded Zenoh peers, no router)

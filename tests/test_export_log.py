@@ -199,7 +199,7 @@ def test_a_minari_dataset_names_each_episodes_reward_and_holds_the_one_chosen(
 
 
 def test_minari_loses_only_the_advice_a_local_export_cannot_follow() -> None:
-    from d2sr.cli.export_log import quiet_minari
+    from d2sr.episode_logs.minari_dataset import quiet_minari
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -223,7 +223,7 @@ def test_minari_loses_only_the_advice_a_local_export_cannot_follow() -> None:
 
 
 def test_the_layout_plots_fields_the_view_has() -> None:
-    from d2sr.cli.export_log import STEP_SCHEMA, TOPIC
+    from d2sr.episode_logs.foxglove import STEP_SCHEMA, TOPIC
 
     layout = json.loads((REPO / "deploy" / "foxglove" / "d2sr-steps.json").read_text())
     paths = [p["value"] for panel in layout["configById"].values() for p in panel.get("paths", [])]

@@ -75,7 +75,7 @@ def test_status_then_switch_then_a_second_switch(
 def test_status_lines_for_what_the_replay_received() -> None:
     """Per actor, sorted: gaps are flagged as loss; out-of-order and restarted sequences appear
     only when they happened; the "*" bucket of untracked ids has no sequence to show."""
-    from d2sr.cli.ops import received_lines
+    from d2sr.operations import received_lines
     from d2sr.v1.replay_pb2 import ActorCounts, ReplayStats
 
     stats = ReplayStats()

@@ -8,8 +8,8 @@ from collections.abc import Callable
 COMMANDS: dict[str, tuple[str, str]] = {
     # name: (module:function, one-line summary)
     "train": ("d2sr.cli.train:cli", "train on this machine: replay, learner and actors as local processes"),
-    "switch": ("d2sr.cli.ops:switch_cli", "switch a running learner from the dense to the sparse reward now"),
-    "status": ("d2sr.cli.ops:status_cli", "one screen of which services are alive and how they are doing"),
+    "switch": ("d2sr.cli.operations:switch_cli", "switch a running learner from the dense to the sparse reward now"),
+    "status": ("d2sr.cli.operations:status_cli", "one screen of which services are alive and how they are doing"),
     "inspect": ("d2sr.cli.logs:inspect_cli", "summarise MCAP episode logs"),
     "export-log": ("d2sr.cli.export_log:cli", "an episode log as Foxglove plots it: one message per step"),
     "replay-log": ("d2sr.cli.logs:replay_log_cli", "re-publish logged episodes onto the bus"),

@@ -1,22 +1,16 @@
-"""`d2sr router`: a Zenoh router run from Python (a Python session opened in router mode),
-with the access control, credentials and TLS of its JSON5 config (see deploy/)."""
+"""`d2sr router`: the command's arguments; the router is `d2sr.router`'s. Also run as
+`python -m d2sr.cli.router`."""
 
 from __future__ import annotations
 
-import json
-import logging
 import sys
-import threading
 from dataclasses import dataclass
 
 import zenoh
 
 from d2sr.core.config import ConfigError, LogLevel, TransportSettings, parse_command
 from d2sr.core.logs import setup_logging
-from d2sr.core.shutdown import stop_on_signals
-from d2sr.core.transport import TransportError, zenoh_config
-
-log = logging.getLogger("d2sr.router")
+from d2sr.router import run_router
 
 
 @dataclass
@@ -38,26 +32,6 @@ class RouterConfig(TransportSettings):
         self.validate_transport()
         if self.zenoh_config is None and not self.listen:
             raise ConfigError("give --zenoh-config FILE (see deploy/router.json5) or --listen ENDPOINT")
-
-
-def run_router(cfg: RouterConfig, stop: threading.Event | None = None) -> int:
-    stop = stop or threading.Event()
-    try:
-        conf = zenoh_config(cfg)
-        conf.insert_json5("mode", json.dumps("router"))
-        session = zenoh.open(conf)
-    except (TransportError, zenoh.ZError) as err:
-        log.error("cannot start the router: %s", err)
-        return 1
-    listen = json.loads(conf.get_json("listen/endpoints"))
-    if isinstance(listen, dict):
-        listen = listen.get("router", listen)
-    log.info("router ready: zid %s, listening on %s", session.zid(), listen)
-    stop_on_signals(stop)
-    stop.wait()
-    session.close()
-    log.info("router stopped")
-    return 0
 
 
 def cli(argv: list[str] | None = None) -> None:

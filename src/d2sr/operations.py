@@ -1,8 +1,10 @@
-"""Operator commands on a running system: `d2sr switch` and `d2sr status`."""
+"""What the operator commands do on a running system, over Zenoh: `switch` asks the run's learner
+to switch to the sparse reward now, `status` gathers one screen of which services are alive and
+how they are doing (the replay's size, rates and the episodes it received from each actor, the
+learner's epoch and phase, each actor's steps/s). `d2sr switch` and `d2sr status` call them."""
 
 from __future__ import annotations
 
-import logging
 import math
 import sys
 import time
@@ -11,15 +13,12 @@ from dataclasses import dataclass
 import zenoh
 
 from d2sr.core.codec import CodecError, parse
-from d2sr.core.config import ServiceConfig, parse_args
+from d2sr.core.config import ServiceConfig
 from d2sr.core.keys import Keys
-from d2sr.core.logs import setup_logging
 from d2sr.core.methods import phase_name
 from d2sr.core.transport import LOCAL_HUB, TransportError, alive, open_session, query_one
 from d2sr.v1.learner_pb2 import ActorStatus, ControlReply, ControlRequest
 from d2sr.v1.replay_pb2 import ReplayStats
-
-log = logging.getLogger("d2sr")
 
 
 @dataclass
@@ -199,31 +198,3 @@ def status(cfg: OperatorConfig) -> int:
         return 0
     finally:
         session.close()
-
-
-def switch_cli(argv: list[str] | None = None) -> None:
-    """d2sr switch [--run NAME] [--timeout S]"""
-    cfg = parse_args(
-        OperatorConfig,
-        argv,
-        prog="d2sr switch",
-        description="Switch a running learner from the dense to the sparse reward now (its method decides "
-        "whether rewards are recomputed and networks reset).\n\nExamples:\n  d2sr switch\n"
-        "  d2sr switch --run exp1 --timeout 30\n  d2sr switch --zenoh-config deploy/clients/operator.json5",
-    )
-    setup_logging("warning")
-    sys.exit(switch(cfg))
-
-
-def status_cli(argv: list[str] | None = None) -> None:
-    """d2sr status [--run NAME]"""
-    cfg = parse_args(
-        OperatorConfig,
-        argv,
-        prog="d2sr status",
-        description="One screen: which services are alive, replay size and rates, the episodes the replay "
-        "received from each actor and the gaps in each one's sequence, learner epoch, updates, success and phase, "
-        "actors and their steps/s.\n\nExamples:\n  d2sr status\n  d2sr status --run exp1",
-    )
-    setup_logging("warning")
-    sys.exit(status(cfg))

@@ -1,10 +1,14 @@
 """d2sr: the D2SR method (dense-to-sparse reward switch with network reset) as a
 distributed actor-replay-learner service over Zenoh.
 
-Layers, top to bottom: the umbrella CLI (`d2sr.cli`), the three services (`d2sr.actor`,
-`d2sr.replay`, `d2sr.learner`, which never import one another), the shared core
-(`d2sr.core`) and the generated wire code (`d2sr.v1`). The Python API (`d2sr.api`): a trained
-policy out of a run and its evaluation, `action, _ = d2sr.load_policy(path).predict(obs)`.
+Layers, bottom up, each importing only itself and those below it (tests/test_layers.py):
+the generated wire code (`d2sr.v1`); the core the services share (`d2sr.core`: rewards,
+methods, codec, keys, config, transport, networks, the episode loop); the three services
+(`d2sr.actor`, `d2sr.replay`, `d2sr.learner`), which never import one another; the library
+(the Python API `d2sr.api`, `d2sr.evaluation`, `d2sr.export`, `d2sr.analysis`,
+`d2sr.episode_logs`, `d2sr.training`, `d2sr.experiments`, `d2sr.operations`, `d2sr.router`);
+and the commands (`d2sr.cli`), which parse arguments and call the library. This module is the
+API's facade: `action, _ = d2sr.load_policy(path).predict(obs)`.
 """
 
 from __future__ import annotations

@@ -1,2 +1,3 @@
 """Code that two or more services share: rewards, methods, codec, keys, config, transport,
-networks, normaliser and env facts. It imports nothing from the services."""
+networks, normaliser, env facts and the episode loop (`rollout`). It imports nothing above it
+(tests/test_layers.py names the one import of the learner's checkpoint format still known)."""

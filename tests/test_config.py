@@ -19,17 +19,17 @@ from d2sr.core.config import (
 
 def test_paper_defaults() -> None:
     learner = LearnerConfig()
-    assert (learner.epochs, learner.episodes_per_epoch, learner.switch_epoch) == (300, 50, 150)
+    assert (learner.switch.epochs, learner.episodes_per_epoch, learner.switch.switch_epoch) == (300, 50, 150)
     assert learner.hidden_sizes == (256, 256, 256) and learner.batch_size == 2048
     assert (learner.gamma, learner.polyak, learner.actor_lr, learner.critic_lr) == (0.98, 0.95, 1e-3, 1e-3)
     assert (learner.policy_delay, learner.target_noise, learner.target_noise_clip) == (2, 0.2, 0.5)
     assert (learner.action_l2, learner.norm_eps, learner.norm_clip, learner.eval_episodes) == (1.0, 0.01, 5.0, 10)
-    assert (learner.method, learner.dense_reward) == ("d2sr", "r3")
+    assert (learner.rewards.method, learner.rewards.dense_reward) == ("d2sr", "r3")
     actor = ActorConfig()
     assert (actor.action_noise, actor.random_eps, actor.env) == (0.2, 0.3, "FetchPush-v4")
     replay = ReplayConfig()
     assert replay.capacity == 1_000_000 and replay.her_k == 4
-    assert replay.updates_per_episode == 40.0 and not hasattr(replay, "batch_size")
+    assert replay.rate.updates_per_episode == 40.0 and not hasattr(replay, "batch_size")
 
 
 def test_cpu_profile_changes_only_the_batch() -> None:
@@ -57,7 +57,7 @@ def test_batch_size_alone_keeps_the_updates_per_episode(tmp_path: Path) -> None:
     ):
         services = service_configs(cfg, resuming=False)
         assert services.learner.batch_size == batch
-        assert services.replay.updates_per_episode == upe
+        assert services.replay.rate.updates_per_episode == upe
 
 
 def test_every_command_defaults_to_the_profile_of_its_device() -> None:
@@ -77,7 +77,7 @@ def test_auto_reads_the_device_the_config_file_gives(tmp_path: Path, monkeypatch
     """`d2sr-learner --config gpu.toml` with the device in the file: `auto` is judged on that
     device, not on the flag's default."""
     seen: list[str] = []
-    monkeypatch.setattr(config, "auto_profile", lambda device: seen.append(device) or "cpu")
+    monkeypatch.setattr(config.command_line, "auto_profile", lambda device: seen.append(device) or "cpu")
     toml = tmp_path / "gpu.toml"
     toml.write_text('[learner]\ndevice = "cuda"\n')
     parse_args(LearnerConfig, ["--config", str(toml), "--device", "cpu"], prog="t")  # the flag wins

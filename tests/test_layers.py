@@ -37,9 +37,7 @@ ALLOWED_UPWARD = {
 }
 """Imports that go up a layer and are known: each names why. An entry whose import is gone
 fails too, so the list only shrinks."""
-ALLOWED_LONG = {
-    "src/d2sr/core/config.py": "its split into schema, file loading and the command line is a step of its own",
-}
+ALLOWED_LONG: dict[str, str] = {}
 """Files over MAX_LINES that are known, as ALLOWED_UPWARD."""
 
 

@@ -57,7 +57,12 @@ def worker_streams(
     A restarted worker, a resumed run (its start) and a branch (its seed stream) take new
     streams, so none repeats the episodes of another (d2sr.core.seeding)."""
     entropy = stream(
-        Purpose.ACTOR_WORKER, seed=cfg.seed, start=cfg.start, seed_stream=cfg.seed_stream, slot=slot, restarts=restarts
+        Purpose.ACTOR_WORKER,
+        seed=cfg.seed,
+        start=cfg.streams.start,
+        seed_stream=cfg.streams.seed_stream,
+        slot=slot,
+        restarts=restarts,
     )
     exploration, train_seeds, eval_seeds = (np.random.default_rng(s) for s in entropy.spawn(3))
     return exploration, train_seeds, eval_seeds

@@ -33,7 +33,7 @@ class Control:
     def __init__(self, key: str, cfg: LearnerConfig) -> None:
         self.key = key
         self.cfg = cfg
-        self.method = method(cfg.method)
+        self.method = method(cfg.rewards.method)
         self.rejected = 0
         """Requests refused unread (unparsable or oversized)."""
         self._queue: queue.Queue[tuple[zenoh.Query, ControlRequest]] = queue.Queue()
@@ -112,7 +112,7 @@ class Control:
             epoch=p.epoch,
             test_success=p.last_test_success,
             weights_version=p.weights_version,
-            method=self.cfg.method,
+            method=self.cfg.rewards.method,
             env_id=self.cfg.env,
             switched=p.switched,
         )

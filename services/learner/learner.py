@@ -51,7 +51,7 @@ REASSERT_EVERY_S = 5.0
 
 
 def run(cfg: LearnerConfig, session: zenoh.Session, stop: threading.Event) -> int:
-    """Start up, then train until `cfg.epochs` epochs are done or `stop` is set; the exit code."""
+    """Start up, then train until `cfg.switch.epochs` epochs are done or `stop` is set; the exit code."""
     replay = ReplayClient(session, Keys(cfg.run))
     try:
         begun = startup.start(cfg, session, replay, stop)
@@ -98,7 +98,7 @@ class Learner:
         self.stop = stop
         self.replay = replay
         self.spec = env_spec(cfg.env)
-        self.method = method(cfg.method)
+        self.method = method(cfg.rewards.method)
         self.run_dir = Path(cfg.run_dir)
         self.ckpt_path = checkpoint.path_in(self.run_dir)
         self.started_as = f" (branched from {cfg.branch_from})" if begun.branch else " (resumed)" if begun.state else ""
@@ -108,9 +108,9 @@ class Learner:
         self.stager = BatchStager(self.td3.device)
         """Puts each batch on the device (on CUDA through its two pinned buffers, made once)."""
         self.obs_norm, self.goal_norm = begun.obs_norm, begun.goal_norm
-        self.target_clip = TargetClip.of(cfg.target_clip, cfg.dense_reward, cfg.gamma)
-        self.warmups = Warmups(cfg.reset_warmup_updates, begun.warmup, replay.request_warmup)
-        self.schedule = Schedule(cfg, self.method)
+        self.target_clip = TargetClip.of(cfg.switch.target_clip, cfg.rewards.dense_reward, cfg.gamma)
+        self.warmups = Warmups(cfg.switch.reset_warmup_updates, begun.warmup, replay.request_warmup)
+        self.schedule = Schedule(cfg.switch, self.method)
         self.control = Control(keys.control, cfg)
         self.reporter = Reporter(cfg, session, keys.metrics, fresh=begun.state is None or begun.branch)
         self.feeder = Feeder(
@@ -140,18 +140,18 @@ class Learner:
                 "learner ready: run=%s env=%s method=%s phase=%s epoch=%d/%d batch=%d device=%s%s",
                 cfg.run,
                 cfg.env,
-                cfg.method,
+                cfg.rewards.method,
                 phase_name(self.progress.phase),
                 self.progress.epoch,
-                cfg.epochs,
+                cfg.switch.epochs,
                 cfg.batch_size,
                 cfg.device,
                 self.started_as,
             )
             self._train()
             self.save_checkpoint()
-            if (p := self.progress).epoch >= cfg.epochs:
-                log.info("finished %d epochs (%d updates, %d env steps)", cfg.epochs, p.updates, p.env_steps)
+            if (p := self.progress).epoch >= cfg.switch.epochs:
+                log.info("finished %d epochs (%d updates, %d env steps)", cfg.switch.epochs, p.updates, p.env_steps)
             else:
                 log.info("stopped at epoch %d; checkpoint written to %s", p.epoch, self.ckpt_path)
             return EXIT_OK
@@ -167,7 +167,7 @@ class Learner:
     def _train(self) -> None:
         cfg, p = self.cfg, self.progress
         epoch = EpochStats(self.feeder.wait_s, p.episodes)
-        while not self.stop.is_set() and p.epoch < cfg.epochs:
+        while not self.stop.is_set() and p.epoch < cfg.switch.epochs:
             self._serve_control(allow_switch=True)
             self._maybe_auto_switch()
             self._maybe_reassert_phase()
@@ -182,7 +182,7 @@ class Learner:
                 self.publish_weights()
             p.observe_replay(raw.inserted_episodes, raw.inserted_transitions)
             p.observe_quality(raw.quality)
-            while p.epoch < cfg.epochs and p.epoch_done(cfg.episodes_per_epoch) and not self.stop.is_set():
+            while p.epoch < cfg.switch.epochs and p.epoch_done(cfg.episodes_per_epoch) and not self.stop.is_set():
                 p.epoch += 1
                 self._end_epoch(epoch.summary(self.feeder.wait_s, p.episodes))
                 epoch = EpochStats(self.feeder.wait_s, p.episodes)  # the eval's wait is not the feeder's
@@ -268,7 +268,7 @@ class Learner:
         checkpoint.save(
             self.ckpt_path,
             {
-                "method": self.cfg.method,
+                "method": self.cfg.rewards.method,
                 "env_id": self.cfg.env,
                 "config": to_dict(self.cfg),
                 "td3": self.td3.state_dict(),
@@ -349,7 +349,7 @@ class Learner:
     def _status_line(self) -> str:
         p = self.progress
         return (
-            f"epoch {p.epoch}/{self.cfg.epochs}, {p.updates} updates, {p.env_steps} env steps, phase "
+            f"epoch {p.epoch}/{self.cfg.switch.epochs}, {p.updates} updates, {p.env_steps} env steps, phase "
             f"{phase_name(p.phase)}, switched={p.switched}, weights v{p.weights_version}, "
             f"{self.feeder.queued} batches queued; rejected: {self.control.rejected} control requests, "
             f"{self.feeder.counts['bad_batch']} sample batches, {self.evaluator.rejected} eval results"

@@ -18,7 +18,7 @@ log = logging.getLogger("d2sr.learner")
 
 
 def main(cfg: LearnerConfig, stop: threading.Event | None = None) -> int:
-    """Train until `cfg.epochs` epochs are done (0) or `stop` is set / SIGTERM (checkpoint, 0)."""
+    """Train until `cfg.switch.epochs` epochs are done (0) or `stop` is set / SIGTERM (checkpoint, 0)."""
     import torch  # here, not at import: `d2sr-learner --help` answers without it
 
     from d2sr.learner.learner import EXIT_TRANSPORT, run

@@ -168,7 +168,7 @@ class Reporter:
             weights_version=row["weights_version"],
             updates_per_s=row["updates_per_s"],
             switched=bool(row["switched"]),
-            method=self.cfg.method,
+            method=self.cfg.rewards.method,
             run=self.cfg.run,
             test_final_distance=row["test_final_distance"],
             resets=row["resets"],
@@ -188,7 +188,7 @@ class Reporter:
             "epoch %d/%d: env_steps=%d updates=%d test_success=%.2f dist=%.3f critic=%.4f actor=%.4f q=%.3f "
             "phase=%s wait=%.2f ups=%.1f",
             row["epoch"],
-            self.cfg.epochs,
+            self.cfg.switch.epochs,
             row["env_steps"],
             row["updates"],
             row["test_success"],

@@ -67,13 +67,13 @@ def start(cfg: LearnerConfig, session: zenoh.Session, replay: ReplayClient, stop
     is made ready. RefusalError, CheckpointError, or TransportError when the replay does not
     acknowledge the run's phase."""
     started = time.monotonic()
-    run_method = method(cfg.method)
-    if cfg.reset_warmup_updates and not run_method.reset:
+    run_method = method(cfg.rewards.method)
+    if cfg.switch.reset_warmup_updates and not run_method.reset:
         # Not refused: a --sweep over it reaches every variant of an experiment, Sparse's too.
         log.warning(
             "reset_warmup_updates %d has no effect: method %s never resets its networks",
-            cfg.reset_warmup_updates,
-            cfg.method,
+            cfg.switch.reset_warmup_updates,
+            cfg.rewards.method,
         )
     rivals = Rivals(session, Keys(cfg.run), "learner")
     try:
@@ -159,9 +159,9 @@ def check_checkpoint(cfg: LearnerConfig, state: dict[str, Any], path: Path, *, b
     """Refuse a checkpoint of another method, env or network shape (it could not load, or would
     mislead). A branch takes another method, but only from a prefix that has not switched yet."""
     saved = state.get("config", {})
-    same = [("env", cfg.env), ("hidden_sizes", list(cfg.hidden_sizes)), ("dense_reward", cfg.dense_reward)]
+    same = [("env", cfg.env), ("hidden_sizes", list(cfg.hidden_sizes)), ("dense_reward", cfg.rewards.dense_reward)]
     if not branch:
-        same.append(("method", cfg.method))
+        same.append(("method", cfg.rewards.method))
     for name, now in same:
         was = saved.get(name)
         if was is not None and was != now:
@@ -172,9 +172,9 @@ def check_checkpoint(cfg: LearnerConfig, state: dict[str, Any], path: Path, *, b
             raise RefusalError(
                 f"--branch-from: {path} has switched already; branch from a run still in its dense phase"
             )
-        if method(cfg.method).initial_phase != progress.get("phase"):
+        if method(cfg.rewards.method).initial_phase != progress.get("phase"):
             raise RefusalError(
-                f"--branch-from: method {cfg.method!r} does not start in the prefix's phase "
+                f"--branch-from: method {cfg.rewards.method!r} does not start in the prefix's phase "
                 f"{phase_name(progress.get('phase', 0))}: it cannot continue that run"
             )
 
@@ -207,10 +207,10 @@ def record_branch(cfg: LearnerConfig, begun: Start) -> None:
 
 def check_replay(cfg: LearnerConfig, stats: ReplayStats) -> None:
     """Refuse to train against a replay that rewards transitions differently."""
-    if stats.method != cfg.method or stats.dense_reward != cfg.dense_reward:
+    if stats.method != cfg.rewards.method or stats.dense_reward != cfg.rewards.dense_reward:
         raise RefusalError(
             f"the replay of run {cfg.run!r} runs method={stats.method!r} dense_reward={stats.dense_reward!r}, "
-            f"this learner method={cfg.method!r} dense_reward={cfg.dense_reward!r}: start both with the same "
+            f"this learner method={cfg.rewards.method!r} dense_reward={cfg.rewards.dense_reward!r}: start both with the same "
             "--method and --dense-reward"
         )
     if stats.env_id and stats.env_id != cfg.env:

@@ -28,7 +28,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Literal
 
-from d2sr.core.config import LearnerConfig
+from d2sr.core.config import SwitchSettings
 from d2sr.core.methods import DENSE, SPARSE, Method, phase_name
 from d2sr.core.transport import TransportError
 from d2sr.core.trigger import PlateauRule, SamplesRule, reset_reason, switch_reason
@@ -139,7 +139,7 @@ class Schedule:
     and, for a switch due between two of them, retried at most every `AUTO_SWITCH_RETRY_S`.
     Pure but for the clock it is given."""
 
-    def __init__(self, cfg: LearnerConfig, run_method: Method) -> None:
+    def __init__(self, cfg: SwitchSettings, run_method: Method) -> None:
         self.method = run_method
         self.trigger = cfg.switch_trigger
         self.min_switch_epoch = cfg.min_switch_epoch

@@ -73,17 +73,19 @@ class ReplayCore:
     def __init__(self, cfg: ReplayConfig) -> None:
         self.cfg = cfg
         self.keys = Keys(cfg.run)
-        self.method = method(cfg.method)
+        self.method = method(cfg.rewards.method)
         self.phase = int(self.method.initial_phase)
         self.phase_epoch = 0
         # Its own stream for each start of the run (d2sr.core.seeding), not cfg.seed again.
-        streams = stream(Purpose.HER_SAMPLER, seed=cfg.seed, start=cfg.start, seed_stream=cfg.seed_stream)
-        self.sampler = HerSampler(cfg.dense_reward, cfg.her_k, cfg.reward_noise, streams)
+        streams = stream(
+            Purpose.HER_SAMPLER, seed=cfg.seed, start=cfg.streams.start, seed_stream=cfg.streams.seed_stream
+        )
+        self.sampler = HerSampler(cfg.rewards.dense_reward, cfg.her_k, cfg.reward_noise, streams)
         # Every Fetch task has episodes of the same length; before the env is known, size
         # with the longest (the limiter learns the env's T with the storage).
         steps = env_spec(cfg.env).episode_steps if cfg.env else max(s.episode_steps for s in ENVS.values())
         self.limiter = SampleToInsertRatio(
-            cfg.updates_per_episode, cfg.min_size_to_sample, cfg.error_buffer, steps=steps, enabled=cfg.rate_limit
+            cfg.rate.updates_per_episode, cfg.min_size_to_sample, cfg.error_buffer, steps=steps, enabled=cfg.rate_limit
         )
         slots = cfg.capacity // steps
         if slots < 1:
@@ -359,8 +361,8 @@ class ReplayCore:
             sampled_transitions=self.sampled_transitions,
             phase=self.phase,  # type: ignore[arg-type]
             phase_epoch=self.phase_epoch,
-            dense_reward=self.cfg.dense_reward,
-            method=self.cfg.method,
+            dense_reward=self.cfg.rewards.dense_reward,
+            method=self.cfg.rewards.method,
             capacity_transitions=storage.capacity_transitions if storage else (self.cfg.capacity // steps) * steps,
             evicted_episodes=storage.evicted_episodes if storage else 0,
             bytes_per_transition=storage.bytes_per_transition if storage else 0.0,

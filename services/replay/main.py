@@ -69,7 +69,7 @@ def main(cfg: ReplayConfig, stop: threading.Event | None = None) -> int:
 def probe_dense_reward(cfg: ReplayConfig) -> None:
     """A dense reward plug-in is called once on states drawn from the env's own observation space
     before anything is stored (PluginError if its result is not as promised); the table's are not."""
-    dense = reward(cfg.dense_reward)
+    dense = reward(cfg.rewards.dense_reward)
     if isinstance(dense, PluginReward) and cfg.env is not None:
         env = make_env(cfg.env)
         try:
@@ -90,14 +90,16 @@ def _serve(cfg: ReplayConfig, core: ReplayCore, session: zenoh.Session, stop: th
             return 1
         core.record.add_metadata(
             PROVENANCE_METADATA,
-            provenance.flat(provenance.collect(run=cfg.run, start=cfg.start, seed=cfg.seed, method=cfg.method)),
+            provenance.flat(
+                provenance.collect(run=cfg.run, start=cfg.streams.start, seed=cfg.seed, method=cfg.rewards.method)
+            ),
         )
         run_config = Path(cfg.record).parent / CONFIG_FILE
         settings = {"replay": yaml.safe_dump(to_dict(cfg), sort_keys=False)}
         if run_config.is_file():  # d2sr train wrote it for this start before starting the replay
             settings[CONFIG_FILE] = run_config.read_text()
         core.record.add_metadata(CONFIG_METADATA, settings)
-        if isinstance(dense := reward(cfg.dense_reward), PluginReward):
+        if isinstance(dense := reward(cfg.rewards.dense_reward), PluginReward):
             found = dense.plugin.found
             record = {"dense_reward": found.ref, **{f"dense_reward.{k}": v for k, v in found.provenance().items()}}
             core.record.add_metadata(PLUGINS_METADATA, record)
@@ -110,8 +112,8 @@ def _serve(cfg: ReplayConfig, core: ReplayCore, session: zenoh.Session, stop: th
             "replay ready: run=%s method=%s dense_reward=%s phase=%s capacity=%d transitions, %d episodes loaded, "
             "updates_per_episode=%g min_size_to_sample=%d error_buffer=%g updates rate_limit=%s",
             cfg.run,
-            cfg.method,
-            cfg.dense_reward,
+            cfg.rewards.method,
+            cfg.rewards.dense_reward,
             phase_name(core.phase),
             stats.capacity_transitions,
             stats.episodes,

@@ -25,10 +25,12 @@ from d2sr.core.config import (
     RateSettings,
     ReplayConfig,
     ServiceConfig,
+    StreamSettings,
     SwitchSettings,
+    group_of,
     parse_overrides,
     resolve,
-    settings_of,
+    settings,
 )
 from d2sr.core.envs import make_env
 from d2sr.core.methods import DENSE, method
@@ -52,6 +54,9 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
       d2sr train --branch-from runs/prefix --method d2s --run d2s-s0   # branch a dense prefix at the switch
     """
 
+    # The groups are inherited, flat, where the services hold theirs nested (`LearnerConfig.switch`):
+    # d2sr experiment's ExperimentConfig gives four of their fields help of its own, which tyro
+    # takes on a field of the class, not on one inside a nested group. `group_of` hands them on.
     section = "train"
 
     profile: ProfileChoice = "auto"
@@ -91,7 +96,7 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
 
     def validate(self) -> None:
         super().validate()
-        self.validate_switch()
+        self.validate_switch(self.env)
         self.validate_rate()
         if self.actors <= 0 or self.noise < 0:
             raise ConfigError("actors must be > 0 and noise >= 0")
@@ -235,7 +240,8 @@ def service_configs(
 
     def build(cls: type[ServiceConfig], **own: Any) -> Any:
         section = cls.section
-        lost = sorted(overrides.get(section, {}).keys() & (common.keys() | own.keys()))
+        given = {name for name, s in settings(cls).items() if (s.group or name) in common.keys() | own.keys()}
+        lost = sorted(overrides.get(section, {}).keys() & given)
         if lost:
             flag = "--sweep" if lost[0] in swept.get(section, {}) else "--set"
             raise ConfigError(
@@ -257,11 +263,10 @@ def service_configs(
     prefix_logs = sorted(Path(cfg.branch_from).glob("episodes*.mcap")) if cfg.branch_from else []
     own_logs = sorted(run_dir.glob("episodes*.mcap")) if resuming else []
     prefix_epoch = run_files.trained_epochs(Path(cfg.branch_from)) if cfg.branch_from else 0
-    streams = {"start": start, "seed_stream": prefix_epoch}
     learner = build(
         LearnerConfig,
-        **settings_of(cfg, MethodSettings),
-        **settings_of(cfg, SwitchSettings),
+        rewards=group_of(cfg, MethodSettings),
+        switch=group_of(cfg, SwitchSettings),
         device=cfg.device,
         torch_threads=cfg.torch_threads or devices.learner_torch_threads(cfg.device, os.cpu_count() or 1, 1),
         out_dir=run_dir,
@@ -271,15 +276,20 @@ def service_configs(
     return Services(
         replay=build(
             ReplayConfig,
-            **settings_of(cfg, MethodSettings),
-            **settings_of(cfg, RateSettings),
-            **streams,
+            rewards=group_of(cfg, MethodSettings),
+            rate=group_of(cfg, RateSettings),
+            streams=StreamSettings(start=start, seed_stream=prefix_epoch),
             reward_noise=cfg.noise,
             record=run_dir / EPISODE_LOG,
             load=(*prefix_logs, *own_logs),
         ),
         learner=learner,
-        actor=build(ActorConfig, **streams, n=cfg.actors, obs_noise=cfg.noise),
+        actor=build(
+            ActorConfig,
+            streams=StreamSettings(start=start, seed_stream=prefix_epoch),
+            n=cfg.actors,
+            obs_noise=cfg.noise,
+        ),
     )
 
 

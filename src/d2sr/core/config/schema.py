@@ -1,27 +1,22 @@
-"""One typed config per service, with the paper's defaults (docs/design.md §4) and a `cpu` profile.
+"""The schema: one typed config per service, with the paper's defaults (docs/design.md §4) and
+a `cpu` profile, and the settings groups more than one of them needs, each defined once.
 
-Precedence, lowest first: the dataclass defaults (the paper), the profile, the config file
-(TOML or YAML), `--set TABLE.KEY=VALUE` overrides (`d2sr train`, `d2sr experiment`), the
-command's own flags. A config file may be flat (keys of one service) or hold tables `common`,
-`replay`, `actor`, `learner`, `train`; unknown tables and keys are errors, in a file and in
-`--set` alike.
+A service config holds its groups as fields (`LearnerConfig.switch: SwitchSettings`); a file,
+`--set` and the flags name every setting flat all the same (`epochs`, `--epochs`): `settings`
+is that flat view of a config class, `with_settings` sets flat settings in their groups.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import socket
-import sys
-import tomllib
-import types
-import typing
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar, Literal, TypeVar, get_type_hints
+from typing import Annotated, Any, ClassVar, Literal, Self, TypeVar, get_type_hints
 
 import tyro
-import yaml
 
 from d2sr.core import devices
 from d2sr.core.envs import ENVS, UnknownEnvError, env_spec
@@ -126,6 +121,12 @@ class ServiceConfig(TransportSettings):
     env_spec: str | None = None
     """A goal-conditioned Gymnasium env the table does not know: its EnvSpec as MODULE:NAME, or an
     installed package's entry point NAME (group d2sr.envs); the env is then its id (docs/design.md §1)."""
+
+    @classmethod
+    def flat(cls, **values: Any) -> Self:
+        """The defaults with settings given flat, as a file names them, each in the group that
+        holds it: `LearnerConfig.flat(env="FetchReach-v4", switch_epoch=3)`."""
+        return with_settings(cls(), values)
 
     def override_tables(self) -> dict[str, dict[str, Any]]:
         """Settings given as `--set` overrides, by table (a command that takes them says so)."""
@@ -250,7 +251,9 @@ class SwitchSettings:
     target_clip: TargetClipMode = "reward"
     """TD target clip: `reward` each transition's own reward's return range, `sparse` all to [-1/(1-gamma), 0] (the authors' code), `none`."""
 
-    def validate_switch(self) -> None:
+    def validate_switch(self, env: str | None) -> None:
+        """Raise ConfigError naming the first bad setting; `env`: the run's (a samples trigger
+        counting moved objects needs an env with an object)."""
         _positive(self, "epochs", "plateau_epochs", "switch_samples", "plateau_smooth")
         _non_negative(
             self,
@@ -272,7 +275,6 @@ class SwitchSettings:
                 f"min_switch_epoch ({self.min_switch_epoch}) must not exceed switch_epoch ({self.switch_epoch}), "
                 f"the {self.switch_trigger} trigger's backstop"
             )
-        env = getattr(self, "env", None)
         moves = self.switch_trigger == "samples" and self.switch_samples_kind == "moved"
         if moves and env in ENVS and not env_spec(env).has_object:
             raise ConfigError(f"switch_samples_kind 'moved' needs an object to move; {env} has none (use 'reached')")
@@ -298,13 +300,74 @@ class StreamSettings:
         _non_negative(self, "start", "seed_stream")
 
 
-def settings_of(cfg: object, group: type) -> dict[str, Any]:
-    """The values of one settings group's fields in `cfg` (to hand them on to a service)."""
-    return {f.name: getattr(cfg, f.name) for f in dataclasses.fields(group)}
+G = TypeVar("G")
+
+Flat = tyro.conf.OmitArgPrefixes
+"""A nested group's flags are its fields' own names (`--epochs`, not `--switch.epochs`)."""
+
+
+def group_of(cfg: object, group: type[G]) -> G:
+    """`cfg`'s settings group `group`: the one it holds, or one made of the fields of the same
+    names where `cfg` inherits them (`d2sr train`'s TrainConfig), to hand on to a service."""
+    held = [getattr(cfg, f.name) for f in dataclasses.fields(cfg)]  # type: ignore[arg-type]
+    own = next((value for value in held if type(value) is group), None)
+    if own is not None:
+        return dataclasses.replace(own)  # type: ignore[type-var]
+    return group(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(group)})  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One setting as a file, `--set` and the flags name it: flat, wherever the config holds it."""
+
+    name: str
+    hint: Any
+    """Its type."""
+    group: str | None = None
+    """The config's field of the nested group that holds it; None: a field of the config's own."""
+
+    def get(self, cfg: object) -> Any:
+        return getattr(getattr(cfg, self.group) if self.group else cfg, self.name)
+
+
+@functools.cache
+def settings(cls: type) -> dict[str, Setting]:
+    """Every setting of config class `cls` by its flat name, nested groups' fields in their place."""
+    hints = get_type_hints(cls)
+    flat: dict[str, Setting] = {}
+    for f in dataclasses.fields(cls):
+        hint = hints[f.name]
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+            inner = get_type_hints(hint)
+            flat.update({g.name: Setting(g.name, inner[g.name], f.name) for g in dataclasses.fields(hint)})
+        else:
+            flat[f.name] = Setting(f.name, hint)
+    return flat
+
+
+C = TypeVar("C")
+
+
+def with_settings(cfg: C, values: Mapping[str, Any]) -> C:
+    """`cfg` with flat settings (`settings` names) replaced, each in the group that holds it."""
+    known = settings(type(cfg))
+    own: dict[str, Any] = {}
+    grouped: dict[str, dict[str, Any]] = {}
+    for name, value in values.items():
+        if name not in known:
+            raise TypeError(f"{type(cfg).__name__} has no setting {name!r}")
+        group = known[name].group
+        if group is None:
+            own[name] = value
+        else:
+            grouped.setdefault(group, {})[name] = value
+    for group, changes in grouped.items():
+        own[group] = dataclasses.replace(getattr(cfg, group), **changes)
+    return dataclasses.replace(cfg, **own)  # type: ignore[type-var]
 
 
 @dataclass
-class ReplayConfig(ServiceConfig, MethodSettings, RateSettings, StreamSettings):
+class ReplayConfig(ServiceConfig):
     """d2sr-replay: stores raw episodes, computes rewards on read (HER), rate-limits, logs MCAP."""
 
     section: ClassVar[str] = "replay"
@@ -335,14 +398,20 @@ class ReplayConfig(ServiceConfig, MethodSettings, RateSettings, StreamSettings):
     """Replay id in its liveliness token alive/replay/<id>."""
     seed: int = 0
     """Seed of the sampler."""
+    rewards: Annotated[MethodSettings, Flat] = field(default_factory=MethodSettings)
+    """The run's method and dense reward: the rewards the replay computes on read."""
+    rate: Annotated[RateSettings, Flat] = field(default_factory=RateSettings)
+    """The rate its limiter holds the learner to."""
+    streams: Annotated[StreamSettings, Flat] = field(default_factory=StreamSettings)
+    """The sampler's random streams."""
 
     def validate(self) -> None:
         super().validate()
         _check_env(self.env)
-        self.validate_dense_reward()
+        self.rewards.validate_dense_reward()
         _positive(self, "capacity", "max_batch_size", "max_payload_bytes")
-        self.validate_rate()
-        self.validate_streams()
+        self.rate.validate_rate()
+        self.streams.validate_streams()
         _non_negative(self, "her_k", "reward_noise", "min_size_to_sample")
         for path in self.load:
             if not Path(path).is_file():
@@ -354,7 +423,7 @@ class ReplayConfig(ServiceConfig, MethodSettings, RateSettings, StreamSettings):
 
 
 @dataclass
-class ActorConfig(ServiceConfig, StreamSettings):
+class ActorConfig(ServiceConfig):
     """d2sr-actor: N worker processes step Fetch envs and publish whole episodes."""
 
     section: ClassVar[str] = "actor"
@@ -375,12 +444,14 @@ class ActorConfig(ServiceConfig, StreamSettings):
     """Noise experiment: uniform noise in [-x, x] added to observation and achieved goal."""
     max_restart_backoff_s: float = 10.0
     """Longest wait before restarting a crashed worker (back-off doubles from 0.5 s)."""
+    streams: Annotated[StreamSettings, Flat] = field(default_factory=StreamSettings)
+    """The workers' random streams."""
 
     def validate(self) -> None:
         super().validate()
         _check_env(self.env)
         _positive(self, "n", "max_restart_backoff_s")
-        self.validate_streams()
+        self.streams.validate_streams()
         _non_negative(self, "action_noise", "obs_noise", "seed")
         if not 0.0 <= self.random_eps <= 1.0:
             raise ConfigError(f"random_eps must be in [0, 1], got {self.random_eps}")
@@ -402,7 +473,7 @@ def _host_chunk() -> str:
 
 
 @dataclass
-class LearnerConfig(ServiceConfig, MethodSettings, SwitchSettings):
+class LearnerConfig(ServiceConfig):
     """d2sr-learner: TD3 + HER from the replay, weights broadcast, epochs, switch + reset."""
 
     section: ClassVar[str] = "learner"
@@ -455,14 +526,18 @@ class LearnerConfig(ServiceConfig, MethodSettings, SwitchSettings):
     """Continue from the checkpoint in the run directory."""
     branch_from: Path | None = None
     """Start from this prefix run's checkpoint (its networks, normalisers, counters, RNG) instead of from scratch: a branch at the switch. --resume wins once this run has its own checkpoint."""
+    switch: Annotated[SwitchSettings, Flat] = field(default_factory=SwitchSettings)
+    """How long it trains, when it switches and resets, how it clips TD targets."""
+    rewards: Annotated[MethodSettings, Flat] = field(default_factory=MethodSettings)
+    """The run's method and dense reward: when the method switches and resets."""
 
     def validate(self) -> None:
         super().validate()
         _check_env(self.env)
-        self.validate_dense_reward()
+        self.rewards.validate_dense_reward()
         if self.branch_from is not None and not (Path(self.branch_from) / "checkpoint.pt").is_file():
             raise ConfigError(f"--branch-from {self.branch_from}: no checkpoint.pt there (not a finished prefix run)")
-        self.validate_switch()
+        self.switch.validate_switch(self.env)
         _positive(self, "episodes_per_epoch", "batch_size", "policy_delay", "weights_every", "prefetch")
         _positive(self, "actor_lr", "critic_lr", "norm_eps", "norm_clip", "eval_timeout_s")
         _non_negative(self, "eval_episodes", "target_noise", "target_noise_clip", "action_l2")
@@ -482,309 +557,3 @@ class LearnerConfig(ServiceConfig, MethodSettings, SwitchSettings):
     @property
     def run_dir(self) -> Path:
         return self.out_dir if self.out_dir is not None else Path("runs") / self.run
-
-
-C = TypeVar("C", bound=ServiceConfig)
-
-
-def read_file(path: Path) -> dict[str, Any]:
-    """The mapping in a TOML (.toml) or YAML (.yaml/.yml) file."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"config file not found: {path}")
-    try:
-        if path.suffix == ".toml":
-            data = tomllib.loads(path.read_text())
-        elif path.suffix in (".yaml", ".yml"):
-            data = yaml.safe_load(path.read_text()) or {}
-        else:
-            raise ConfigError(f"config file {path}: use .toml, .yaml or .yml")
-    except (tomllib.TOMLDecodeError, yaml.YAMLError) as err:
-        raise ConfigError(f"config file {path}: {err}") from None
-    if not isinstance(data, dict):
-        raise ConfigError(f"config file {path}: expected a table of settings at top level")
-    return migrate(data, str(path))
-
-
-def migrate(data: dict[str, Any], source: str) -> dict[str, Any]:
-    """Settings written by an earlier d2sr, as today's (a run's config.yaml, so old runs resume).
-
-    - `no_multicast` (a flag that read `--no-no-multicast` when a file set it) became
-      `multicast`, its opposite, in every table.
-    - The replay's `samples_per_insert` (sampled transitions per inserted transition) became
-      `updates_per_episode`, the same rate counted in the learner's batches: updates_per_episode
-      = samples_per_insert * episode_steps / batch_size. The train table, which had no rate,
-      gets it too. ConfigError naming the setting where it cannot be worked out.
-    - The replay's `batch_size` (its limiter counted sampled transitions) went: the limiter
-      counts batches. An `error_buffer` given then was in transitions and becomes
-      error_buffer / batch_size updates."""
-    data = _renamed_multicast(data)
-    replay = data.get("replay")
-    if not isinstance(replay, dict) or not {"samples_per_insert", "batch_size"} & replay.keys():
-        return data
-    replay = dict(replay)
-    learner = data.get("learner") if isinstance(data.get("learner"), dict) else {}
-    train = data.get("train") if isinstance(data.get("train"), dict) else {}
-    batch = replay.pop("batch_size", None) or learner.get("batch_size")
-    migrated = {**data, "replay": replay}
-    if isinstance(replay.get("error_buffer"), int | float) and isinstance(batch, int) and batch > 0:
-        replay["error_buffer"] = replay["error_buffer"] / batch
-    if "samples_per_insert" not in replay:
-        return migrated
-    old = replay.pop("samples_per_insert")
-    env = replay.get("env") or learner.get("env") or train.get("env")
-    if not isinstance(old, int | float) or not isinstance(batch, int) or env not in ENVS:
-        raise ConfigError(
-            f"{source}: replay.samples_per_insert={old!r} (an earlier version's setting) cannot be migrated to "
-            "updates_per_episode: it needs a number, the learner's batch_size and the env"
-        )
-    rate = round(float(old) * env_spec(env).episode_steps / batch, 6)
-    replay.setdefault("updates_per_episode", rate)
-    if isinstance(data.get("train"), dict):
-        migrated["train"] = {**train, "updates_per_episode": train.get("updates_per_episode", rate)}
-    return migrated
-
-
-def _renamed_multicast(data: dict[str, Any]) -> dict[str, Any]:
-    def table(values: dict[str, Any]) -> dict[str, Any]:
-        if "no_multicast" not in values:
-            return values
-        values = dict(values)
-        values.setdefault("multicast", not values.pop("no_multicast"))
-        return values
-
-    return {k: table(v) if isinstance(v, dict) else v for k, v in table(data).items()}
-
-
-def section_of(data: Mapping[str, Any], section: str, fields: set[str], source: str) -> dict[str, Any]:
-    """The settings of `section` in file data: `common` plus the section's own table, or the
-    whole mapping where the file has no tables. Unknown tables or keys raise ConfigError."""
-    if not any(isinstance(v, dict) for k, v in data.items() if k not in RECORDS):
-        return {k: v for k, v in data.items() if k not in RECORDS}
-    unknown = [k for k in data if k not in SECTIONS + RECORDS]
-    if unknown:
-        raise ConfigError(f"{source}: unknown table(s) {unknown}; expected {list(SECTIONS)}")
-    common = {k: v for k, v in (data.get("common") or {}).items() if k in fields}
-    return {**common, **(data.get(section) or {})}
-
-
-def apply(cfg: C, values: Mapping[str, Any], source: str) -> C:
-    """`cfg` with `values` applied; unknown keys and ill-typed values raise ConfigError."""
-    hints = get_type_hints(type(cfg))
-    known = {f.name for f in dataclasses.fields(cfg)}
-    changes: dict[str, Any] = {}
-    for key, value in values.items():
-        name = key.replace("-", "_")
-        if name not in known:
-            raise ConfigError(f"{source}: unknown {cfg.section} setting {key!r}; known: {', '.join(sorted(known))}")
-        changes[name] = _convert(value, hints[name], f"{source}: {key}")
-    return dataclasses.replace(cfg, **changes)
-
-
-def _convert(value: Any, hint: Any, where: str) -> Any:
-    """A file value as the field's type (lists to tuples, str to Path), or ConfigError."""
-    origin = typing.get_origin(hint)
-    args = typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _convert(value, arg, where)
-            except ConfigError as err:
-                errors.append(str(err))
-        raise ConfigError(errors[0] if errors else f"{where}: bad value {value!r}")
-    if origin is Literal:
-        if value not in args:
-            raise ConfigError(f"{where}: {value!r} is not one of {list(args)}")
-        return value
-    if origin is tuple:
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
-        return tuple(_convert(v, args[0], where) for v in value)
-    if hint is Path:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a path string, got {value!r}")
-        return Path(value)
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true or false, got {value!r}")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if hint is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
-        return value
-    raise ConfigError(f"{where}: unsupported setting type {hint}")
-
-
-def resolve(
-    cls: type[C],
-    *,
-    profile: str = "paper",
-    config_file: Path | None = None,
-    section: str | None = None,
-    overrides: Mapping[str, Mapping[str, Any]] | None = None,
-    base: Mapping[str, Mapping[str, Any]] | None = None,
-) -> C:
-    """Defaults, then the profile, then `base` (a named plan's tables: ServiceConfig.named_defaults),
-    then the config file, then `overrides` (parse_overrides' tables), for one service config class."""
-    section = section or cls.section
-    cfg = cls(profile=profile)  # type: ignore[arg-type]
-    cfg = apply(cfg, PROFILES[profile].get(section, {}), f"profile {profile!r}")
-    if base and base.get(section):
-        cfg = apply(cfg, base[section], "the named plan")
-    if config_file is not None:
-        fields = {f.name for f in dataclasses.fields(cls)}
-        values = section_of(read_file(config_file), section, fields, str(config_file))
-        values = {k: v for k, v in values.items() if k.replace("-", "_") not in ("profile", "config")}
-        cfg = apply(cfg, values, str(config_file))
-    if overrides and overrides.get(section):
-        cfg = apply(cfg, overrides[section], "--set")
-    return dataclasses.replace(cfg, config=config_file)
-
-
-OVERRIDE_TABLES = ("train", "replay", "actor", "learner")
-NOT_OVERRIDABLE = ("config", "profile", "overrides")
-"""Settings a `--set` cannot give: the file and profile are read before the overrides, and an
-override does not override overrides."""
-
-
-def parse_overrides(
-    items: Sequence[str], classes: Mapping[str, type], flag: str = "--set"
-) -> dict[str, dict[str, Any]]:
-    """`TABLE.KEY=VALUE` items as typed tables, each value read as its setting's type (a list
-    as `[a, b]` or `a,b`; `null` for none). `classes`: each table's config class. ConfigError
-    naming `flag` and the item for a malformed one, an unknown table or key, or a bad value."""
-    tables: dict[str, dict[str, Any]] = {}
-    for item in items:
-        key, sep, text = item.partition("=")
-        table, dot, name = key.strip().partition(".")
-        name = name.replace("-", "_")
-        if not sep or not dot or not table or not name:
-            raise ConfigError(f"{flag} {item!r}: expected TABLE.KEY=VALUE, e.g. learner.batch_size=512")
-        if table not in classes:
-            raise ConfigError(f"{flag} {item!r}: unknown table {table!r}; expected one of {list(classes)}")
-        hints = get_type_hints(classes[table])
-        known = sorted(f.name for f in dataclasses.fields(classes[table]) if f.name not in NOT_OVERRIDABLE)
-        if name not in known:
-            raise ConfigError(f"{flag} {item!r}: unknown {table} setting {name!r}; known: {', '.join(known)}")
-        if name in tables.get(table, {}):
-            raise ConfigError(f"{flag} {item!r}: {table}.{name} is given twice")
-        where = f"{flag} {table}.{name}"
-        tables.setdefault(table, {})[name] = _convert(_from_text(text.strip(), hints[name], where), hints[name], where)
-    return tables
-
-
-def _from_text(text: str, hint: Any, where: str) -> Any:
-    """A command-line value as the plain data a config file would hold for a setting of type `hint`."""
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        if text.lower() in ("null", "none", "~") and type(None) in args:
-            return None
-        return _from_text(text, next(a for a in args if a is not type(None)), where)
-    if origin is tuple:
-        inner = text[1:-1] if text.startswith("[") and text.endswith("]") else text
-        return [_from_text(part.strip(), args[0], where) for part in inner.split(",") if part.strip()]
-    if hint is bool:
-        words = {"true": True, "yes": True, "1": True, "false": False, "no": False, "0": False}
-        if text.lower() not in words:
-            raise ConfigError(f"{where}: expected true or false, got {text!r}")
-        return words[text.lower()]
-    for number in (int, float):
-        if hint is number:
-            try:
-                return number(text)
-            except ValueError:
-                kind = "an integer" if number is int else "a number"
-                raise ConfigError(f"{where}: expected {kind}, got {text!r}") from None
-    return text  # str, Path, a Literal's choices: _convert checks them
-
-
-def parse_args(cls: type[C], argv: Sequence[str] | None = None, *, prog: str, description: str | None = None) -> C:
-    """Parse a service's command line into its config: profile and config file first, then
-    every flag over them. Exits with status 2 and a clear message on any bad setting, so
-    nothing starts with a bad argument."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    description = description or cls.__doc__
-    first = tyro.cli(cls, args=argv, prog=prog, description=description)
-    try:
-        named_profile, base = first.named_defaults()
-        profile = named_profile if first.profile == "auto" and named_profile else first.profile
-        if profile == "auto":  # the device the file and the flags give, not the default's
-            given = resolve(
-                cls, profile="paper", config_file=first.config, overrides=first.override_tables(), base=base
-            )
-            device = tyro.cli(cls, default=given, args=argv, prog=prog, description=description).profile_device()
-            profile = auto_profile(device)
-        defaults = resolve(cls, profile=profile, config_file=first.config, overrides=first.override_tables(), base=base)
-        cfg = tyro.cli(cls, default=defaults, args=argv, prog=prog, description=description)
-        cfg = dataclasses.replace(cfg, profile=profile)  # an explicit `--profile auto` too: the one it stands for
-        cfg.validate()
-    except ConfigError as err:
-        print(f"{prog}: error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
-    return cfg
-
-
-def plain(value: Any) -> Any:
-    """A setting's value as a config file holds it (paths as strings, tuples as lists)."""
-    if isinstance(value, Path):
-        return str(value)
-    if isinstance(value, tuple | list):
-        return [plain(v) for v in value]
-    return value
-
-
-T = TypeVar("T")
-
-
-def parse_command(cls: type[T], argv: Sequence[str] | None = None, *, prog: str, description: str | None = None) -> T:
-    """Parse a tool command's own options (no profile, settings file or run name: those are
-    the services'), then its `validate()`; exit 2 with the message on a bad one, before
-    anything starts."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    cfg = tyro.cli(cls, args=argv, prog=prog, description=description or cls.__doc__)
-    try:
-        cfg.validate()  # type: ignore[attr-defined]
-    except ConfigError as err:
-        print(f"{prog}: error: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
-    return cfg
-
-
-def to_dict(cfg: ServiceConfig) -> dict[str, Any]:
-    """Plain data (for the resolved config file of a run)."""
-    return {f.name: plain(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
-
-
-__all__ = [
-    "PROFILES",
-    "ActorConfig",
-    "MethodSettings",
-    "RateSettings",
-    "StreamSettings",
-    "SwitchSettings",
-    "ConfigError",
-    "LearnerConfig",
-    "ReplayConfig",
-    "ServiceConfig",
-    "TransportSettings",
-    "apply",
-    "parse_args",
-    "parse_command",
-    "parse_overrides",
-    "read_file",
-    "resolve",
-    "to_dict",
-]

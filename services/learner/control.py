@@ -15,6 +15,7 @@ from collections.abc import Callable
 import zenoh
 
 from d2sr.core import codec
+from d2sr.core import run_dir as run_files
 from d2sr.core.config import LearnerConfig
 from d2sr.core.logs import RateLimitedLog
 from d2sr.core.methods import method
@@ -115,4 +116,5 @@ class Control:
             method=self.cfg.rewards.method,
             env_id=self.cfg.env,
             switched=p.switched,
+            service_restarts=len(run_files.service_restarts(self.cfg.run_dir)),
         )

@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 import zenoh
 
+from d2sr.core import run_dir as run_files
 from d2sr.core.config import LearnerConfig, to_dict
 from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
@@ -112,7 +113,8 @@ class Learner:
         self.warmups = Warmups(cfg.switch.reset_warmup_updates, begun.warmup, replay.request_warmup)
         self.schedule = Schedule(cfg.switch, self.method)
         self.control = Control(keys.control, cfg)
-        self.reporter = Reporter(cfg, session, keys.metrics, fresh=begun.state is None or begun.branch)
+        fresh = begun.state is None or begun.branch
+        self.reporter = Reporter(cfg, session, keys.metrics, fresh=fresh, resumed_epoch=self.progress.epoch)
         self.feeder = Feeder(
             session, keys.replay_sample, self.spec, cfg.batch_size, cfg.prefetch, self.progress.phase,
             begun.min_phase_epoch,
@@ -253,6 +255,7 @@ class Learner:
                 "weights_version": p.weights_version,
                 **quality,
                 "warmup_updates": self.warmups.ledger.updates,
+                "service_restarts": len(run_files.service_restarts(self.run_dir)),
             },
             phase,
         )

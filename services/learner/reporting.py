@@ -51,6 +51,7 @@ CSV_FIELDS = (
     "weights_version",
     *QUALITY_FIELDS,
     "warmup_updates",
+    "service_restarts",
 )
 TB_SCALARS = (
     "test_success",
@@ -123,7 +124,11 @@ class EpochStats:
 class Reporter:
     """Writes each epoch's row (the `CSV_FIELDS`) to metrics.csv, TensorBoard and the bus."""
 
-    def __init__(self, cfg: LearnerConfig, session: zenoh.Session, key: str, *, fresh: bool) -> None:
+    def __init__(
+        self, cfg: LearnerConfig, session: zenoh.Session, key: str, *, fresh: bool, resumed_epoch: int = 0
+    ) -> None:
+        """`resumed_epoch`: the last epoch the resumed checkpoint holds; rows after it (written
+        by a learner that died before it checkpointed them) are dropped, as the epochs are trained again."""
         self.cfg = cfg
         self.run_dir = Path(cfg.run_dir)
         self.csv_path = self.run_dir / METRICS_FILE
@@ -134,6 +139,7 @@ class Reporter:
             log.warning("fresh start in %s (no --resume): earlier metrics kept as %s", self.run_dir, kept.name)
         elif self.csv_path.exists():
             upgrade_header(self.csv_path)
+            drop_rows_after(self.csv_path, resumed_epoch)
         self._publisher = reliable_publisher(session, key)
         self._tb = _summary_writer(self.run_dir / "tb")
 
@@ -177,6 +183,7 @@ class Reporter:
             reached_episodes=row["reached_episodes"],
             epoch_reached=row["epoch_reached"],
             warmup_updates=row["warmup_updates"],
+            service_restarts=row["service_restarts"],
         )
         if row["moved_episodes"] != "":
             metrics.moved_episodes, metrics.epoch_moved = row["moved_episodes"], row["epoch_moved"]
@@ -223,6 +230,28 @@ def upgrade_header(path: Path) -> None:
         writer.writeheader()
         writer.writerows(rows)
     log.info("%s: header upgraded to today's %d columns (%d rows kept)", path, len(CSV_FIELDS), len(rows))
+
+
+def drop_rows_after(path: Path, epoch: int) -> None:
+    """Drop metrics.csv's rows of epochs after `epoch`, so that none is written twice when a
+    learner that died between an epoch's row and its checkpoint trains that epoch again."""
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        rows = list(reader)
+    kept = [row for row in rows if not row.get("epoch") or int(row["epoch"]) <= epoch]
+    if len(kept) == len(rows):
+        return
+    with atomic_file.replacing(path) as tmp, open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=reader.fieldnames or CSV_FIELDS)
+        writer.writeheader()
+        writer.writerows(kept)
+    log.warning(
+        "%s: %d row(s) after epoch %d dropped: the checkpoint resumed is of epoch %d, so they are trained again",
+        path,
+        len(rows) - len(kept),
+        epoch,
+        epoch,
+    )
 
 
 def _summary_writer(path: Path) -> Any:

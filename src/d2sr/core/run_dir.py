@@ -68,6 +68,16 @@ def starts(run_dir: Path) -> list[dict[str, Any]]:
     return [r for r in records if isinstance(r, dict)] if isinstance(records, list) else []
 
 
+RESTART = "restart"
+"""The key of a start record made by `d2sr train`'s supervisor after a service died: which
+services it restarted and why (`service_restarts`)."""
+
+
+def service_restarts(run_dir: Path) -> list[dict[str, Any]]:
+    """The run's service restarts, oldest first: each start record that one made."""
+    return [r[RESTART] for r in starts(run_dir) if isinstance(r.get(RESTART), dict)]
+
+
 def next_start(run_dir: Path) -> int:
     """The index of the run's next start: its recorded starts, or for a run from before they
     were recorded, its episode logs (each start of the replay opened one)."""

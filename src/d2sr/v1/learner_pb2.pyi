@@ -52,7 +52,7 @@ class ControlRequest(_message.Message):
     def __init__(self, command: _Optional[str] = ...) -> None: ...
 
 class ControlReply(_message.Message):
-    __slots__ = ("ok", "message", "phase", "env_steps", "updates", "reset_done", "epoch", "test_success", "weights_version", "method", "env_id", "switched")
+    __slots__ = ("ok", "message", "phase", "env_steps", "updates", "reset_done", "epoch", "test_success", "weights_version", "method", "env_id", "switched", "service_restarts")
     OK_FIELD_NUMBER: _ClassVar[int]
     MESSAGE_FIELD_NUMBER: _ClassVar[int]
     PHASE_FIELD_NUMBER: _ClassVar[int]
@@ -65,6 +65,7 @@ class ControlReply(_message.Message):
     METHOD_FIELD_NUMBER: _ClassVar[int]
     ENV_ID_FIELD_NUMBER: _ClassVar[int]
     SWITCHED_FIELD_NUMBER: _ClassVar[int]
+    SERVICE_RESTARTS_FIELD_NUMBER: _ClassVar[int]
     ok: bool
     message: str
     phase: _tensor_pb2.RewardPhase
@@ -77,7 +78,8 @@ class ControlReply(_message.Message):
     method: str
     env_id: str
     switched: bool
-    def __init__(self, ok: _Optional[bool] = ..., message: _Optional[str] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., reset_done: _Optional[bool] = ..., epoch: _Optional[int] = ..., test_success: _Optional[float] = ..., weights_version: _Optional[int] = ..., method: _Optional[str] = ..., env_id: _Optional[str] = ..., switched: _Optional[bool] = ...) -> None: ...
+    service_restarts: int
+    def __init__(self, ok: _Optional[bool] = ..., message: _Optional[str] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., reset_done: _Optional[bool] = ..., epoch: _Optional[int] = ..., test_success: _Optional[float] = ..., weights_version: _Optional[int] = ..., method: _Optional[str] = ..., env_id: _Optional[str] = ..., switched: _Optional[bool] = ..., service_restarts: _Optional[int] = ...) -> None: ...
 
 class EvalRequest(_message.Message):
     __slots__ = ("request_id", "weights_version", "episodes", "epoch")
@@ -112,7 +114,7 @@ class EvalResult(_message.Message):
     def __init__(self, weights_version: _Optional[int] = ..., episodes: _Optional[int] = ..., success_rate: _Optional[float] = ..., mean_final_distance: _Optional[float] = ..., actor_id: _Optional[str] = ..., request_id: _Optional[int] = ..., epoch: _Optional[int] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ...) -> None: ...
 
 class LearnerMetrics(_message.Message):
-    __slots__ = ("epoch", "env_steps", "episodes", "updates", "test_success", "critic_loss", "actor_loss", "mean_q", "phase", "wait_share", "wall_time_s", "weights_version", "updates_per_s", "switched", "method", "run", "test_final_distance", "resets", "trigger", "updates_per_episode", "moved_episodes", "reached_episodes", "epoch_moved", "epoch_reached", "warmup_updates")
+    __slots__ = ("epoch", "env_steps", "episodes", "updates", "test_success", "critic_loss", "actor_loss", "mean_q", "phase", "wait_share", "wall_time_s", "weights_version", "updates_per_s", "switched", "method", "run", "test_final_distance", "resets", "trigger", "updates_per_episode", "moved_episodes", "reached_episodes", "epoch_moved", "epoch_reached", "warmup_updates", "service_restarts")
     EPOCH_FIELD_NUMBER: _ClassVar[int]
     ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
     EPISODES_FIELD_NUMBER: _ClassVar[int]
@@ -138,6 +140,7 @@ class LearnerMetrics(_message.Message):
     EPOCH_MOVED_FIELD_NUMBER: _ClassVar[int]
     EPOCH_REACHED_FIELD_NUMBER: _ClassVar[int]
     WARMUP_UPDATES_FIELD_NUMBER: _ClassVar[int]
+    SERVICE_RESTARTS_FIELD_NUMBER: _ClassVar[int]
     epoch: int
     env_steps: int
     episodes: int
@@ -163,7 +166,8 @@ class LearnerMetrics(_message.Message):
     epoch_moved: int
     epoch_reached: int
     warmup_updates: int
-    def __init__(self, epoch: _Optional[int] = ..., env_steps: _Optional[int] = ..., episodes: _Optional[int] = ..., updates: _Optional[int] = ..., test_success: _Optional[float] = ..., critic_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., mean_q: _Optional[float] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., wait_share: _Optional[float] = ..., wall_time_s: _Optional[float] = ..., weights_version: _Optional[int] = ..., updates_per_s: _Optional[float] = ..., switched: _Optional[bool] = ..., method: _Optional[str] = ..., run: _Optional[str] = ..., test_final_distance: _Optional[float] = ..., resets: _Optional[int] = ..., trigger: _Optional[str] = ..., updates_per_episode: _Optional[float] = ..., moved_episodes: _Optional[int] = ..., reached_episodes: _Optional[int] = ..., epoch_moved: _Optional[int] = ..., epoch_reached: _Optional[int] = ..., warmup_updates: _Optional[int] = ...) -> None: ...
+    service_restarts: int
+    def __init__(self, epoch: _Optional[int] = ..., env_steps: _Optional[int] = ..., episodes: _Optional[int] = ..., updates: _Optional[int] = ..., test_success: _Optional[float] = ..., critic_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., mean_q: _Optional[float] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., wait_share: _Optional[float] = ..., wall_time_s: _Optional[float] = ..., weights_version: _Optional[int] = ..., updates_per_s: _Optional[float] = ..., switched: _Optional[bool] = ..., method: _Optional[str] = ..., run: _Optional[str] = ..., test_final_distance: _Optional[float] = ..., resets: _Optional[int] = ..., trigger: _Optional[str] = ..., updates_per_episode: _Optional[float] = ..., moved_episodes: _Optional[int] = ..., reached_episodes: _Optional[int] = ..., epoch_moved: _Optional[int] = ..., epoch_reached: _Optional[int] = ..., warmup_updates: _Optional[int] = ..., service_restarts: _Optional[int] = ...) -> None: ...
 
 class ActorStatus(_message.Message):
     __slots__ = ("actor_id", "env_id", "episodes", "env_steps", "steps_per_s", "weights_version", "restarts", "paused", "rejected", "pid")

@@ -175,6 +175,7 @@ def status(cfg: OperatorConfig) -> int:
                     f"learner  epoch {r.epoch}, {r.updates:,} updates, {r.env_steps:,} env steps, test success "
                     f"{success}, phase {phase_name(r.phase)}{' (switched)' if r.switched else ''}, "
                     f"weights v{r.weights_version}, {r.method} on {r.env_id}"
+                    + (f", {r.service_restarts} service restart(s) in this run" if r.service_restarts else "")
                 )
             else:
                 lines.append("learner  alive, but control did not answer")

@@ -81,6 +81,8 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
     """Run directory to continue (its config is reused; flags given here override it)."""
     hub: str = LOCAL_HUB
     """Loopback endpoint of this process's hub session, which the services and `d2sr switch` connect to."""
+    restart_budget: int = 5
+    """Restarts of a service that died (a signal, a crash) allowed within 10 minutes; the next death stops the run, resumable. 0: none."""
     track: TrackerName | None = None
     """Track the run in TensorBoard (hparams beside tb/'s scalars), W&B or MLflow: config, commit, scalars each epoch, curve and evaluation."""
     overrides: Annotated[tuple[str, ...], tyro.conf.arg(name="set", metavar="TABLE.KEY=VALUE")] = ()
@@ -100,6 +102,8 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
         self.validate_rate()
         if self.actors <= 0 or self.noise < 0:
             raise ConfigError("actors must be > 0 and noise >= 0")
+        if self.restart_budget < 0:
+            raise ConfigError(f"restart_budget must be >= 0, got {self.restart_budget}")
         try:  # here, not ten seconds later in the learner's log
             self.device = self.check_device(self.device)
         except devices.DeviceError as err:

@@ -1,16 +1,16 @@
 """A run trained on this machine (`d2sr train`): the run directory locked and its config.yaml
 written, a hub session opened, replay, learner and actors started as child processes that
-connect to it, watched until the learner ends or a signal comes, then stopped learner first
-(it checkpoints), actors, replay; a progress bar and curve.png fed by the learner's metrics."""
+connect to it, watched until the learner ends or a signal comes (a service that dies is
+restarted: `supervisor`), then stopped learner first (it checkpoints), actors, replay; a
+progress bar and curve.png fed by the learner's metrics."""
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import logging
 import math
 import os
-import signal
-import subprocess
 import sys
 import threading
 import time
@@ -23,30 +23,35 @@ from d2sr.analysis.plots import plot_run
 from d2sr.core import provenance, tracking
 from d2sr.core import run_dir as run_files
 from d2sr.core.codec import CodecError, parse
-from d2sr.core.config import ServiceConfig, to_dict
+from d2sr.core.config import LearnerConfig, ServiceConfig, to_dict
 from d2sr.core.keys import Keys
 from d2sr.core.methods import phase_name
 from d2sr.core.plugins import ENV_GROUP, find
 from d2sr.core.rewards import PluginReward, reward
-from d2sr.core.shutdown import child_env, stop_on_signals, stop_with_parent
+from d2sr.core.shutdown import stop_on_signals, stop_with_parent
 from d2sr.core.transport import TransportError, open_session, subscribe
 from d2sr.training.config import Services, TrainConfig, service_configs
+from d2sr.training.supervisor import SERVICES, RestartLedger, RestartPolicy, ServiceProcesses, Verdict, judge
 from d2sr.v1.learner_pb2 import LearnerMetrics
 
 log = logging.getLogger("d2sr.train")
 
 
-def write_run_config(cfg: TrainConfig, services: Services, start: int) -> Path:
+def write_run_config(cfg: TrainConfig, services: Services, start: int, restart: dict[str, Any] | None = None) -> Path:
     """runs/<name>/config.yaml: the resolved settings of the command and every service, and
-    what made each start of the run (the earlier starts' records are kept)."""
+    what made each start of the run (the earlier starts' records are kept); `restart`: the
+    supervisor's record of the services this start restarted and why."""
     train = {k: v for k, v in to_dict(cfg).items() if k not in ("config", "resume")}
     data = {"train": train, **{name: to_dict(getattr(services, name)) for name in ("replay", "learner", "actor")}}
     for section in data.values():
         section.pop("config", None)
-    earlier = run_files.starts(cfg.run_dir) if cfg.resume is not None else []
+    resumed = cfg.resume is not None or restart is not None
+    earlier = run_files.starts(cfg.run_dir) if resumed else []
     record = provenance.collect(
-        device=services.learner.device, start=start, resumed=cfg.resume is not None, branch_from=train["branch_from"]
+        device=services.learner.device, start=start, resumed=resumed, branch_from=train["branch_from"]
     )
+    if restart is not None:
+        record[run_files.RESTART] = restart
     if plugins := plugins_of(cfg):
         record["plugins"] = plugins
     return run_files.write_config(cfg.run_dir, data, [*earlier, record])
@@ -103,34 +108,9 @@ def draw_curve(cfg: TrainConfig) -> None:
         log.warning("could not draw curve.png: %s", err)
 
 
-def _start(module: str, config_path: Path, threads: int, log_path: Path) -> subprocess.Popen:
-    log_file = open(log_path, "ab")  # noqa: SIM115 - handed to the child
-    # Thread pools sized per process, so the services never oversubscribe the cores.
-    pools = {name: str(threads) for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")}
-    try:
-        return subprocess.Popen(
-            [sys.executable, "-m", module, "--config", str(config_path)],
-            stdout=log_file,
-            stderr=subprocess.STDOUT,
-            env=child_env({**pools, "PYTHONUNBUFFERED": "1"}),  # they stop should this process die
-            start_new_session=True,  # Ctrl-C reaches this process only; it stops the services in order
-        )
-    finally:
-        log_file.close()
-
-
-def _stop(name: str, proc: subprocess.Popen, timeout_s: float) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout_s)
-    except subprocess.TimeoutExpired:
-        log.warning("%s did not stop within %.0f s; killing it", name, timeout_s)
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-
-
-def train(cfg: TrainConfig) -> int:
+def train(cfg: TrainConfig, policy: RestartPolicy | None = None) -> int:
+    """Run `cfg` on this machine until its epochs are done or a signal comes; a dead service is
+    restarted by `policy` (default: `cfg.restart_budget` within `RestartPolicy.window_s`)."""
     resuming = cfg.resume is not None
     run_dir = cfg.run_dir
     if not resuming and run_dir.exists() and any(run_dir.iterdir()):
@@ -163,10 +143,9 @@ def train(cfg: TrainConfig) -> int:
         f"{cfg.run}: profile {cfg.profile} (batch {services.learner.batch_size}), {cfg.updates_per_episode:g} updates "
         f"per episode, learner on {cfg.device} with {threads['learner']} torch thread(s) of {os.cpu_count()} cores"
     )
-    procs = {
-        name: _start(f"d2sr.{name}.main", config_path, threads[name], run_dir / "logs" / f"{name}.log")
-        for name in ("replay", "learner", "actor")
-    }
+    processes = ServiceProcesses(run_dir / "logs", threads)
+    processes.start(SERVICES, config_path)
+    ledger = RestartLedger(policy or RestartPolicy(budget=cfg.restart_budget))
     stopping = threading.Event()
     restore_signals = stop_on_signals(stopping)
     stop_with_parent(stopping, log)  # started by `d2sr experiment`: go when it goes
@@ -174,26 +153,32 @@ def train(cfg: TrainConfig) -> int:
     next_track = 0.0
     try:
         while not stopping.is_set():
-            learner_code = procs["learner"].poll()
-            if learner_code is not None:
-                code = learner_code
-                if learner_code != 0:
-                    log.error("the learner exited with %s; see %s", learner_code, run_dir / "logs" / "learner.log")
+            verdict = judge(processes.exited())
+            if verdict.action == "done":
                 break
-            dead = [n for n in ("replay", "actor") if procs[n].poll() is not None]
-            if dead:
-                log.error("%s exited early; see %s", ", ".join(dead), run_dir / "logs")
-                code = 1
+            if verdict.action == "stop":
+                log.error("%s; the run stops (see %s)", verdict.cause, run_dir / "logs")
+                code = verdict.code
                 break
+            if verdict.action == "restart":
+                if not ledger.allowed():
+                    log.error(
+                        "%s: the restart budget is spent (%d within %.0f min); the run stops",
+                        verdict.cause,
+                        ledger.policy.budget,
+                        ledger.policy.window_s / 60,
+                    )
+                    code = 1
+                    break
+                if not _restart(cfg, processes, ledger, verdict, stopping):
+                    break
             if tracker is not None and time.monotonic() >= next_track:  # here: trackers like one thread
                 _track(tracker.epochs)
                 next_track = time.monotonic() + 2.0
             time.sleep(0.2)
     finally:
         restore_signals()
-        # The learner first (it checkpoints on SIGTERM), then the actors, then the replay.
-        for name in ("learner", "actor", "replay"):
-            _stop(name, procs[name], 30.0)
+        processes.stop()
         metrics_sub.undeclare()
         hub.close()
         progress.close()
@@ -201,14 +186,55 @@ def train(cfg: TrainConfig) -> int:
     if tracker is not None:
         _track(tracker.finish)
     last = progress.last
+    restarts = f", {ledger.total} service restart(s)" if ledger.total else ""
     if stopping.is_set():
         print(f"stopped; continue with: d2sr train --resume {run_dir}")
     elif code == 0 and last is not None:
         print(
-            f"done: {last.epoch} epochs, {last.env_steps:,} env steps, test success {last.test_success:.2f}; "
-            f"results in {run_dir}"
+            f"done: {last.epoch} epochs, {last.env_steps:,} env steps, test success {last.test_success:.2f}"
+            f"{restarts}; results in {run_dir}"
+        )
+    elif code != 0:
+        print(
+            f"d2sr train: the run stopped{restarts}; see {run_dir / 'logs'}; continue with: d2sr train --resume {run_dir}"
         )
     return 0 if stopping.is_set() else code
+
+
+def _restart(
+    cfg: TrainConfig, processes: ServiceProcesses, ledger: RestartLedger, verdict: Verdict, stopping: threading.Event
+) -> bool:
+    """Start the services that died again, as a start of the run of its own (new random streams,
+    config.yaml's record naming them and why), after the ledger's backoff; False if a stop came
+    meanwhile."""
+    delay = ledger.delay_s()
+    ledger.record()
+    epoch, _ = run_files.trained(cfg.run_dir)
+    log.warning(
+        "%s at epoch %d; restarting %s in %.1f s (%d of %d allowed within %.0f min)",
+        verdict.cause,
+        epoch,
+        ", ".join(verdict.services),
+        delay,
+        ledger.recent(),
+        ledger.policy.budget,
+        ledger.policy.window_s / 60,
+    )
+    if stopping.wait(delay):
+        return False
+    start = run_files.next_start(cfg.run_dir)
+    services = service_configs(cfg, resuming=True, start=start)
+    if "learner" in verdict.services and not checkpoint_exists(cfg.run_dir, services.learner):
+        services.learner = dataclasses.replace(services.learner, resume=False)  # died before its first epoch end
+    record = {"services": list(verdict.services), "cause": verdict.cause, "epoch": epoch}
+    config_path = write_run_config(cfg, services, start, restart=record)
+    processes.start(verdict.services, config_path)
+    return True
+
+
+def checkpoint_exists(run_dir: Path, learner: LearnerConfig) -> bool:
+    """Whether a restarted learner has a state to resume: its own checkpoint, or a branch's prefix."""
+    return (run_dir / run_files.CHECKPOINT_FILE).is_file() or learner.branch_from is not None
 
 
 def _start_tracking(cfg: TrainConfig) -> tracking.Tracker | None:

@@ -88,6 +88,8 @@ class ExperimentConfig(TrainConfig):
     """Branch the switching methods from one dense prefix per seed; --no-branch trains every run from scratch, as the paper did."""
     parallel: int = 1
     """Runs at the same time on this machine (each its own hub port, logs and torch threads)."""
+    retries: int = 2
+    """Times a run whose `d2sr train` failed (any exit status but 0 and 2, the latter a refusal) is resumed, in this command."""
     launcher: Launcher = "local"
     """local: processes here; slurm: one Slurm job per run through submitit, branches held by a dependency on their prefix's job, and return; submitit-local: the same jobs, run here."""
     slurm_partition: str | None = None
@@ -196,6 +198,8 @@ class ExperimentConfig(TrainConfig):
             raise ConfigError(f"seeds must be > 0, got {self.seeds}")
         if self.parallel <= 0:
             raise ConfigError(f"parallel must be > 0, got {self.parallel}")
+        if self.retries < 0:
+            raise ConfigError(f"retries must be >= 0, got {self.retries}")
         if self.evaluate_episodes < 0:
             raise ConfigError(f"evaluate_episodes must be >= 0, got {self.evaluate_episodes}")
         if self.devices and self.launcher == "slurm":

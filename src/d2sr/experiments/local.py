@@ -8,6 +8,7 @@ import signal
 import subprocess
 import threading
 import time
+from collections import Counter
 from typing import Any
 
 from d2sr.core import devices
@@ -16,11 +17,13 @@ from d2sr.core.shutdown import stop_on_signals
 from d2sr.experiments.config import ExperimentConfig
 from d2sr.experiments.plans import PlannedRun
 from d2sr.experiments.runs import (
+    count_retry,
     finished,
     kept,
     needs_evaluation,
     plan_file,
     prefix_missing,
+    retryable,
     run_curve,
     start_evaluation,
     start_train,
@@ -96,6 +99,7 @@ def run_local(cfg: ExperimentConfig, runs: list[PlannedRun]) -> int:
     pool = LocalPool(cfg)
     pending = [r for r in runs if not kept(root, r)]
     failed: set[str] = set()
+    retried: Counter[str] = Counter()  # this command's retries of each run (--retries)
     evaluations: dict[PlannedRun, subprocess.Popen] = {}  # light (one core for seconds): beside the runs
     for run in runs:  # kept runs a stop left unevaluated: now, while their checkpoints are here
         if needs_evaluation(cfg, run, runs):
@@ -121,6 +125,12 @@ def run_local(cfg: ExperimentConfig, runs: list[PlannedRun]) -> int:
                 pool.start(run)
             for run, code in pool.poll():
                 if code != 0 or not finished(root / run.name, run.epochs):
+                    if retryable(code) and retried[run.name] < cfg.retries and not stopping.is_set():
+                        retried[run.name] += 1
+                        total = count_retry(root, run)
+                        pool.tqdm.write(f"{run.name}: failed (exit {code}); retry {total}, resuming it")
+                        pending.insert(0, run)
+                        continue
                     failed.add(run.name)
                     pool.tqdm.write(f"{run.name}: stopped (exit {code}); see {plan_file(root, run, '.out')}")
                 elif needs_evaluation(cfg, run, runs):

@@ -62,7 +62,7 @@ def planned_settings(cfg: ExperimentConfig, run: PlannedRun, threads: int | None
 
 REUSE_IGNORES = NOT_IN_FILE - {"profile"} | {
     "epochs", "torch_threads", "device", "log_level", "actors", "zenoh_config", "mode", "connect", "listen",
-    "multicast", "track",
+    "multicast", "track", "restart_budget",
 }  # fmt: skip
 """Settings a kept or resumed run may differ in from the plan: where, how long and on what it
 runs, not what it computes (a branch computes what its prefix would have)."""

@@ -30,8 +30,8 @@ log = logging.getLogger("d2sr.experiment")
 
 PLAN_DIR = ".plan"
 """Under the experiment folder, per run: its resolved settings (<run>.yaml), the console output of
-its every start (<run>.out), of its evaluation (<run>.evaluate.out), and the Slurm job it was last
-submitted as (<run>.job)."""
+its every start (<run>.out), of its evaluation (<run>.evaluate.out), the Slurm job it was last
+submitted as (<run>.job) and how often a failure of it was retried (<run>.retries)."""
 
 
 def plan_file(root: Path, run: PlannedRun, suffix: str) -> Path:
@@ -86,6 +86,35 @@ def prefix_missing(root: Path, run: PlannedRun) -> str | None:
 
 def is_prefix(run: PlannedRun, runs: Sequence[PlannedRun]) -> bool:
     return any(r.branch_from == run.name for r in runs)
+
+
+# --- retries ---------------------------------------------------------------------------------
+
+REFUSED = 2
+"""`d2sr train`'s exit status for settings it refuses: a retry would be refused the same way."""
+
+
+def retryable(code: int) -> bool:
+    """Whether a run whose `d2sr train` ended with `code` (and did not finish) may be resumed
+    by a retry: not after 0 (it stopped on a signal: an operator's stop) nor after a refusal."""
+    return code not in (0, REFUSED)
+
+
+def retries_done(root: Path, run: PlannedRun) -> int:
+    """The retries of the run so far, over every `d2sr experiment` that launched it (.plan/<run>.retries)."""
+    try:
+        return int(plan_file(root, run, ".retries").read_text().strip() or 0)
+    except (OSError, ValueError):
+        return 0
+
+
+def count_retry(root: Path, run: PlannedRun) -> int:
+    """Count one more retry of the run; the count so far."""
+    count = retries_done(root, run) + 1
+    path = plan_file(root, run, ".retries")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(f"{count}\n")
+    return count
 
 
 # --- one run as a `d2sr train` command ------------------------------------------------------

@@ -26,11 +26,13 @@ from d2sr.core import devices
 from d2sr.experiments.config import ExperimentConfig
 from d2sr.experiments.plans import PlannedRun
 from d2sr.experiments.runs import (
+    count_retry,
     finished,
     kept,
     needs_evaluation,
     plan_file,
     prefix_missing,
+    retryable,
     start_evaluation,
     start_train,
     train_argv,
@@ -49,14 +51,20 @@ def last_line(err: Exception) -> str:
     return (str(err).strip().splitlines() or [type(err).__name__])[-1]
 
 
-def train_job(cfg: ExperimentConfig, run: PlannedRun, runs: Sequence[PlannedRun], argv: list[str]) -> int:
-    """What a job runs, on its node: the run's `d2sr train`, its output appended to
-    .plan/<run>.out as a local run's is; then, when --evaluate-episodes asks, its evaluation.
-    Raises when the run did not reach its epochs, so the job fails and no branch starts from
-    an unfinished prefix."""
+def train_job(cfg: ExperimentConfig, run: PlannedRun, runs: Sequence[PlannedRun], argv: list[str], threads: int) -> int:
+    """What a job runs, on its node: the run's `d2sr train ARGV` (its learner on `threads` torch
+    threads), its output appended to .plan/<run>.out as a local run's is, resumed up to
+    --retries times when it fails; then, when --evaluate-episodes asks, its evaluation. Raises
+    when the run did not reach its epochs, so the job fails and no branch starts from an
+    unfinished prefix."""
     root = cfg.experiment_dir
     out = plan_file(root, run, ".out")
     code = start_train(argv, out, own_session=False).wait()  # Slurm's signals reach it (a stop at the time limit)
+    for _ in range(cfg.retries):
+        if finished(root / run.name, run.epochs) or not retryable(code):
+            break
+        print(f"{run.name}: d2sr train exited with {code}; retry {count_retry(root, run)}, resuming it")
+        code = start_train(train_argv(cfg, run, threads), out, own_session=False).wait()
     if code != 0 or not finished(root / run.name, run.epochs):
         raise RuntimeError(f"{run.name} did not finish (d2sr train exited with {code}); see {out}")
     if needs_evaluation(cfg, run, runs) and start_evaluation(cfg, run).wait() != 0:
@@ -151,7 +159,7 @@ def submit_slurm(cfg: ExperimentConfig, runs: list[PlannedRun]) -> int:
             print(f"{run.name}: not submitted: {missing}")
             continue
         try:
-            job = executor(cfg, after).submit(train_job, cfg, run, runs, train_argv(cfg, run, threads))
+            job = executor(cfg, after).submit(train_job, cfg, run, runs, train_argv(cfg, run, threads), threads)
         except Exception as err:  # sbatch refused it: say so, go on with the others
             failed.append(run.name)
             print(f"{run.name}: submission failed: {last_line(err)}")
@@ -193,7 +201,7 @@ def run_submitit_local(cfg: ExperimentConfig, runs: list[PlannedRun]) -> int:
         if not wave:
             failed |= {r.name for r in pending}
             break
-        jobs = [(run, local.submit(train_job, cfg, run, runs, train_argv(cfg, run, threads))) for run in wave]
+        jobs = [(run, local.submit(train_job, cfg, run, runs, train_argv(cfg, run, threads), threads)) for run in wave]
         for run, job in jobs:
             print(f"{run.name}: submitted as job {job.job_id}")
         for run, job in jobs:

@@ -45,7 +45,7 @@ from d2sr.core import run_dir as run_files
 from d2sr.core.run_dir import Curve, lock_held
 from d2sr.experiments.config import ExperimentConfig
 from d2sr.experiments.plans import PlannedRun
-from d2sr.experiments.runs import plan_file, run_curve
+from d2sr.experiments.runs import plan_file, retries_done, run_curve
 from d2sr.experiments.slurm import recorded_job
 from d2sr.experiments.tables import EXPERIMENTS
 
@@ -237,6 +237,8 @@ def run_status(root: Path, run: PlannedRun, done: set[str]) -> RunStatus:
         note = error or ""
     if job and state != "done":
         note = f"{note}; slurm job {job}" if note else f"slurm job {job}"
+    if retries := retries_done(root, run):
+        note = f"{note}; retried {retries}x" if note else f"retried {retries}x"
     tested = curve.test_success[np.isfinite(curve.test_success)] if curve is not None else []
     return RunStatus(
         run=run,

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 import torch
 import zenoh
-from support import ServiceProcess, free_port, stop_all
+from support.processes import ServiceProcess, free_port, stop_all
 
 from d2sr.core.config import ServiceConfig
 from d2sr.core.shutdown import PARENT_ENV

@@ -1,5 +1,5 @@
 """Actor unit tests in-process: weights checks, exploration, episode collection with a real
-MuJoCo env, and the supervisor's back-off. The hand-built expert is in support.py."""
+MuJoCo env, and the supervisor's back-off. The hand-built expert is in support/data.py."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from collections.abc import Iterator
 import gymnasium as gym
 import numpy as np
 import pytest
-from support import CENTRE, expert_action, expert_weights, normalizer_state
+from support.data import CENTRE, expert_action, expert_weights, normalizer_state
 
 from d2sr.actor.policy import Exploration, Policy, WeightsError, explore, load_weights
 from d2sr.actor.supervisor import FIRST_BACKOFF_S, STABLE_S, next_backoff

@@ -18,7 +18,9 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 import zenoh
-from support import REPO, ServiceProcess, actor_status, expert_action, expert_weights, group_members, wait_until
+from support.bus import actor_status
+from support.data import expert_action, expert_weights
+from support.processes import REPO, ServiceProcess, group_members, wait_until
 
 from d2sr.actor.main import main as actor_main
 from d2sr.core import codec

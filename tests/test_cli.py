@@ -4,22 +4,20 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from functools import partial
 from pathlib import Path
 
 import pytest
+from support.processes import run_d2sr
 
 from d2sr.cli.main import COMMANDS
 
-BIN = Path(sys.executable).parent
-
-
-def run(*args: str, timeout: float = 60, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run(args, capture_output=True, text=True, timeout=timeout, cwd=cwd)
+d2sr = partial(run_d2sr, timeout=60)
 
 
 @pytest.mark.parametrize("script", ["d2sr", "d2sr-actor", "d2sr-learner", "d2sr-replay"])
 def test_every_console_script_answers_help(script: str) -> None:
-    result = run(str(BIN / script), "--help")
+    result = d2sr("--help", script=script)
     assert result.returncode == 0, result.stderr
     assert "usage" in result.stdout.lower()
 
@@ -43,7 +41,9 @@ HELP_CALLS = [("d2sr.cli.main:cli", command) for command in COMMANDS] + [
 @pytest.mark.parametrize("call", HELP_CALLS, ids=lambda call: " ".join(call))
 def test_every_command_answers_help_before_loading_torch_or_mujoco(call: tuple[str, ...]) -> None:
     # A --help or a bad argument answers in a blink: torch alone takes seconds of CPU to import.
-    result = run(sys.executable, "-c", CALL_AND_NAME_IMPORTS, *call, "--help")
+    result = subprocess.run(
+        [sys.executable, "-c", CALL_AND_NAME_IMPORTS, *call, "--help"], capture_output=True, text=True, timeout=60
+    )
     assert result.returncode == 0, result.stderr
     usage, imported = result.stdout.rstrip().rsplit("\n", 1)
     assert "Examples" in usage if call[0] == "d2sr.cli.main:cli" else "usage" in usage.lower()
@@ -51,28 +51,28 @@ def test_every_command_answers_help_before_loading_torch_or_mujoco(call: tuple[s
 
 
 def test_unknown_command_and_bad_arguments_fail_before_anything_starts(tmp_path: Path) -> None:
-    result = run(str(BIN / "d2sr"), "trian")
+    result = d2sr("trian")
     assert result.returncode == 2 and "unknown command 'trian'" in result.stderr
-    result = run(str(BIN / "d2sr"), "train", "--env", "FetchStack-v4", "--runs-dir", str(tmp_path / "runs"))
+    result = d2sr("train", "--env", "FetchStack-v4", "--runs-dir", str(tmp_path / "runs"))
     assert result.returncode == 2 and "FetchStack-v4" in result.stderr
     assert not (tmp_path / "runs").exists()
-    result = run(str(BIN / "d2sr"), "train", "--resume", str(tmp_path / "nothing"))
+    result = d2sr("train", "--resume", str(tmp_path / "nothing"))
     assert result.returncode == 2 and "not a d2sr run directory" in result.stderr
-    result = run(str(BIN / "d2sr"), "plot", str(tmp_path / "missing"))
+    result = d2sr("plot", str(tmp_path / "missing"))
     assert result.returncode == 2 and "no config.yaml" in result.stderr
-    result = run(str(BIN / "d2sr"), "inspect", str(tmp_path / "missing.mcap"))
+    result = d2sr("inspect", str(tmp_path / "missing.mcap"))
     assert result.returncode == 2 and "no such MCAP file" in result.stderr
 
 
 def test_switch_with_no_learner_gives_up_with_a_clear_message(connect_args: list[str], run_name: str) -> None:
     # It returns (run's 60 s limit) rather than waiting for a learner that never comes.
-    result = run(str(BIN / "d2sr"), "switch", "--run", run_name, "--timeout", "1.5", *connect_args)
+    result = d2sr("switch", "--run", run_name, "--timeout", "1.5", *connect_args)
     assert result.returncode == 1
     assert f"no learner of run '{run_name}' answered within 1.5 s" in result.stderr
 
 
 def test_status_with_nothing_running_says_so(connect_args: list[str], run_name: str) -> None:
-    result = run(str(BIN / "d2sr"), "status", "--run", run_name, "--timeout", "1", *connect_args)
+    result = d2sr("status", "--run", run_name, "--timeout", "1", *connect_args)
     assert result.returncode == 1 and "no service alive" in result.stdout
 
 
@@ -81,7 +81,7 @@ def test_version_is_the_one_version() -> None:
 
     import d2sr
 
-    out = subprocess.run([str(BIN / "d2sr"), "--version"], capture_output=True, text=True, timeout=60)
+    out = run_d2sr("--version", timeout=60)  # `d2sr` is the package here
     assert out.returncode == 0 and out.stdout.strip() == f"d2sr {d2sr.__version__}"
     assert metadata.version("d2sr") == d2sr.__version__  # the installed distribution's, from the same line
 
@@ -101,7 +101,7 @@ FIXTURES = Path(__file__).parent / "fixtures" / "comparison"
     ],
 )
 def test_positional_arguments_show_in_usage(command: str, usage: str) -> None:
-    result = run(str(BIN / "d2sr"), command, "--help")
+    result = d2sr(command, "--help")
     assert result.returncode == 0 and result.stdout.startswith(usage), result.stdout[:200]
 
 
@@ -118,7 +118,7 @@ def test_positional_arguments_show_in_usage(command: str, usage: str) -> None:
     ],
 )
 def test_each_command_takes_only_its_own_options(args: list[str], tmp_path: Path) -> None:
-    result = run(str(BIN / "d2sr"), *args, cwd=tmp_path)
+    result = d2sr(*args, cwd=tmp_path)
     assert result.returncode == 2 and "Unrecognized options" in result.stderr, result.stderr
     assert not any(tmp_path.iterdir())  # nothing written, nothing started
 
@@ -126,14 +126,14 @@ def test_each_command_takes_only_its_own_options(args: list[str], tmp_path: Path
 def test_inspect_refuses_a_file_that_is_not_mcap(tmp_path: Path) -> None:
     metrics = tmp_path / "metrics.csv"
     metrics.write_text("epoch,env_steps\n1,100\n")
-    result = run(str(BIN / "d2sr"), "inspect", str(metrics))
+    result = d2sr("inspect", str(metrics))
     assert result.returncode == 2 and f"{metrics}: not an MCAP file" in result.stderr, result.stderr
 
 
 def test_inspect_counts_the_sample_quality_indicators(tmp_path: Path) -> None:
     """The replay's indicators of a log's episodes, as `d2sr inspect` counts them: how push-120's
     prefixes were measured for the samples trigger's default (docs/design.md)."""
-    from support import pushed_episode
+    from support.data import pushed_episode
 
     from d2sr.core.episode_log import EpisodeLog
 
@@ -143,7 +143,7 @@ def test_inspect_counts_the_sample_quality_indicators(tmp_path: Path) -> None:
         episode.episode_index = i
         log.write("d2sr/x/episodes/a-0", episode)
     log.close()
-    result = run(str(BIN / "d2sr"), "inspect", str(log.path))
+    result = d2sr("inspect", str(log.path))
     assert result.returncode == 0, result.stderr
     assert "sample quality: 1 reached the goal, 1 of 2 moved the object (0.500)" in result.stdout
 
@@ -154,7 +154,7 @@ def test_report_out_leaves_the_experiment_folder_as_it_was(tmp_path: Path) -> No
     experiment = tmp_path / "exp"
     shutil.copytree(FIXTURES, experiment)
     before = {p: p.stat().st_mtime_ns for p in experiment.rglob("*")}
-    result = run(str(BIN / "d2sr"), "report", str(experiment), "--out", str(tmp_path / "out"), timeout=180)
+    result = d2sr("report", str(experiment), "--out", str(tmp_path / "out"), timeout=180)
     assert result.returncode == 0, result.stderr
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["exp.png", "report.md"]
     assert "exp.png" in (tmp_path / "out" / "report.md").read_text()
@@ -168,7 +168,7 @@ def test_plot_by_method_counts_seeds_not_runs(tmp_path: Path) -> None:
         shutil.copytree(FIXTURES / name, tmp_path / name)
     shutil.copytree(FIXTURES / "d2sr-s0", tmp_path / "d2sr-r1-s0")  # another variant of D2SR, seed 0 again
     dirs = [str(tmp_path / n) for n in ("d2sr-s0", "d2sr-s1", "d2sr-r1-s0", "sparse-s0")]
-    result = run(str(BIN / "d2sr"), "plot", *dirs, "--label-by", "method", "--out", str(tmp_path / "m.png"))
+    result = d2sr("plot", *dirs, "--label-by", "method", "--out", str(tmp_path / "m.png"))
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == f"wrote {tmp_path / 'm.png'}: D2SR (2 seeds), Sparse (1 seed)"
 

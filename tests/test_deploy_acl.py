@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from support import REPO, ServiceProcess, free_port, wait_until
+from support.processes import REPO, ServiceProcess, free_port, wait_until
 
 from d2sr.core import codec
 from d2sr.core.config import ServiceConfig

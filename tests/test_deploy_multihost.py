@@ -19,7 +19,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import pytest
-from support import REPO, ServiceProcess, wait_until
+from support.processes import REPO, ServiceProcess, wait_until
 
 pytestmark = pytest.mark.slow
 

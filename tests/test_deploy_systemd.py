@@ -14,7 +14,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import pytest
-from support import REPO, ServiceProcess, free_port
+from support.processes import REPO, ServiceProcess, free_port
 
 UNITS = REPO / "deploy" / "systemd"
 SERVICES = ("router", "replay", "learner", "actor")

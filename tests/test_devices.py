@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from support import run_d2sr
+from support.processes import run_d2sr
 
 from d2sr.core import devices
 from d2sr.core.config import parse_args

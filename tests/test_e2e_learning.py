@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from support import ServiceProcess
+from support.processes import ServiceProcess
 
 from d2sr.core import codec
 from d2sr.core.keys import Keys

@@ -7,7 +7,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-from support import TINY, run_d2sr
+from support.processes import TINY, run_d2sr
 
 from d2sr.core.envs import ENVS, PANDA, EnvSpec, MissingSuiteError, UnknownEnvError, env_spec, make_env
 

@@ -12,8 +12,7 @@ import math
 import os
 import re
 import shutil
-import subprocess
-import sys
+from functools import partial
 from pathlib import Path
 
 import gymnasium as gym
@@ -23,7 +22,8 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from support import fake_run, free_port
+from support.data import fake_run
+from support.processes import free_port, run_d2sr
 
 from d2sr.actor.policy import Exploration, explore
 from d2sr.cli.evaluate import cli
@@ -35,7 +35,6 @@ from d2sr.evaluation.episodes import episode_seeds, wilson_interval
 from d2sr.evaluation.rendering import VIDEO_FPS, write_video
 from d2sr.learner import checkpoint
 
-BIN = Path(sys.executable).parent
 # Solves FetchReach in 3 epochs of 10 episodes (test success 1.0 from epoch 2 here), in ~35 s.
 SMALL = """
 [learner]
@@ -62,10 +61,7 @@ KEYS = {
 }
 
 
-def d2sr(*args: str, env: dict[str, str] | None = None, timeout: float = 180) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [str(BIN / "d2sr"), *args], capture_output=True, text=True, timeout=timeout, env={**os.environ, **(env or {})}
-    )
+d2sr = partial(run_d2sr, timeout=180)
 
 
 def _logs(run_dir: Path) -> str:
@@ -169,7 +165,7 @@ def test_video_gif_frames_decode(run_dir: Path, tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_missing_gl_backend_fails_before_any_episode(run_dir: Path, tmp_path: Path) -> None:
     result = d2sr("evaluate", str(run_dir), "--video", str(tmp_path / "x.gif"), "--out", str(tmp_path / "e.json"),
-                  env={"MUJOCO_GL": "bogus"})  # fmt: skip
+                  env={**os.environ, "MUJOCO_GL": "bogus"})  # fmt: skip
     assert result.returncode == 2
     error = result.stderr.strip().splitlines()[-1]
     assert error.startswith("d2sr evaluate: error: cannot render with MUJOCO_GL=bogus") and "MUJOCO_GL=egl" in error

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 import yaml
-from support import run_d2sr as d2sr
-from support import tiny_experiment_args as tiny_args
+from support.processes import run_d2sr as d2sr
+from support.processes import tiny_experiment_args as tiny_args
 
 from d2sr.core.codec import parse
 from d2sr.core.config import parse_args

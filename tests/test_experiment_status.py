@@ -16,9 +16,9 @@ from pathlib import Path
 
 import pytest
 import yaml
-from support import TINY, frozen, wait_until
-from support import run_d2sr as d2sr
-from support import tiny_experiment_args as tiny_args
+from support.processes import TINY, frozen, wait_until
+from support.processes import run_d2sr as d2sr
+from support.processes import tiny_experiment_args as tiny_args
 
 from d2sr.core import provenance
 from d2sr.core import run_dir as run_files

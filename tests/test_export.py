@@ -11,8 +11,8 @@ import warnings
 from pathlib import Path
 
 import pytest
-from support import fake_run
-from support import run_d2sr as d2sr
+from support.data import fake_run
+from support.processes import run_d2sr as d2sr
 
 # A FetchReach episode with the exported file only: numpy, gymnasium and the runtime; d2sr blocked.
 WITHOUT_D2SR = """

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import yaml
 from mcap.reader import make_reader
-from support import make_episode, random_arrays
-from support import run_d2sr as d2sr
+from support.data import make_episode, random_arrays
+from support.processes import run_d2sr as d2sr
 
 from d2sr.core.envs import ENVS
 from d2sr.core.episode_log import CONFIG_METADATA, EpisodeLog

@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import ServiceProcess, actor_status, control, replay_stats, wait_for_queryable, wait_until
+from support.bus import actor_status, control, replay_stats, wait_for_queryable
+from support.processes import ServiceProcess, wait_until
 
 from d2sr.core import codec
 from d2sr.core.episode_log import read_episodes

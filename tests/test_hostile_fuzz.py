@@ -3,7 +3,7 @@ in-process: structured mutations of valid Episode / SampleRequest / SetPhase / C
 PolicyWeights / SampleBatch payloads, then byte-level damage (truncation, flips, insertions).
 
 Each target is checked against an independent oracle (plain numpy / protobuf; the episode
-oracle is in support.py), never against itself: a payload is accepted exactly when the oracle
+oracle is in support/oracles.py), never against itself: a payload is accepted exactly when the oracle
 says it is valid, a rejection is counted under the reason the oracle predicts, and stored
 state never changes on a rejection. Any other exception is a failure (a service would log it or die on it).
 """
@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
-from support import damaged, episode_fields, mutate_tensor, oracle_episode, varint
+from support.hostile import damaged, mutate_tensor, varint
+from support.oracles import episode_fields, oracle_episode
 
 from d2sr.actor.policy import WeightsError, load_weights
 from d2sr.core import codec

@@ -22,20 +22,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import (
-    ServiceProcess,
-    actor_status,
-    coded_arrays,
-    control,
-    damaged,
-    make_episode,
-    mutate_tensor,
-    oracle_episode,
-    publish_from_process,
-    replay_stats,
-    varint,
-    wait_until,
-)
+from support.bus import actor_status, control, publish_from_process, replay_stats
+from support.data import coded_arrays, make_episode
+from support.hostile import damaged, mutate_tensor, varint
+from support.oracles import oracle_episode
+from support.processes import ServiceProcess, wait_until
 
 from d2sr.core import codec
 from d2sr.core.keys import Keys

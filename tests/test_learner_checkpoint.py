@@ -1,8 +1,10 @@
-"""The learner checkpoint's RNG states across devices (issue 37, item 1), without a GPU: torch.cuda
-is faked as N GPUs whose generators hold distinct states and whose restore raises IndexError past
-the device count, as torch's does. Only the learner's own CUDA generator is saved and restored;
-a checkpoint from before that (every GPU's state by index) still resumes; where no state fits
-none is restored, with a warning; a bad state is a CheckpointError."""
+"""The learner's checkpoints (services/learner/checkpoint.py): the TD3 state and the RNG states
+written atomically and read back, a write cut short cleaned up, a missing or foreign file a clear
+error; and the RNG states across devices (issue 37, item 1), without a GPU: torch.cuda is faked
+as N GPUs whose generators hold distinct states and whose restore raises IndexError past the
+device count, as torch's does. Only the learner's own CUDA generator is saved and restored; a
+checkpoint from before that (every GPU's state by index) still resumes; where no state fits none
+is restored, with a warning; a bad state is a CheckpointError."""
 
 from __future__ import annotations
 
@@ -14,7 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from support.learner import make_td3, params_of, same, tiny_batch
 
+from d2sr.core import atomic_file
 from d2sr.core.config import LearnerConfig, to_dict
 from d2sr.core.envs import env_spec
 from d2sr.core.methods import method
@@ -205,6 +209,57 @@ def test_the_start_up_resumes_a_checkpoint_written_with_more_gpus_on_the_cpu(
     }
     cfg, state = resumable(tmp_path, legacy, trained_on="cuda:1")
     fake = gpus(1)
-    progress, *_ = startup.build(cfg, env_spec(cfg.env), method(cfg.method), ReplayStats(), state)
+    progress, *_ = startup.build(cfg, env_spec(cfg.env), method(cfg.rewards.method), ReplayStats(), state)
     assert progress.epoch == 4 and fake.restored == []
     assert "CUDA RNG state (cuda:1) is not restored: this learner runs on the CPU" in caplog.text
+
+
+# --- the TD3 state, atomic writes, leftovers, errors --------------------------------------------
+
+
+def test_td3_state_dict_roundtrip_and_atomic_checkpoint(tmp_path: Path) -> None:
+    td3 = make_td3()
+    for _ in range(3):
+        td3.update(tiny_batch(8))
+    path = checkpoint.path_in(tmp_path)
+    checkpoint.save(path, {"td3": td3.state_dict(), "rng": checkpoint.rng_state("cpu")})
+    assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]  # no temporary file left
+    other = make_td3()
+    other.reset()
+    state = checkpoint.load(path)
+    other.load_state_dict(state["td3"])
+    assert same(params_of(td3.actor), params_of(other.actor))
+    assert same(params_of(td3.target_critic2), params_of(other.target_critic2))
+    assert (
+        other.updates == 3
+        and other.critic_opt.state_dict()["state"].keys() == td3.critic_opt.state_dict()["state"].keys()
+    )
+    # The RNG states come back: the same draws follow.
+    checkpoint.set_rng_state(state["rng"], "cpu")
+    first = torch.rand(3)
+    checkpoint.set_rng_state(state["rng"], "cpu")
+    assert torch.equal(first, torch.rand(3))
+
+
+def test_a_checkpoint_write_cut_short_leaves_a_file_the_next_learner_removes(tmp_path: Path) -> None:
+    path = checkpoint.path_in(tmp_path)
+    checkpoint.save(path, {"rng": checkpoint.rng_state("cpu")})
+    killed = atomic_file.temporary_path(path, 4194305)  # a learner killed between open and rename
+    killed.write_bytes(b"half a checkpoint")
+    mine = atomic_file.temporary_path(path)  # this process's own write in progress
+    mine.write_bytes(b"")
+    others = [tmp_path / "episodes.mcap", atomic_file.temporary_path(tmp_path / "branch.json", 4194305)]
+    for other in others:
+        other.write_bytes(b"x")
+    assert checkpoint.remove_leftovers(tmp_path) == [killed]
+    assert not killed.exists() and mine.exists() and all(p.exists() for p in others)
+    assert checkpoint.load(path)["rng"]  # the checkpoint itself untouched
+    assert checkpoint.remove_leftovers(tmp_path) == []
+
+
+def test_missing_or_foreign_checkpoint_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(checkpoint.CheckpointError, match="no checkpoint"):
+        checkpoint.load(checkpoint.path_in(tmp_path))
+    (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(checkpoint.CheckpointError, match="cannot read"):
+        checkpoint.load(checkpoint.path_in(tmp_path))

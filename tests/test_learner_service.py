@@ -15,7 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import ServiceProcess, control, random_episode, replay_stats, wait_for_queryable, wait_until
+from support.bus import control, replay_stats, wait_for_queryable
+from support.data import random_episode
+from support.processes import ServiceProcess, wait_until
 
 from d2sr.core import atomic_file, codec
 from d2sr.core.envs import env_spec

@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import REPO, ServiceProcess, free_port, replay_stats, wait_for_queryable, wait_until
+from support.bus import replay_stats, wait_for_queryable
+from support.processes import REPO, ServiceProcess, free_port, wait_until
 
 from d2sr.core.keys import Keys
 from d2sr.core.transport import query_one

@@ -4,21 +4,18 @@ from __future__ import annotations
 
 import csv
 import re
-import subprocess
-import sys
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import pytest
 import zenoh
-from support import ServiceProcess, wait_until
+from support.processes import ServiceProcess, run_d2sr, wait_until
 
-BIN = Path(sys.executable).parent
 ENV = "FetchReach-v4"
 
 
-def d2sr(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([str(BIN / "d2sr"), *args], capture_output=True, text=True, timeout=60)
+d2sr = partial(run_d2sr, timeout=60)
 
 
 @pytest.mark.slow

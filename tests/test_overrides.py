@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 import yaml
-from support import run_d2sr as d2sr
-from support import tiny_experiment_args as tiny_args
+from support.processes import run_d2sr as d2sr
+from support.processes import tiny_experiment_args as tiny_args
 
 from d2sr.analysis.results import collect
 from d2sr.core.config import ConfigError, LearnerConfig, ReplayConfig, parse_args, parse_overrides
@@ -81,7 +81,7 @@ def test_precedence_file_then_overrides_then_flags(tmp_path: Path) -> None:
     assert cfg.epochs == 12  # the flag over the override over the file
     assert cfg.overrides == ("train.epochs=20", "learner.polyak=0.99", "replay.her_k=8")
     services = service_configs(cfg, resuming=False)
-    assert (services.learner.polyak, services.learner.gamma, services.learner.epochs) == (0.99, 0.97, 12)
+    assert (services.learner.polyak, services.learner.gamma, services.learner.switch.epochs) == (0.99, 0.97, 12)
     assert services.replay.her_k == 8 and services.learner.batch_size == 256
     assert parse_args(TrainConfig, argv, prog="t").epochs == 20
 

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from support import TINY, make_episode, random_arrays
-from support import run_d2sr as d2sr
+from support.data import make_episode, random_arrays
+from support.processes import TINY
+from support.processes import run_d2sr as d2sr
 
 from d2sr.core.config import LearnerConfig, ReplayConfig
 from d2sr.core.envs import env_spec
@@ -45,13 +46,13 @@ def mean_q_after_training(dense_reward: str, updates: int = 150) -> tuple[float,
     """Mean Q of the last of `updates` TD3 updates on batches the replay rewards by
     `dense_reward` (FetchPush, batch 64), and the rewards of the last batch."""
     env = "FetchPush-v4"
-    replay = ReplayCore(ReplayConfig(run="own", env=env, dense_reward=dense_reward, min_size_to_sample=0,
+    replay = ReplayCore(ReplayConfig.flat(run="own", env=env, dense_reward=dense_reward, min_size_to_sample=0,
                                      rate_limit=False, capacity=10_000))  # fmt: skip
     rng = np.random.default_rng(0)
     for i in range(4):
         episode = make_episode(random_arrays(rng, env), env_id=env, index=i)
         assert replay.ingest(Keys("own").episodes(episode.actor_id), episode.SerializeToString())
-    cfg = LearnerConfig(env=env, dense_reward=dense_reward, hidden_sizes=(64, 64))
+    cfg = LearnerConfig.flat(env=env, dense_reward=dense_reward, hidden_sizes=(64, 64))
     spec = env_spec(env)
     torch.manual_seed(0)
     td3 = TD3(spec.obs_dim, spec.goal_dim, spec.act_dim, cfg.hidden_sizes, TD3Params.of(cfg), torch.device("cpu"))

@@ -10,7 +10,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from support import REPO, fake_run
+from support.data import fake_run
+from support.processes import REPO
 
 PYTHON_BLOCK = re.compile(r"^```python\n(.*?)^```$", re.MULTILINE | re.DOTALL)
 

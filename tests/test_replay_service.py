@@ -12,20 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from support import (
-    ServiceProcess,
-    bad_inputs,
-    check_her_batch,
-    coded_arrays,
-    decode_batch,
-    independent_reward,
-    make_episode,
-    publish_from_process,
-    random_arrays,
-    replay_stats,
-    wait_for_queryable,
-    wait_until,
-)
+from support.bus import publish_from_process, replay_stats, wait_for_queryable
+from support.data import coded_arrays, make_episode, random_arrays
+from support.hostile import bad_inputs
+from support.oracles import check_her_batch, decode_batch, independent_reward
+from support.processes import ServiceProcess, wait_until
 
 from d2sr.core.episode_log import PLUGINS_METADATA, read_episodes, read_metadata
 from d2sr.core.keys import Keys

@@ -1,8 +1,8 @@
 """In-process tests of the replay's parts: storage, HER sampler, rewards on read, rate limiter,
 phases, validation and the MCAP log. Service tests over Zenoh are in test_replay_service.py.
 
-The episode factories and the independent reward formulas are in support.py (the service
-tests use them too).
+The episode factories are in support/data.py, the independent reward formulas in
+support/oracles.py (the service tests use them too).
 """
 
 from __future__ import annotations
@@ -15,16 +15,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
-from support import (
-    bad_inputs,
-    check_her_batch,
-    coded_arrays,
-    decode_batch,
-    independent_reward,
-    make_episode,
-    pushed_episode,
-    random_arrays,
-)
+from support.data import coded_arrays, make_episode, pushed_episode, random_arrays
+from support.hostile import bad_inputs
+from support.oracles import check_her_batch, decode_batch, independent_reward
 
 from d2sr.core.codec import decode as codec_decode
 from d2sr.core.config import ReplayConfig
@@ -46,7 +39,7 @@ from d2sr.v1.replay_pb2 import SampleRequest, SetPhase
 
 def replay_cfg(**kw: object) -> ReplayConfig:
     base = {"run": "unit", "env": "FetchPush-v4", "min_size_to_sample": 0, "rate_limit": False, "capacity": 10_000}
-    return ReplayConfig(**{**base, **kw})
+    return ReplayConfig.flat(**{**base, **kw})
 
 
 def ingest(core: ReplayCore, ep: Episode, actor: str | None = None) -> bool:

@@ -12,26 +12,24 @@ import math
 import re
 import shutil
 import statistics
-import subprocess
-import sys
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from support.processes import run_d2sr
 
 from d2sr.analysis.labels import display_name, group_order
 from d2sr.analysis.plots import plot_curve, plot_run, plot_runs
 from d2sr.analysis.report import report
 from d2sr.core.run_dir import read_run_curve
 
-BIN = Path(sys.executable).parent
 FIXTURE = Path(__file__).parent / "fixtures" / "report" / "exp"
 PAPER = {"d2sr": "D2SR", "d2s": "D2S", "sparse": "Sparse"}
 
 
-def d2sr(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([str(BIN / "d2sr"), *args], capture_output=True, text=True, timeout=120)
+d2sr = partial(run_d2sr, timeout=120)
 
 
 @pytest.fixture

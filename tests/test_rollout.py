@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from support import expert_weights
+from support.data import expert_weights
 
 from d2sr.actor.policy import Exploration, Policy
 from d2sr.actor.worker import worker_streams

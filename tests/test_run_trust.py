@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 import yaml
 import zenoh
-from support import REPO, SMALL_RUN, ServiceProcess, control, proc_stats, replay_stats, wait_until
+from support.bus import control, replay_stats
+from support.processes import REPO, SMALL_RUN, ServiceProcess, proc_stats, run_d2sr, wait_until
 
 from d2sr.actor.worker import worker_streams
 from d2sr.core import atomic_file
@@ -209,7 +210,7 @@ def test_without_a_parent_to_watch_nothing_is_watched() -> None:
 
 
 def _env_seeds(seed: int, slot: int, start: int = 0, restarts: int = 0, seed_stream: int = 0, n: int = 200) -> set[int]:
-    cfg = ActorConfig(env="FetchReach-v4", seed=seed, start=start, seed_stream=seed_stream)
+    cfg = ActorConfig.flat(env="FetchReach-v4", seed=seed, start=start, seed_stream=seed_stream)
     _, train_seeds, eval_seeds = worker_streams(cfg, slot, restarts)
     return {int(train_seeds.integers(2**31)) for _ in range(n)} | {int(eval_seeds.integers(2**31)) for _ in range(n)}
 
@@ -251,7 +252,7 @@ def test_the_replay_sampler_draws_a_new_stream_each_start() -> None:
     from d2sr.replay.core import ReplayCore
 
     def draws(**streams: int) -> np.ndarray:
-        return ReplayCore(ReplayConfig(env="FetchReach-v4", **streams)).sampler.rng.integers(2**62, size=8)
+        return ReplayCore(ReplayConfig.flat(env="FetchReach-v4", **streams)).sampler.rng.integers(2**62, size=8)
 
     assert not np.array_equal(draws(start=0), draws(start=1))
     assert not np.array_equal(draws(start=0), draws(seed_stream=40))
@@ -285,11 +286,9 @@ def test_the_committed_prefix_is_kept_or_resumed_by_todays_baselines_plan(tmp_pa
     shutil.copytree(PREFIX_S0, root / "prefix-s0")
     settings = tmp_path / "push.toml"
     settings.write_text("[train]\nupdates_per_episode = 20\n")
-    out = subprocess.run(
-        [str(BIN / "d2sr"), "experiment", "baselines", "--root", str(root), "--seeds", "1", "--epochs", "80",
-         "--switch-epoch", "20", "--config", str(settings), "--profile", "cpu", "--env", "FetchPush-v4", "--dry-run"],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+    out = run_d2sr("experiment", "baselines", "--root", str(root), "--seeds", "1", "--epochs", "80",
+                   "--switch-epoch", "20", "--config", str(settings), "--profile", "cpu", "--env", "FetchPush-v4",
+                   "--dry-run", timeout=120)  # fmt: skip
     assert out.returncode == 0, out.stderr
     assert f"run={root / 'prefix-s0'} method=dense" in out.stdout
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from support import ServiceProcess, free_port, group_members, wait_until
+from support.processes import ServiceProcess, free_port, group_members, wait_until
 
 from d2sr.core.shutdown import stop_on_signals
 

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 import yaml
-from support import SMALL_RUN, free_port
-from support import run_d2sr as d2sr
+from support.processes import SMALL_RUN, free_port
+from support.processes import run_d2sr as d2sr
 
 from d2sr.core import provenance
 from d2sr.core import run_dir as run_files

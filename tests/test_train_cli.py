@@ -5,15 +5,14 @@ from __future__ import annotations
 
 import csv
 import subprocess
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 import yaml
 import zenoh
-from support import SMALL_RUN as SMALL
-from support import ServiceProcess, free_port, wait_until
+from support.processes import SMALL_RUN as SMALL
+from support.processes import ServiceProcess, free_port, run_d2sr, wait_until
 
 from d2sr.core import codec
 from d2sr.core.episode_log import read_episodes
@@ -21,11 +20,9 @@ from d2sr.core.keys import Keys
 from d2sr.core.transport import TransportError, query_one
 from d2sr.v1.replay_pb2 import ReplayStats
 
-BIN = Path(sys.executable).parent
 
-
-def train(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
-    return subprocess.run([str(BIN / "d2sr"), "train", *args], capture_output=True, text=True, timeout=timeout)
+def train(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
+    return run_d2sr("train", *args, timeout=timeout)
 
 
 def rows(run_dir: Path) -> list[dict[str, str]]:
@@ -91,17 +88,14 @@ def test_inspect_and_replay_log_into_a_fresh_replay(
 ) -> None:
     log = sorted(trained.glob("episodes*.mcap"))[0]
     count = sum(1 for _ in read_episodes(log))
-    summary = subprocess.run([str(BIN / "d2sr"), "inspect", str(log)], capture_output=True, text=True, timeout=60)
+    summary = run_d2sr("inspect", str(log), timeout=60)
     assert summary.returncode == 0, summary.stderr
     assert f"{count:,} episodes, {count * 50:,} steps" in summary.stdout
     assert "FetchReach-v4" in summary.stdout and "success rate" in summary.stdout
 
     replay = service("d2sr.replay.main", "--run", run_name, "--env", "FetchReach-v4", *connect_args)
     replay.wait_for_log("replay ready", 60)
-    sent = subprocess.run(
-        [str(BIN / "d2sr"), "replay-log", str(log), "--run", run_name, "--fast", *connect_args],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
+    sent = run_d2sr("replay-log", str(log), "--run", run_name, "--fast", *connect_args, timeout=120)
     assert sent.returncode == 0, sent.stderr
     assert f"sent {count:,} episodes" in sent.stdout
 

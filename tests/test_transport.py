@@ -9,7 +9,7 @@ from typing import TypeVar
 
 import pytest
 import zenoh
-from support import free_port, wait_until
+from support.processes import free_port, wait_until
 
 from d2sr.core.config import ServiceConfig
 from d2sr.core.transport import (

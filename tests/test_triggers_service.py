@@ -16,7 +16,8 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from support import control, free_port, wait_until
+from support.bus import control
+from support.processes import free_port, run_d2sr, wait_until
 
 from d2sr.core import codec
 from d2sr.core.config import ServiceConfig
@@ -128,10 +129,8 @@ def test_plateau_switch_then_a_second_reset_survives_kill_and_resume(tmp_path: P
         assert (int(switch[0]["epoch"]), 0, switch[0]["trigger"]) in bus
 
     # Resume: the counters and the last reset come back from the checkpoint; no third reset.
-    second = subprocess.run(
-        [str(BIN / "d2sr"), "train", "--resume", str(run_dir), "--epochs", str(int(before[-1]["epoch"]) + 5),
-         "--hub", f"tcp/127.0.0.1:{free_port()}"], capture_output=True, text=True, timeout=400,
-    )  # fmt: skip
+    second = run_d2sr("train", "--resume", str(run_dir), "--epochs", str(int(before[-1]["epoch"]) + 5),
+                      "--hub", f"tcp/127.0.0.1:{free_port()}", timeout=400)  # fmt: skip
     assert second.returncode == 0, second.stdout + second.stderr
     after = rows(run_dir)
     assert len(after) > len(before)

@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-from support import ServiceProcess, wait_until
+from support.processes import ServiceProcess, wait_until
+from timing import assert_measured
 
 from d2sr.actor.policy import Exploration, Policy
 from d2sr.core import codec
@@ -165,6 +166,8 @@ def test_bench_actor_steps_per_s(
     two, per_two, _ = measure(service, hub, run_name, connect_args, 2)
     one_beside, _, bare_beside = measure(service, hub, run_name, connect_args, 1, beside=weights)
     assert bare_beside is not None
+    assert_measured(bare=bare, bare_after=bare_after, one=one, two=two, one_beside=one_beside, bare_beside=bare_beside)
+    assert_measured(**{f"worker {i} of --n 2": x for i, x in enumerate(per_two)})
     baseline = (bare + bare_after) / 2
 
     print(

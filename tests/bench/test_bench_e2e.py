@@ -2,7 +2,7 @@
 d2sr (real replay, learner and `--n 2` actor processes over Zenoh on loopback, `cpu` profile)
 against Stable-Baselines3 TD3 + HER run in the same test on the same machine, one after the
 other so that they never compete for the cores. Prints the figures and their ratio; asserts
-nothing about speed.
+nothing about speed, only that both runs completed with sane figures.
 
 Like for like: both learn the sparse reward (d2sr method `sparse`; SB3's HER relabels with the
 env's own sparse `compute_reward`), HER `future` with k = 4, 3 x 256 actor and critics, batch
@@ -28,7 +28,8 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-from support import ServiceProcess
+from support.processes import ServiceProcess
+from timing import assert_measured
 
 from d2sr.core import codec
 from d2sr.core.envs import make_env
@@ -62,7 +63,7 @@ class Outcome:
     reached: bool
 
 
-def run_d2sr(
+def run_ours(
     service: Callable[..., ServiceProcess],
     hub: zenoh.Session,
     connect_args: list[str],
@@ -197,7 +198,7 @@ def test_bench_e2e_fetch_reach_vs_sb3(
 ) -> None:
     if importlib.util.find_spec("stable_baselines3") is None:
         pytest.skip("stable-baselines3 is not installed (make bench installs the `sb3` extra; or pip install it)")
-    ours, startup_s = run_d2sr(service, hub, connect_args, run_name, device, tmp_path / "run")
+    ours, startup_s = run_ours(service, hub, connect_args, run_name, device, tmp_path / "run")
     threads = torch.get_num_threads()
     # One torch thread, as our learner uses here: on 2 busy cores a 2-thread pool is several
     # times slower per update (services/learner/main.py), so this is SB3's faster setting.
@@ -207,6 +208,10 @@ def test_bench_e2e_fetch_reach_vs_sb3(
     finally:
         torch.set_num_threads(threads)
     print(f"\nend to end on {ENV} to test success >= {TARGET}, device {device}, {os.cpu_count()} cores")
+    for name, o in (("d2sr", ours), ("SB3", sb3)):
+        assert_measured(**{f"{name} wall_s": o.wall_s, f"{name} env_steps": o.env_steps, f"{name} epochs": o.epochs})
+        assert 0.0 <= o.success <= 1.0, f"{name} test success {o.success}"
+    assert_measured(startup_s=startup_s)
     print(describe("d2sr (cpu profile, sparse, 3 services, --n 2)", ours) + f" (start-up {startup_s:.1f} s)")
     print(describe(f"SB3 TD3+HER (1 process, {SB3_THREADS} torch thread)", sb3))
     if ours.reached and sb3.reached:

@@ -1,9 +1,10 @@
 """Benchmark: learner updates/s fed by a remote replay process (the learner's own Feeder with
 prefetch, over Zenoh on loopback) as a ratio to a bare in-process TD3 loop on one fixed batch,
 same batch size, same process, same torch threads; plus the share of wall time the update
-waited for a batch. Goal: ratio >= 0.95. Prints figures, asserts nothing about speed.
+waited for a batch. Goal: ratio >= 0.95. Prints figures, asserts nothing about speed (only that
+they were measured).
 
-Also prints `time_update(B)` (tests/support.py), the cost of one update the replay benchmark
+Also prints `time_update(B)` (tests/bench/timing.py), the cost of one update the replay benchmark
 divides its sample latency by.
 
 Weights broadcast latency (second test): the test publishes PolicyWeights the way the learner
@@ -25,7 +26,9 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-from support import REPO, ServiceProcess, random_batch, random_episode, time_update, wait_until
+from support.data import random_batch, random_episode
+from support.processes import REPO, ServiceProcess, wait_until
+from timing import assert_measured, time_update
 
 from d2sr.core import codec
 from d2sr.core.config import LearnerConfig
@@ -156,11 +159,16 @@ def test_bench_learner_fed_by_remote_replay_vs_bare_loop(
                 rounds.append((fed / bare, fed, bare, wait_share))
         finally:
             feeder.stop()
+        for _, fed, bare, wait_share in rounds:
+            assert_measured(fed_updates_per_s=fed, bare_updates_per_s=bare)
+            assert 0.0 <= wait_share <= 1.0, f"wait share {wait_share}"
         ratio, fed, bare, wait_share = sorted(rounds)[len(rounds) // 2]
+        update_s = time_update(batch_size, env_id=ENV, device=DEVICE)
+        assert_measured(time_update_s=update_s)
         print(
             f"learner batch {batch_size}: fed by remote replay {fed:.1f} updates/s, bare in-process loop {bare:.1f} "
             f"updates/s, ratio {ratio:.3f} (median of {[round(r[0], 3) for r in rounds]}; goal >= 0.95), "
-            f"wait share {wait_share:.3f}, time_update {time_update(batch_size, env_id=ENV, device=DEVICE) * 1e3:.2f} ms"
+            f"wait share {wait_share:.3f}, time_update {update_s * 1e3:.2f} ms"
         )
     publisher.undeclare()
 
@@ -273,6 +281,8 @@ def test_bench_weights_broadcast_latency(
     assert len(delivered) == WEIGHTS_PUBLISHES + 1  # every version reached the probe
     d50, d99 = (float(np.percentile(np.asarray(delivered) * 1e3, q)) for q in (50, 99))
     a50, a99 = (float(np.percentile(np.asarray(applied) * 1e3, q)) for q in (50, 99))
+    assert_measured(delivered_p50_ms=d50, delivered_p99_ms=d99, applied_p50_ms=a50, applied_p99_ms=a99)
+    assert_measured(episode_ms=episode_ms)
     print(
         f"\nweights broadcast ({ENV} 3x256 actor, {len(payload) / 1e3:.0f} kB, {WEIGHTS_PUBLISHES} publishes): "
         f"publish -> delivered and validated in another process p50 {d50:.2f} ms p99 {d99:.2f} ms; "

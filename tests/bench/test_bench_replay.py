@@ -16,7 +16,9 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-from support import REPO, ServiceProcess, replay_stats, time_update, wait_until
+from support.bus import replay_stats
+from support.processes import REPO, ServiceProcess, wait_until
+from timing import assert_measured, time_update
 
 from d2sr.core.config import ReplayConfig
 from d2sr.core.envs import env_spec
@@ -120,6 +122,7 @@ def test_bench_sample_latency_in_process() -> None:
             full.append(t2 - t1)
         p50, p99 = _percentiles(draw)
         q50, q99 = _percentiles(full)
+        assert_measured(update_ms=update, sample_p50_ms=p50, sample_p99_ms=p99, encoded_p50_ms=q50, encoded_p99_ms=q99)
         print(
             f"replay bench: in-process B={batch}: sample+HER+reward p50 {p50:.3f} ms p99 {p99:.3f} ms; "
             f"with SampleBatch encoding p50 {q50:.3f} ms ({q50 / update:.1%} of an update) p99 {q99:.3f} ms "
@@ -173,6 +176,7 @@ def test_bench_ingest_and_sample_over_zenoh(
                 p.kill()
     sent = 2 * per_publisher * spec.episode_steps
     assert final.inserted_transitions == sent and sum(final.rejected.values()) == 0  # zero loss
+    assert_measured(elapsed_s=elapsed, bytes_per_transition=final.bytes_per_transition)
     print(
         f"\nreplay bench: ingest {sent / elapsed:,.0f} transitions/s ({2 * per_publisher / elapsed:,.0f} episodes/s) "
         f"from 2 publisher processes, {final.inserted_episodes} of {2 * per_publisher} episodes received; "
@@ -190,6 +194,7 @@ def test_bench_ingest_and_sample_over_zenoh(
                 times.append(time.perf_counter() - t1)
         assert len(reply) > batch * 4 * 25
         p50, p99 = _percentiles(times)
+        assert_measured(update_ms=update, round_trip_p50_ms=p50, round_trip_p99_ms=p99)
         print(
             f"replay bench: over Zenoh B={batch} (query round trip to the reply payload): p50 {p50:.3f} ms "
             f"= {p50 / update:.1%} of one TD3 update ({update:.2f} ms), p99 {p99:.3f} ms = {p99 / update:.1%} "

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from rliable import library as rly
 from rliable import metrics
+from timing import assert_measured
 
 from d2sr.analysis.comparison import BOOTSTRAP_REPS, SEED, interquartile_mean, probability_of_improvement
 
@@ -52,6 +53,7 @@ def test_report_statistics_numpy_against_rliables_metrics() -> None:
                 else:
                     assert point == pytest.approx(mine[0]) and np.allclose(interval, mine[1]), (name, interval, mine)
         ours_s, theirs_s = (float(np.median(times[k])) for k in ("ours", "rliable"))
+        assert_measured(numpy_s=ours_s, rliable_s=theirs_s)
         print(
             f"\n{name}, {BOOTSTRAP_REPS} resamples: numpy {ours_s:.2f} s, rliable's metric {theirs_s:.2f} s "
             f"(median of {ROUNDS}); {theirs_s / ours_s:.1f}x; same estimates"

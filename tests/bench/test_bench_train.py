@@ -22,7 +22,7 @@ Ctrl-C) once one epoch after the warm-up is done, and measured to its last epoch
 epoch after the warm-up by RUN_TIMEOUT_S is stopped and measured from the replay's own counters
 (ReplayStats over Zenoh: inserted and sampled transitions) from the warm-up's end. A second round
 is skipped when it would end past BUDGET_S. The output says all of this. Prints figures;
-asserts nothing about speed.
+asserts nothing about speed, only that every run was measured (finite figures above zero).
 """
 
 from __future__ import annotations
@@ -42,7 +42,8 @@ from pathlib import Path
 import pytest
 import yaml
 import zenoh
-from support import REPO, free_port, proc_stats
+from support.processes import REPO, free_port, proc_stats
+from timing import assert_measured
 
 from d2sr.core import codec
 from d2sr.core.config import ServiceConfig
@@ -421,6 +422,12 @@ def test_train_run_cost(tmp_path: Path) -> None:
             pair[label] = train_once(label, flags, tmp_path, config, i)
             print_run(i, pair[label])
         results.append((rnd, pair[today[0]], pair[new[0]]))
+    assert results, "no round ran"
+    for _, *runs in results:  # every run measured, before any ratio of them
+        for r in runs:
+            figures = ("env_steps_per_s", "updates_per_s", "updates_per_episode", "window_s", "total_s")
+            assert_measured(**{f"{r.label}: {name}": getattr(r, name) for name in figures}, cores_all=r.cores["all"])
+            assert 0.0 <= r.machine_idle <= 1.0, f"{r.label}: machine idle {r.machine_idle}"
 
     def ratios(field: str) -> list[float]:
         return [getattr(b, field) / getattr(a, field) for _, a, b in results]

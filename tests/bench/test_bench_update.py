@@ -1,15 +1,16 @@
 """Update benchmark (issue 13, item 4): what pays inside one TD3 update on this machine.
 
 FetchPush-v4 shapes, 3 x 256 networks, B = 256 and B = 2048, normalisation included as in the
-learner's `_update` (normaliser update, `make_batch`, `TD3.update`). Variants, each with its own
+learner's `train_step` (normaliser update, its `BatchStager`, `TD3.update`). Variants, each with its own
 agent built from the same seed, timed in interleaved rounds (the order reversed every other
 round), so that load from elsewhere on the machine weighs on all of them alike; each round's
 time is divided by today's in the same round, and the table shows the median ratio and its
 spread over the rounds:
 
-- today: `make_batch` + `TD3.update` on one torch thread (the learner's setting on 2 cores);
+- today: the learner's `BatchStager` (one kept for the run) + `TD3.update` on one torch thread
+  (the learner's setting on 2 cores);
 - the same on two torch threads (`torch.set_num_threads(2)`);
-- one buffer: `make_batch` with one preallocated float32 buffer, normalised in place
+- one buffer: the batch written into one preallocated float32 buffer, normalised in place
   (`np.subtract/divide/clip(out=)`), the tensors `torch.from_numpy` views of it, instead of
   `np.array` + `torch.as_tensor` per field (three temporaries per normalised field);
 - fused Adam + foreach polyak: `Adam(fused=True)` and one `torch._foreach_mul_/add_` over the
@@ -21,10 +22,12 @@ spread over the rounds:
 
 The eager variants are checked against today's: the same start, batches and torch RNG give the
 same actor after 4 updates (printed; asserted to 1e-4). The CUDA test (skipped without a GPU)
-compares today's `make_batch(device="cuda")` with one pinned host buffer per slot copied with
-`non_blocking=True`, and with the float() reads of the metrics (a device sync each) left out.
+compares today's `BatchStager` on cuda (two persistent pinned slots, one non-blocking copy a
+batch) with the benchmark's own `PinnedBatcher` (a pinned buffer and a device buffer per slot),
+alone and with `LazyMetricsTD3` (the update written out, its polyak as one foreach).
 
-Prints figures; asserts nothing about timings.
+Prints figures; asserts nothing about timings, only that each variant was measured (every round,
+finite times above zero).
 """
 
 from __future__ import annotations
@@ -41,14 +44,15 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from support import random_batch
+from support.data import random_batch
+from timing import assert_measured
 from torch import nn
 
 from d2sr.core.envs import env_spec
 from d2sr.core.networks import Critic
 from d2sr.core.normalizer import Normalizer
 from d2sr.learner import td3 as td3_mod
-from d2sr.learner.td3 import TD3, Batch, TD3Params, make_batch
+from d2sr.learner.td3 import TD3, Batch, BatchStager, TD3Params
 
 pytestmark = pytest.mark.bench
 
@@ -72,7 +76,7 @@ def paper_params() -> TD3Params:
     return TD3Params()
 
 
-# --- candidate: fewer Python/allocator round trips in make_batch --------------------------
+# --- candidate: fewer Python/allocator round trips in the batch path ---------------------
 
 
 def normalise_into(x: np.ndarray, norm: Normalizer, out: np.ndarray) -> None:
@@ -93,7 +97,7 @@ def polyak_all(td3: TD3, polyak: float) -> None:
 
 
 class OneBuffer:
-    """make_batch into one preallocated float32 buffer whose fields are contiguous slices;
+    """A batch written into one preallocated float32 buffer whose fields are contiguous slices;
     the Batch holds `torch.from_numpy` views of it, made once. The buffer is overwritten by the
     next call: safe on CPU, where nothing holds a Batch after its update returns."""
 
@@ -371,8 +375,8 @@ class CompiledTD3(TD3):
 
 
 class LazyMetricsTD3(TD3):
-    """CUDA: TD3.update without the four float() reads (each a device sync); the metrics stay
-    tensors, read when the learner reports (here: never inside the timed loop)."""
+    """CUDA: TD3.update written out, its metrics as tensors (no float() read, a device sync each:
+    today's TD3.update reads none either) and the polyak averaging as one foreach (`polyak_all`)."""
 
     def update(self, batch: Batch) -> dict[str, Any]:  # type: ignore[override]
         p = self.params
@@ -418,14 +422,14 @@ class NoUpdate(TD3):
 
 @dataclasses.dataclass
 class Variant:
-    """One way of doing the learner's `_update`: `step(raw)` is one update from a raw batch."""
+    """One way of doing the learner's `train_step`: `step(raw)` is one update from a raw batch."""
 
     name: str
     threads: int
     step: Callable[[Raw], object]
     agent: TD3 | None = None
     cls: type[TD3] = TD3
-    batcher: str = "make_batch"
+    batcher: str = "stager"
     wall_ms: list[float] = dataclasses.field(default_factory=list)
     cpu_ms: list[float] = dataclasses.field(default_factory=list)
     note: str = ""
@@ -440,10 +444,11 @@ def build_step(
     agent = cls(spec.obs_dim, spec.goal_dim, spec.act_dim, HIDDEN, paper_params(), device)
     obs_norm, goal_norm = Normalizer(spec.obs_dim), Normalizer(spec.goal_dim)
     dims = (spec.obs_dim, spec.goal_dim, spec.act_dim)
-    if batcher == "make_batch":
+    if batcher == "stager":
+        stager = BatchStager(device)  # one for the run, as the learner keeps
 
         def to_batch(raw: Raw) -> Batch:
-            return make_batch(**raw, obs_norm=obs_norm, goal_norm=goal_norm, device=device)
+            return stager(**raw, obs_norm=obs_norm, goal_norm=goal_norm)
 
     elif batcher == "one_buffer":
         one = OneBuffer(batch_size, *dims)
@@ -558,13 +563,26 @@ def calibrate(v: Variant, raw: Raw, sync: Callable[[], None]) -> float:
 def actor_drift(cls: type[TD3], batcher: str, batch_size: int, raws: list[Raw]) -> float:
     """Max |actor param - today's| after the same 4 updates from the same start and torch RNG."""
     results = []
-    for c, b in ((TD3, "make_batch"), (cls, batcher)):
+    for c, b in ((TD3, "stager"), (cls, batcher)):
         agent, step = build_step(c, batch_size, b)
         torch.manual_seed(1)
         for raw in raws:
             step(raw)
         results.append(torch.cat([p.detach().flatten() for p in agent.actor.parameters()]))
     return float((results[0] - results[1]).abs().max())
+
+
+def assert_rounds_measured(variants: list[Variant]) -> None:
+    """Every variant ran every round, in a finite time above zero on both clocks."""
+    for v in variants:
+        assert len(v.wall_ms) == len(v.cpu_ms) == ROUNDS, f"{v.name}: {len(v.wall_ms)} of {ROUNDS} rounds"
+        assert_measured(
+            **{
+                f"{v.name}: {clock} ms, round {i + 1}": ms
+                for clock, times in (("wall", v.wall_ms), ("CPU", v.cpu_ms))
+                for i, ms in enumerate(times)
+            }
+        )
 
 
 def machine_note() -> str:
@@ -586,13 +604,13 @@ def test_update_variants_cpu(batch_size: int, tmp_path: Path, monkeypatch: pytes
 
     variants: list[Variant] = []
     for name, threads, cls, batcher in (
-        ("today: make_batch + TD3.update, 1 thread", 1, TD3, "make_batch"),
-        ("same code, 2 torch threads", 2, TD3, "make_batch"),
+        ("today: BatchStager + TD3.update, 1 thread", 1, TD3, "stager"),
+        ("same code, 2 torch threads", 2, TD3, "stager"),
         ("one buffer + from_numpy, 1 thread", 1, TD3, "one_buffer"),
-        ("fused Adam + foreach polyak, 1 thread", 1, LeanTD3, "make_batch"),
+        ("fused Adam + foreach polyak, 1 thread", 1, LeanTD3, "stager"),
         ("one buffer + fused Adam/foreach, 1 thread", 1, LeanTD3, "one_buffer"),
         ("one buffer + fused Adam/foreach, 2 threads", 2, LeanTD3, "one_buffer"),
-        ("fused twin critics (baddbmm), 1 thread", 1, FusedCriticTD3, "make_batch"),
+        ("fused twin critics (baddbmm), 1 thread", 1, FusedCriticTD3, "stager"),
     ):
         agent, step = build_step(cls, batch_size, batcher)
         variants.append(Variant(name, threads, step, agent, cls, batcher))
@@ -607,7 +625,7 @@ def test_update_variants_cpu(batch_size: int, tmp_path: Path, monkeypatch: pytes
     compile_s = math.nan
     try:
         torch._dynamo.reset()
-        agent, step = build_step(CompiledTD3, batch_size, "make_batch")
+        agent, step = build_step(CompiledTD3, batch_size, "stager")
         start = time.perf_counter()
         step(raw)  # compiles the critic loss (forward and backward)
         step(raw)  # compiles the actor loss (policy delay 2)
@@ -623,7 +641,7 @@ def test_update_variants_cpu(batch_size: int, tmp_path: Path, monkeypatch: pytes
 
     # Batch preparation alone (normaliser update + batch): today's and the one buffer.
     prep: list[Variant] = []
-    for name, batcher in (("batch prep only: make_batch", "make_batch"), ("batch prep only: one buffer", "one_buffer")):
+    for name, batcher in (("batch prep only: BatchStager", "stager"), ("batch prep only: one buffer", "one_buffer")):
         agent, step = build_step(NoUpdate, batch_size, batcher)
         prep.append(Variant(name, 1, step, agent, NoUpdate, batcher))
 
@@ -631,13 +649,15 @@ def test_update_variants_cpu(batch_size: int, tmp_path: Path, monkeypatch: pytes
     n_prep = 20 * n
     run_rounds(variants, raw, n, ROUNDS, nosync)
     run_rounds(prep, raw, n_prep, ROUNDS, nosync)
+    assert_measured(today_update_s=today_s)
+    assert_rounds_measured(variants + prep)
 
     # Same maths as today (compile aside: inductor draws its own random numbers).
     checked: dict[tuple[type[TD3], str], str] = {}
     for v in variants:
         if v.cls is not CompiledTD3:
             checked.setdefault((v.cls, v.batcher), v.name)
-    checked.pop((TD3, "make_batch"))
+    checked.pop((TD3, "stager"))
     drifts = {name: actor_drift(cls, batcher, batch_size, [raw] * 4) for (cls, batcher), name in checked.items()}
 
     print()
@@ -676,9 +696,9 @@ def test_update_variants_cuda(batch_size: int) -> None:
     sync = torch.cuda.synchronize
     variants: list[Variant] = []
     for name, cls, batcher in (
-        ("today: make_batch(device=cuda) + TD3.update", TD3, "make_batch"),
-        ("pinned host buffer, non_blocking copy", TD3, "pinned"),
-        ("pinned + no float() sync per update", LazyMetricsTD3, "pinned"),
+        ("today: BatchStager(cuda) + TD3.update", TD3, "stager"),
+        ("PinnedBatcher (pinned + device buffer per slot)", TD3, "pinned"),
+        ("PinnedBatcher + LazyMetricsTD3 (foreach polyak)", LazyMetricsTD3, "pinned"),
     ):
         agent, step = build_step(cls, batch_size, batcher, device="cuda")
         variants.append(Variant(name, torch.get_num_threads(), step, agent, cls, batcher))
@@ -687,6 +707,8 @@ def test_update_variants_cuda(batch_size: int) -> None:
         calibrate(v, raw, sync)
     n = max(2, 2 * round(BLOCK_S / today_s / 2))
     run_rounds(variants, raw, n, ROUNDS, sync)
+    assert_measured(today_update_s=today_s)
+    assert_rounds_measured(variants)
     print()
     print_table(
         f"TD3 update on {torch.cuda.get_device_name()}, {ENV}, B = {batch_size}: {ROUNDS} rounds of {n} updates",

@@ -38,7 +38,7 @@ from d2sr.learner.control import Control
 from d2sr.learner.evaluation import Evaluator
 from d2sr.learner.feeder import Feeder, RawBatch
 from d2sr.learner.replay_client import ReplayClient
-from d2sr.learner.reporting import EpochStats, Reporter
+from d2sr.learner.reporting import EpochRow, EpochStats, Reporter
 from d2sr.learner.startup import RefusalError, Start
 from d2sr.learner.switch import AUTO_SWITCH_RETRY_S, Schedule, SwitchResult, reset_networks, switch_to_sparse
 from d2sr.learner.td3 import TD3, BatchStager
@@ -139,17 +139,10 @@ class Learner:
             self.feeder.start()
             self.publish_weights()
             log.info(
-                "learner ready: run=%s env=%s method=%s phase=%s epoch=%d/%d batch=%d device=%s%s",
-                cfg.run,
-                cfg.env,
-                cfg.rewards.method,
-                phase_name(self.progress.phase),
-                self.progress.epoch,
-                cfg.switch.epochs,
-                cfg.batch_size,
-                cfg.device,
-                self.started_as,
-            )
+                "learner ready: run=%s env=%s method=%s phase=%s epoch=%d/%d batch=%d device=%s%s", cfg.run, cfg.env,
+                cfg.rewards.method, phase_name(self.progress.phase), self.progress.epoch, cfg.switch.epochs,
+                cfg.batch_size, cfg.device, self.started_as,
+            )  # fmt: skip
             self._train()
             self.save_checkpoint()
             if (p := self.progress).epoch >= cfg.switch.epochs:
@@ -229,36 +222,34 @@ class Learner:
         p.distance_history.append(outcome.final_distance)
         # The row describes the epoch as trained; `trigger` says what fired at its end.
         phase, switched, resets = p.phase, p.switched, p.resets
-        quality: dict[str, int | str] = {**p.epoch_quality()}
+        quality: dict[str, int | None] = {**p.epoch_quality()}
         if not self.spec.has_object:  # nothing to move: left out, not counted as 0
-            quality.update(moved_episodes="", epoch_moved="")
+            quality.update(moved_episodes=None, epoch_moved=None)
         due = self.schedule.at_epoch_end(p, time.monotonic())
         if due is not None and due.action == "switch":
             self._switch_by_trigger(due.reason)  # one the replay does not acknowledge: `_maybe_auto_switch`
         elif due is not None:
             self._reset(due.reason)
-        self.reporter.epoch(
-            {
-                "epoch": p.epoch,
-                "env_steps": p.env_steps,
-                "episodes": p.episodes,
-                "updates": p.updates,
-                "test_success": outcome.success_rate,
-                "test_final_distance": outcome.final_distance,
-                **summary,
-                "phase": phase_name(phase),
-                "switched": int(switched),
-                "resets": resets,
-                "trigger": p.take_fired(),  # what fired at this epoch's end, or since the last one
-                "wall_time_s": self.wall_time_s(),
-                "test_s": test_s,
-                "weights_version": p.weights_version,
-                **quality,
-                "warmup_updates": self.warmups.ledger.updates,
-                "service_restarts": len(run_files.service_restarts(self.run_dir)),
-            },
-            phase,
+        row = EpochRow(
+            epoch=p.epoch,
+            env_steps=p.env_steps,
+            episodes=p.episodes,
+            updates=p.updates,
+            test_success=outcome.success_rate,
+            test_final_distance=outcome.final_distance,
+            **summary,
+            phase=phase_name(phase),
+            switched=int(switched),
+            resets=resets,
+            trigger=p.take_fired(),  # what fired at this epoch's end, or since the last one
+            wall_time_s=self.wall_time_s(),
+            test_s=test_s,
+            weights_version=p.weights_version,
+            **quality,  # type: ignore[arg-type]
+            warmup_updates=self.warmups.ledger.updates,
+            service_restarts=len(run_files.service_restarts(self.run_dir)),
         )
+        self.reporter.epoch(row, phase)
         self.save_checkpoint()
 
     def wall_time_s(self) -> float:
@@ -289,14 +280,9 @@ class Learner:
         """The switch and reset, whoever asks (a trigger says `why`); recorded for the `trigger`
         column of the epoch it ends or falls in."""
         result = switch_to_sparse(
-            self.method,
-            self.progress,
-            self.td3,
-            self.feeder,
-            self.replay.set_phase,
-            self.publish_weights,
+            self.method, self.progress, self.td3, self.feeder, self.replay.set_phase, self.publish_weights,
             self.warmups.after_reset,
-        )
+        )  # fmt: skip
         if result.ok:
             self.progress.record(f"switch: {why}")
             self.save_checkpoint()  # a crash right after must not reset a second time

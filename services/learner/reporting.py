@@ -1,67 +1,103 @@
 """Epoch reporting: the running sums of an epoch's updates, and one row per epoch to
 `metrics.csv`, TensorBoard and `LearnerMetrics` on the bus.
 
-`CSV_FIELDS` is the one schema of `metrics.csv`; `d2sr plot` and `d2sr report` read its
-columns by name.
+`EpochRow` is the one schema of an epoch: its fields are metrics.csv's columns, in order (`d2sr
+plot`, `d2sr report` and the trackers read them by name), the `LearnerMetrics` fields of the same
+names (tests/test_learner_reporting.py holds the two together) and, where marked, TensorBoard's
+scalars.
 """
 
 from __future__ import annotations
 
 import csv
+import dataclasses
 import logging
 import math
 import time
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 import zenoh
+from google.protobuf.descriptor import FieldDescriptor
 
 from d2sr.core import atomic_file
 from d2sr.core.config import LearnerConfig
 from d2sr.core.methods import SPARSE
+from d2sr.core.run_dir import METRICS_FILE
 from d2sr.core.transport import reliable_publisher
 from d2sr.v1.learner_pb2 import LearnerMetrics
 
 log = logging.getLogger("d2sr.learner")
 
-METRICS_FILE = "metrics.csv"
-QUALITY_FIELDS = ("moved_episodes", "reached_episodes", "epoch_moved", "epoch_reached")
-"""The replay's sample-quality indicators (empty moved columns where the env has no object)."""
-CSV_FIELDS = (
-    "epoch",
-    "env_steps",
-    "episodes",
-    "updates",
-    "test_success",
-    "test_final_distance",
-    "critic_loss",
-    "actor_loss",
-    "mean_q",
-    "phase",
-    "switched",
-    "resets",
-    "trigger",
-    "wait_share",
-    "updates_per_s",
-    "updates_per_episode",
-    "wall_time_s",
-    "test_s",
-    "weights_version",
-    *QUALITY_FIELDS,
-    "warmup_updates",
-    "service_restarts",
-)
-TB_SCALARS = (
-    "test_success",
-    "test_final_distance",
-    "critic_loss",
-    "actor_loss",
-    "mean_q",
-    "wait_share",
-    "updates_per_s",
-)
+
+def _scalar(group: str) -> Any:
+    """A field TensorBoard plots as `<group>/<name>` over env steps."""
+    return field(metadata={"tensorboard": group})
+
+
+@dataclass(frozen=True)
+class EpochRow:
+    """One epoch as trained, what fired at its end, and its test."""
+
+    epoch: int
+    env_steps: int
+    episodes: int
+    updates: int
+    test_success: float = _scalar("learner")
+    """Of the epoch's test episodes (NaN when a stop cut the test short)."""
+    test_final_distance: float = _scalar("learner")
+    critic_loss: float = _scalar("learner")
+    actor_loss: float = _scalar("learner")
+    mean_q: float = _scalar("learner")
+    phase: str
+    """The reward phase the epoch trained in: dense or sparse (the bus carries the RewardPhase)."""
+    switched: int
+    resets: int
+    trigger: str
+    """What switched or reset the run at the epoch's end or during it, and why; empty if nothing."""
+    wait_share: float = _scalar("learner")
+    updates_per_s: float = _scalar("learner")
+    updates_per_episode: float
+    wall_time_s: float
+    test_s: float
+    """What the test episodes cost the epoch (metrics.csv only)."""
+    weights_version: int
+    moved_episodes: int | None = _scalar("replay")
+    """The replay's episodes so far that moved the object (None: the env has none; an empty cell)."""
+    reached_episodes: int = _scalar("replay")
+    epoch_moved: int | None = _scalar("replay")
+    epoch_reached: int = _scalar("replay")
+    warmup_updates: int
+    service_restarts: int
+
+    def csv_row(self) -> dict[str, Any]:
+        return {k: "" if v is None else v for k, v in dataclasses.asdict(self).items()}
+
+    def to_proto(self, phase: int, *, method: str, run: str) -> LearnerMetrics:
+        """The bus's message: every field of the same name, `phase` the RewardPhase `self.phase` names."""
+        metrics = LearnerMetrics(phase=phase, method=method, run=run)  # type: ignore[arg-type]
+        by_name = LearnerMetrics.DESCRIPTOR.fields_by_name
+        for name, value in dataclasses.asdict(self).items():
+            target = by_name.get(name)
+            if target is None or name == "phase" or value is None:
+                continue
+            setattr(metrics, name, bool(value) if target.type == FieldDescriptor.TYPE_BOOL else value)
+        return metrics
+
+    def scalars(self) -> dict[str, float]:
+        """TensorBoard's scalars of the row: `<group>/<name>` for each marked field that has a value."""
+        return {
+            f"{f.metadata['tensorboard']}/{f.name}": getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if "tensorboard" in f.metadata and getattr(self, f.name) is not None
+        }
+
+
+CSV_FIELDS = tuple(f.name for f in dataclasses.fields(EpochRow))
+"""metrics.csv's columns, in order."""
 
 
 class EpochStats:
@@ -143,69 +179,39 @@ class Reporter:
         self._publisher = reliable_publisher(session, key)
         self._tb = _summary_writer(self.run_dir / "tb")
 
-    def epoch(self, row: dict[str, Any], phase: int) -> None:
+    def epoch(self, row: EpochRow, phase: int) -> None:
         """Write, publish and log one epoch's row; `phase` is the RewardPhase that `row` names."""
         new = not self.csv_path.exists() or self.csv_path.stat().st_size == 0
         with open(self.csv_path, "a", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
             if new:
                 writer.writeheader()
-            writer.writerow(row)
+            writer.writerow(row.csv_row())
         if self._tb is not None:
-            for name in TB_SCALARS:
-                self._tb.add_scalar(f"learner/{name}", row[name], row["env_steps"])
-            for name in QUALITY_FIELDS:
-                if row[name] != "":
-                    self._tb.add_scalar(f"replay/{name}", row[name], row["env_steps"])
-            self._tb.add_scalar("learner/phase_sparse", float(phase == SPARSE), row["env_steps"])
+            for name, value in row.scalars().items():
+                self._tb.add_scalar(name, value, row.env_steps)
+            self._tb.add_scalar("learner/phase_sparse", float(phase == SPARSE), row.env_steps)
             self._tb.flush()
-        metrics = LearnerMetrics(
-            epoch=row["epoch"],
-            env_steps=row["env_steps"],
-            episodes=row["episodes"],
-            updates=row["updates"],
-            test_success=row["test_success"],
-            critic_loss=row["critic_loss"],
-            actor_loss=row["actor_loss"],
-            mean_q=row["mean_q"],
-            phase=phase,  # type: ignore[arg-type]
-            wait_share=row["wait_share"],
-            wall_time_s=row["wall_time_s"],
-            weights_version=row["weights_version"],
-            updates_per_s=row["updates_per_s"],
-            switched=bool(row["switched"]),
-            method=self.cfg.rewards.method,
-            run=self.cfg.run,
-            test_final_distance=row["test_final_distance"],
-            resets=row["resets"],
-            trigger=row["trigger"],
-            updates_per_episode=row["updates_per_episode"],
-            reached_episodes=row["reached_episodes"],
-            epoch_reached=row["epoch_reached"],
-            warmup_updates=row["warmup_updates"],
-            service_restarts=row["service_restarts"],
-        )
-        if row["moved_episodes"] != "":
-            metrics.moved_episodes, metrics.epoch_moved = row["moved_episodes"], row["epoch_moved"]
+        metrics = row.to_proto(phase, method=self.cfg.rewards.method, run=self.cfg.run)
         self._publisher.put(metrics.SerializeToString())
         self._log_line(row)  # last: who waits for this line finds the row written
 
-    def _log_line(self, row: dict[str, Any]) -> None:
+    def _log_line(self, row: EpochRow) -> None:
         log.info(
             "epoch %d/%d: env_steps=%d updates=%d test_success=%.2f dist=%.3f critic=%.4f actor=%.4f q=%.3f "
             "phase=%s wait=%.2f ups=%.1f",
-            row["epoch"],
+            row.epoch,
             self.cfg.switch.epochs,
-            row["env_steps"],
-            row["updates"],
-            row["test_success"],
-            row["test_final_distance"],
-            row["critic_loss"],
-            row["actor_loss"],
-            row["mean_q"],
-            row["phase"],
-            row["wait_share"],
-            row["updates_per_s"],
+            row.env_steps,
+            row.updates,
+            row.test_success,
+            row.test_final_distance,
+            row.critic_loss,
+            row.actor_loss,
+            row.mean_q,
+            row.phase,
+            row.wait_share,
+            row.updates_per_s,
         )
 
     def close(self) -> None:

@@ -32,9 +32,7 @@ MAX_LINES = 600
 COMMANDS_SHARE = 0.25
 """The commands' part of the lines of src/ and services/ (the generated wire code aside)."""
 
-ALLOWED_UPWARD = {
-    ("d2sr.core.shipped_policy", "d2sr.learner.checkpoint"): "the checkpoint format is still the learner's",
-}
+ALLOWED_UPWARD: dict[tuple[str, str], str] = {}
 """Imports that go up a layer and are known: each names why. An entry whose import is gone
 fails too, so the list only shrinks."""
 ALLOWED_LONG: dict[str, str] = {}

@@ -20,7 +20,7 @@ Checks on each device (`--device`; default: the first and the last visible CUDA 
   around one batch staged (`BatchStager`) and one `EpochStats.add` of the update's statistics; a
   sync fails the check, naming the call, and a second pass in "warn" mode over one update of each
   kind (critic only, with the actor step) lists every syncing line.
-- checkpoint: saved with the learner's `checkpoint.save` on one device, read with `checkpoint.load`
+- checkpoint: saved with `d2sr.core.checkpoint.save` on one device, read with `checkpoint.load`
   and loaded on the other as the learner's start-up does (networks, optimizers, normalisers, RNG):
   device -> CPU and CPU -> device, the same outputs, and after one more update on both, the same.
 - weights: the actor as `Learner.publish_weights` serialises it (`PolicyWeights`, normalisers
@@ -77,7 +77,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from d2sr.core import devices
+from d2sr.core import checkpoint, devices
 from d2sr.core.config import ConfigError, LearnerConfig, parse_command
 from d2sr.core.envs import ENVS, EnvSpec, env_spec
 from d2sr.core.logs import one_line
@@ -85,7 +85,7 @@ from d2sr.core.methods import DENSE
 from d2sr.core.networks import actor_to_proto
 from d2sr.core.normalizer import Normalizer
 from d2sr.core.target_clip import TargetClip
-from d2sr.learner import checkpoint
+from d2sr.learner import resume_state
 from d2sr.learner.reporting import EpochStats
 from d2sr.learner.td3 import TD3, Batch, BatchStager, TD3Params
 from d2sr.v1.learner_pb2 import PolicyWeights
@@ -263,7 +263,7 @@ def learner_state(agent: Agent, meta: dict[str, Any]) -> dict[str, Any]:
         "td3": agent.td3.state_dict(),
         "obs_norm": agent.obs_norm.state_dict(),
         "goal_norm": agent.goal_norm.state_dict(),
-        "rng": checkpoint.rng_state(agent.device),
+        "rng": resume_state.rng_state(agent.device),
         "gpu_check": meta,
     }
 
@@ -278,7 +278,7 @@ def load_agent(
     agent.td3.load_state_dict(state["td3"])
     agent.obs_norm.load_state_dict(state["obs_norm"])
     agent.goal_norm.load_state_dict(state["goal_norm"])
-    checkpoint.set_rng_state(state["rng"], agent.device)
+    resume_state.set_rng_state(state["rng"], agent.device)
     return agent
 
 

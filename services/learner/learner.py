@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 import zenoh
 
+from d2sr.core import checkpoint
 from d2sr.core import run_dir as run_files
 from d2sr.core.config import LearnerConfig, to_dict
 from d2sr.core.envs import env_spec
@@ -33,7 +34,7 @@ from d2sr.core.networks import actor_to_proto
 from d2sr.core.normalizer import Normalizer
 from d2sr.core.target_clip import TargetClip
 from d2sr.core.transport import LatestValue, TransportError, process_ident
-from d2sr.learner import checkpoint, startup
+from d2sr.learner import resume_state, startup
 from d2sr.learner.control import Control
 from d2sr.learner.evaluation import Evaluator
 from d2sr.learner.feeder import Feeder, RawBatch
@@ -201,7 +202,7 @@ class Learner:
         weights.observation_normalizer.CopyFrom(self.obs_norm.to_proto())
         weights.goal_normalizer.CopyFrom(self.goal_norm.to_proto())
         self.weights.put(weights.SerializeToString())
-        checkpoint.write_version(self.run_dir, p.weights_version)
+        resume_state.write_version(self.run_dir, p.weights_version)
 
     def _end_epoch(self, summary: dict[str, float]) -> None:
         """Epoch `progress.epoch` has ended (`summary`: its updates): test, trigger, report, checkpoint."""
@@ -256,7 +257,7 @@ class Learner:
         return self.progress.wall_time_s + (time.monotonic() - self._session_start)
 
     def save_checkpoint(self) -> None:
-        """Everything a resumed run needs (`checkpoint.py`); the ledger apart from the counters."""
+        """Everything a resumed run needs (`d2sr.core.checkpoint`, RNG states from `resume_state`); the ledger apart from the counters."""
         progress = self.progress.state_dict()
         progress["wall_time_s"] = self.wall_time_s()
         checkpoint.save(
@@ -270,7 +271,7 @@ class Learner:
                 "goal_norm": self.goal_norm.state_dict(),
                 "progress": progress,
                 "warmup": self.warmups.ledger.state_dict(),
-                "rng": checkpoint.rng_state(self.td3.device),
+                "rng": resume_state.rng_state(self.td3.device),
             },
         )
 

@@ -6,6 +6,7 @@ parts built from them (`start`, whose `Start` the learner is wired from).
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import random
 import threading
@@ -18,6 +19,7 @@ import numpy as np
 import torch
 import zenoh
 
+from d2sr.core import checkpoint
 from d2sr.core import run_dir as run_files
 from d2sr.core.config import LearnerConfig
 from d2sr.core.envs import EnvSpec, env_spec
@@ -25,7 +27,7 @@ from d2sr.core.keys import Keys
 from d2sr.core.methods import SPARSE, Method, method, phase_name
 from d2sr.core.normalizer import Normalizer
 from d2sr.core.transport import Rivals
-from d2sr.learner import checkpoint
+from d2sr.learner import resume_state
 from d2sr.learner.progress import Progress
 from d2sr.learner.replay_client import ReplayClient
 from d2sr.learner.switch import SetPhaseFn
@@ -116,10 +118,10 @@ def build(
         td3.load_state_dict(state["td3"])
         obs_norm.load_state_dict(state["obs_norm"])
         goal_norm.load_state_dict(state["goal_norm"])
-        checkpoint.set_rng_state(state["rng"], td3.device, trained_on=state.get("config", {}).get("device"))
+        resume_state.set_rng_state(state["rng"], td3.device, trained_on=state.get("config", {}).get("device"))
     # Versions published after the last checkpoint (a kill -9), or by an earlier learner of
     # this run directory that actors still remember, stay below the ones published now.
-    progress.weights_version = max(progress.weights_version, checkpoint.read_version(Path(cfg.run_dir)))
+    progress.weights_version = max(progress.weights_version, resume_state.read_version(Path(cfg.run_dir)))
     progress.rebase(stats.inserted_episodes, stats.inserted_transitions)
     progress.observe_quality(stats.quality)
     if not state and (
@@ -189,8 +191,8 @@ def record_branch(cfg: LearnerConfig, begun: Start) -> None:
         "updates": begun.progress.updates,
         "replay_episodes": int(begun.stats.episodes),
         "replay_transitions": int(begun.stats.transitions),
-        "weights_sha256": checkpoint.fingerprint(begun.td3.state_dict()),
-        "normalizer_sha256": checkpoint.fingerprint(norms),
+        "weights_sha256": fingerprint(begun.td3.state_dict()),
+        "normalizer_sha256": fingerprint(norms),
     }
     run_files.write_json(Path(cfg.run_dir) / run_files.BRANCH_FILE, record)
     log.info(
@@ -234,3 +236,26 @@ def agree_on_phase(
             f"{phase_name(progress.phase)} (not switched): restart the replay, or --resume the switched run"
         )
     return int(stats.phase_epoch)
+
+
+def fingerprint(state: Any) -> str:
+    """SHA-256 of a (nested) state of tensors and arrays: equal states, equal fingerprints."""
+    digest = hashlib.sha256()
+
+    def feed(value: Any) -> None:
+        if isinstance(value, dict):
+            for key in sorted(value, key=str):
+                digest.update(str(key).encode())
+                feed(value[key])
+        elif isinstance(value, list | tuple):
+            for item in value:
+                feed(item)
+        elif isinstance(value, torch.Tensor):
+            digest.update(value.detach().cpu().contiguous().numpy().tobytes())
+        elif isinstance(value, np.ndarray):
+            digest.update(np.ascontiguousarray(value).tobytes())
+        else:
+            digest.update(repr(value).encode())
+
+    feed(state)
+    return digest.hexdigest()

@@ -23,13 +23,12 @@ import torch
 import yaml
 from torch import nn
 
-from d2sr.core import atomic_file
+from d2sr.core import atomic_file, checkpoint
 from d2sr.core.envs import ENVS
 from d2sr.core.logs import one_line
 from d2sr.core.networks import Actor, expected_shapes
 from d2sr.core.normalizer import Normalizer
 from d2sr.core.run_dir import CONFIG_FILE, POLICY_FILE, PolicyFile
-from d2sr.learner import checkpoint
 
 KIND = "d2sr-policy"
 """The file's `kind`: tells a policy file from any other dict of tensors."""
@@ -200,7 +199,7 @@ def write_policy(path: Path, policy: ShippedPolicy) -> None:
 
 
 def from_run(run_dir: Path) -> ShippedPolicy:
-    """The policy in RUN_DIR/checkpoint.pt (read by the learner's own loader) with config.yaml's
+    """The policy in RUN_DIR/checkpoint.pt (read by `d2sr.core.checkpoint`) with config.yaml's
     obs_noise. ShippedPolicyError naming the file on a missing or corrupt checkpoint or config."""
     run_dir = Path(run_dir)
     ckpt = checkpoint.path_in(run_dir)

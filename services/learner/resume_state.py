@@ -1,12 +1,10 @@
-"""The learner's checkpoint: one torch file in the run directory, replaced atomically.
-
-It holds everything a resumed run needs to continue as if never stopped: networks, targets,
-optimizers, normalisers, counters, phase, the switched flag and the RNG states.
+"""What a resumed learner continues from besides the networks its checkpoint holds: the RNG
+states (the checkpoint's `rng` entry) and the highest weights version published (a file beside
+the checkpoint). The checkpoint file itself is `d2sr.core.checkpoint`'s.
 """
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import random
 from pathlib import Path
@@ -16,56 +14,15 @@ import numpy as np
 import torch
 
 from d2sr.core import atomic_file, devices
+from d2sr.core.checkpoint import CheckpointError
 from d2sr.core.logs import one_line
-from d2sr.core.run_dir import CHECKPOINT_FILE
 
-FORMAT = 1
 CUDA_RNG = "cuda_device"
 """Key of the learner's own CUDA generator in `rng_state`: {"index", "name", "state"}."""
 LEGACY_CUDA_RNG = "cuda"
 """Key of every visible GPU's generator state, by index, in checkpoints written before `CUDA_RNG`."""
 
 log = logging.getLogger("d2sr.learner")
-
-
-class CheckpointError(RuntimeError):
-    pass
-
-
-def path_in(run_dir: Path) -> Path:
-    return Path(run_dir) / CHECKPOINT_FILE
-
-
-def save(path: Path, state: dict[str, Any]) -> None:
-    """Write `state` beside `path`, fsync it, then rename it over `path`, so a crash leaves either
-    the old or the new checkpoint, never half of one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_file.replacing(path, fsync=True) as tmp:
-        torch.save({"format": FORMAT, **state}, tmp)
-
-
-def remove_leftovers(run_dir: Path) -> list[Path]:
-    """Delete the temporary files of checkpoint writes that another process began and never
-    renamed (it was killed mid-`save`), each up to a checkpoint's size. Only for the run's one
-    learner, once it knows it is that (`Rivals`). Returns them."""
-    return atomic_file.remove_leftovers(path_in(run_dir))
-
-
-def load(path: Path) -> dict[str, Any]:
-    """A learner checkpoint's state; CheckpointError naming the file for a missing, corrupt or
-    foreign one (`d2sr train --resume`, `--branch-from` and `d2sr evaluate` all read it here)."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"no checkpoint at {path} (train without --resume first, or check --out-dir/--run)")
-    try:
-        # Our own file (numpy arrays and python objects inside), so a full unpickle is intended.
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # a corrupt file can raise nearly anything from unpickling
-        raise CheckpointError(f"corrupt checkpoint {path}, cannot read it: {one_line(err, 200)}") from None
-    if not isinstance(state, dict) or state.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not a d2sr learner checkpoint (format {FORMAT})")
-    return state
 
 
 def rng_state(device: torch.device | str) -> dict[str, Any]:
@@ -167,26 +124,3 @@ def read_version(run_dir: Path) -> int:
         return int(path.read_text().strip())
     except (OSError, ValueError):
         return 0
-
-
-def fingerprint(state: Any) -> str:
-    """SHA-256 of a (nested) state of tensors and arrays: equal states, equal fingerprints."""
-    digest = hashlib.sha256()
-
-    def feed(value: Any) -> None:
-        if isinstance(value, dict):
-            for key in sorted(value, key=str):
-                digest.update(str(key).encode())
-                feed(value[key])
-        elif isinstance(value, list | tuple):
-            for item in value:
-                feed(item)
-        elif isinstance(value, torch.Tensor):
-            digest.update(value.detach().cpu().contiguous().numpy().tobytes())
-        elif isinstance(value, np.ndarray):
-            digest.update(np.ascontiguousarray(value).tobytes())
-        else:
-            digest.update(repr(value).encode())
-
-    feed(state)
-    return digest.hexdigest()

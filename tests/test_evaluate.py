@@ -27,13 +27,13 @@ from support.processes import free_port, run_d2sr
 
 from d2sr.actor.policy import Exploration, explore
 from d2sr.cli.evaluate import cli
+from d2sr.core import checkpoint
 from d2sr.core.config import ActorConfig
 from d2sr.core.envs import ENVS
 from d2sr.core.run_dir import POLICY_FILE
 from d2sr.core.shipped_policy import ShippedPolicyError, load_policy, save_policy
 from d2sr.evaluation.episodes import episode_seeds, wilson_interval
 from d2sr.evaluation.rendering import VIDEO_FPS, write_video
-from d2sr.learner import checkpoint
 
 # Solves FetchReach in 3 epochs of 10 episodes (test success 1.0 from epoch 2 here), in ~35 s.
 SMALL = """

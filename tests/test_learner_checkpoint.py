@@ -1,4 +1,4 @@
-"""The learner's checkpoints (services/learner/checkpoint.py): the TD3 state and the RNG states
+"""The learner's checkpoints (src/d2sr/core/checkpoint.py, services/learner/resume_state.py): the TD3 state and the RNG states
 written atomically and read back, a write cut short cleaned up, a missing or foreign file a clear
 error; and the RNG states across devices (issue 37, item 1), without a GPU: torch.cuda is faked
 as N GPUs whose generators hold distinct states and whose restore raises IndexError past the
@@ -18,12 +18,12 @@ import pytest
 import torch
 from support.learner import make_td3, params_of, same, tiny_batch
 
-from d2sr.core import atomic_file
+from d2sr.core import atomic_file, checkpoint
 from d2sr.core.config import LearnerConfig, to_dict
 from d2sr.core.envs import env_spec
 from d2sr.core.methods import method
 from d2sr.core.normalizer import Normalizer
-from d2sr.learner import checkpoint, startup
+from d2sr.learner import resume_state, startup
 from d2sr.learner.td3 import TD3, TD3Params
 from d2sr.v1.replay_pb2 import ReplayStats
 
@@ -90,17 +90,17 @@ def host_states() -> dict[str, object]:
 
 def test_a_cpu_learner_saves_no_cuda_generator_even_where_gpus_are_visible(gpus: Gpus) -> None:
     fake = gpus(2)
-    state = checkpoint.rng_state("cpu")
+    state = resume_state.rng_state("cpu")
     assert set(state) == {"torch", "numpy", "python"} and fake.read == []
 
 
 def test_a_cuda_learner_saves_its_own_devices_generator_with_its_index_and_name(gpus: Gpus) -> None:
     fake = gpus(2)
-    state = checkpoint.rng_state("cuda:1")
-    own = state[checkpoint.CUDA_RNG]
+    state = resume_state.rng_state("cuda:1")
+    own = state[resume_state.CUDA_RNG]
     assert (own["index"], own["name"]) == (1, "Fake GPU 1") and torch.equal(own["state"], fake.states[1])
-    assert fake.read == [1] and checkpoint.LEGACY_CUDA_RNG not in state
-    assert checkpoint.rng_state("cuda")[checkpoint.CUDA_RNG]["index"] == 0  # `cuda`: the current device
+    assert fake.read == [1] and resume_state.LEGACY_CUDA_RNG not in state
+    assert resume_state.rng_state("cuda")[resume_state.CUDA_RNG]["index"] == 0  # `cuda`: the current device
 
 
 def test_trained_on_cuda1_resumed_on_cuda0_with_one_gpu_continues_the_learners_generator(
@@ -108,10 +108,10 @@ def test_trained_on_cuda1_resumed_on_cuda0_with_one_gpu_continues_the_learners_g
     caplog: pytest.LogCaptureFixture,
 ) -> None:
     gpus(2)
-    state = checkpoint.rng_state("cuda:1")
+    state = resume_state.rng_state("cuda:1")
     one = gpus(1)  # the machine that resumes sees one GPU
     caplog.set_level(logging.INFO, "d2sr.learner")
-    checkpoint.set_rng_state(state, "cuda:0")
+    resume_state.set_rng_state(state, "cuda:0")
     assert len(one.restored) == 1
     index, restored = one.restored[0]
     assert index == 0 and torch.equal(restored, torch.full((16,), 2, dtype=torch.uint8))  # cuda:1's
@@ -127,20 +127,20 @@ def test_a_checkpoint_with_every_gpus_state_resumes_with_the_one_it_trained_on(
         "cuda": [torch.full((16,), 1, dtype=torch.uint8), torch.full((16,), 2, dtype=torch.uint8)],
     }
     fake = gpus(1)
-    checkpoint.set_rng_state(legacy, "cuda:0", trained_on="cuda:1")  # fewer GPUs than it was written with
+    resume_state.set_rng_state(legacy, "cuda:0", trained_on="cuda:1")  # fewer GPUs than it was written with
     assert [(i, int(s[0])) for i, s in fake.restored] == [(0, 2)]
-    checkpoint.set_rng_state(legacy, "cuda", trained_on=None)  # no config to say: this learner's index
+    resume_state.set_rng_state(legacy, "cuda", trained_on=None)  # no config to say: this learner's index
     assert [(i, int(s[0])) for i, s in fake.restored[1:]] == [(0, 1)]
     fake.restored.clear()
-    checkpoint.set_rng_state(legacy, "cuda:0", trained_on="cuda")  # `cuda` trained on cuda:0
+    resume_state.set_rng_state(legacy, "cuda:0", trained_on="cuda")  # `cuda` trained on cuda:0
     assert [(i, int(s[0])) for i, s in fake.restored] == [(0, 1)]
     fake.restored.clear()
-    checkpoint.set_rng_state({**legacy, "cuda": legacy["cuda"][:1]}, "cuda:0", trained_on="cuda:1")
+    resume_state.set_rng_state({**legacy, "cuda": legacy["cuda"][:1]}, "cuda:0", trained_on="cuda:1")
     assert fake.restored == []
     assert "the CUDA RNG states of 1 GPUs by index, none for cuda:1" in caplog.text
     assert "cuda:0's CUDA generator is not restored" in caplog.text
-    checkpoint.set_rng_state(legacy, "cuda:0", trained_on="cpu")  # a CPU learner's: none was drawn from
-    checkpoint.set_rng_state(host_states(), "cuda:0")  # a checkpoint without any CUDA state
+    resume_state.set_rng_state(legacy, "cuda:0", trained_on="cpu")  # a CPU learner's: none was drawn from
+    resume_state.set_rng_state(host_states(), "cuda:0")  # a checkpoint without any CUDA state
     assert fake.restored == []
 
 
@@ -149,33 +149,33 @@ def test_a_cuda_state_with_no_cuda_device_to_take_it_is_skipped_with_a_warning(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
     gpus(2)
-    state = checkpoint.rng_state("cuda:1")
+    state = resume_state.rng_state("cuda:1")
     torch.manual_seed(5)
     want = torch.rand(3)
     torch.manual_seed(5)
     state.update(torch=torch.get_rng_state())
     fake = gpus(0)
-    checkpoint.set_rng_state(state, "cpu")  # resumed on a machine without CUDA, on the CPU
+    resume_state.set_rng_state(state, "cpu")  # resumed on a machine without CUDA, on the CPU
     assert torch.equal(torch.rand(3), want) and fake.restored == []  # the CPU generator came back
     assert "CUDA RNG state (cuda:1 (Fake GPU 1)) is not restored: this learner runs on the CPU" in caplog.text
     caplog.clear()
-    checkpoint.set_rng_state(state, "cuda:0")
+    resume_state.set_rng_state(state, "cuda:0")
     assert "not restored: no CUDA device is available here" in caplog.text
     fake = gpus(2)
     caplog.clear()
-    checkpoint.set_rng_state(state, "cuda:2")  # a device past the count: skipped, not an IndexError
+    resume_state.set_rng_state(state, "cuda:2")  # a device past the count: skipped, not an IndexError
     assert fake.restored == [] and "cuda:2 is not among this machine's 2 GPUs" in caplog.text
 
 
 def test_a_state_that_cannot_be_restored_is_a_checkpoint_error(gpus: Gpus) -> None:
     gpus(1)
     with pytest.raises(checkpoint.CheckpointError, match="RNG states cannot be restored"):
-        checkpoint.set_rng_state({**host_states(), "torch": "not a state"}, "cpu")
+        resume_state.set_rng_state({**host_states(), "torch": "not a state"}, "cpu")
     with pytest.raises(checkpoint.CheckpointError, match="RNG states cannot be restored"):
-        checkpoint.set_rng_state({"torch": torch.get_rng_state()}, "cpu")  # numpy's and Python's missing
-    damaged = {**host_states(), checkpoint.CUDA_RNG: {"index": 0, "name": "Fake GPU 0", "state": "junk"}}
+        resume_state.set_rng_state({"torch": torch.get_rng_state()}, "cpu")  # numpy's and Python's missing
+    damaged = {**host_states(), resume_state.CUDA_RNG: {"index": 0, "name": "Fake GPU 0", "state": "junk"}}
     with pytest.raises(checkpoint.CheckpointError, match=r"CUDA RNG state \(cuda:0 \(Fake GPU 0\)\) cannot be"):
-        checkpoint.set_rng_state(damaged, "cuda:0")
+        resume_state.set_rng_state(damaged, "cuda:0")
 
 
 def resumable(tmp_path: Path, rng: dict[str, object], trained_on: str) -> tuple[LearnerConfig, dict[str, object]]:
@@ -222,7 +222,7 @@ def test_td3_state_dict_roundtrip_and_atomic_checkpoint(tmp_path: Path) -> None:
     for _ in range(3):
         td3.update(tiny_batch(8))
     path = checkpoint.path_in(tmp_path)
-    checkpoint.save(path, {"td3": td3.state_dict(), "rng": checkpoint.rng_state("cpu")})
+    checkpoint.save(path, {"td3": td3.state_dict(), "rng": resume_state.rng_state("cpu")})
     assert [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]  # no temporary file left
     other = make_td3()
     other.reset()
@@ -235,15 +235,15 @@ def test_td3_state_dict_roundtrip_and_atomic_checkpoint(tmp_path: Path) -> None:
         and other.critic_opt.state_dict()["state"].keys() == td3.critic_opt.state_dict()["state"].keys()
     )
     # The RNG states come back: the same draws follow.
-    checkpoint.set_rng_state(state["rng"], "cpu")
+    resume_state.set_rng_state(state["rng"], "cpu")
     first = torch.rand(3)
-    checkpoint.set_rng_state(state["rng"], "cpu")
+    resume_state.set_rng_state(state["rng"], "cpu")
     assert torch.equal(first, torch.rand(3))
 
 
 def test_a_checkpoint_write_cut_short_leaves_a_file_the_next_learner_removes(tmp_path: Path) -> None:
     path = checkpoint.path_in(tmp_path)
-    checkpoint.save(path, {"rng": checkpoint.rng_state("cpu")})
+    checkpoint.save(path, {"rng": resume_state.rng_state("cpu")})
     killed = atomic_file.temporary_path(path, 4194305)  # a learner killed between open and rename
     killed.write_bytes(b"half a checkpoint")
     mine = atomic_file.temporary_path(path)  # this process's own write in progress

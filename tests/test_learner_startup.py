@@ -11,7 +11,7 @@ from d2sr.core.config import LearnerConfig, to_dict
 from d2sr.core.envs import env_spec
 from d2sr.core.methods import DENSE, SPARSE, method
 from d2sr.core.normalizer import Normalizer
-from d2sr.learner import checkpoint, startup
+from d2sr.learner import resume_state, startup
 from d2sr.learner.progress import Progress
 from d2sr.learner.startup import RefusalError, check_checkpoint
 from d2sr.learner.td3 import TD3, TD3Params
@@ -72,7 +72,7 @@ def test_a_checkpoint_from_before_the_ledger_resumes_with_its_warmup_debt(tmp_pa
         "obs_norm": Normalizer(spec.obs_dim).state_dict(),
         "goal_norm": Normalizer(spec.goal_dim).state_dict(),
         "progress": dict(TODAYS_PROGRESS),
-        "rng": checkpoint.rng_state("cpu"),
+        "rng": resume_state.rng_state("cpu"),
     }
     progress, ledger, *_ = startup.build(cfg, spec, method("d2sr"), ReplayStats(), state)
     assert ledger == WarmupLedger(updates=700, owed=300, grant=1, lost=2)

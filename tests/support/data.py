@@ -208,8 +208,8 @@ def fake_run(run_dir: Path, env_id: str = "FetchReach-v4", obs_noise: float = 0.
     succeed); otherwise a random paper-sized (3 x 256) actor."""
     import torch
 
+    from d2sr.core import checkpoint
     from d2sr.core.networks import Actor
-    from d2sr.learner import checkpoint
 
     spec = ENVS[env_id]
     run_dir.mkdir(parents=True, exist_ok=True)

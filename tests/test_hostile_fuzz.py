@@ -30,7 +30,7 @@ from d2sr.core.methods import DENSE, SPARSE
 from d2sr.core.networks import Actor, actor_to_proto
 from d2sr.learner.control import MAX_CONTROL_BYTES, Control
 from d2sr.learner.feeder import decode_batch
-from d2sr.replay.core import MAX_REQUEST_BYTES, ReplayCore, RequestError
+from d2sr.replay.state_machine import MAX_REQUEST_BYTES, ReplayCore, RequestError
 from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.learner_pb2 import ControlReply, ControlRequest, NormalizerState, PolicyWeights
 from d2sr.v1.replay_pb2 import SampleBatch, SampleRequest, SetPhase

@@ -26,7 +26,7 @@ from d2sr.core.target_clip import TargetClip
 from d2sr.learner.feeder import decode_batch
 from d2sr.learner.learner import train_step
 from d2sr.learner.td3 import TD3, TD3Params
-from d2sr.replay.core import ReplayCore
+from d2sr.replay.state_machine import ReplayCore
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "own-task"
 CONSTANT = """

@@ -25,11 +25,11 @@ from d2sr.core.envs import env_spec
 from d2sr.core.episode_log import EpisodeLog, LoadResult, free_path, read_episodes
 from d2sr.core.keys import Keys
 from d2sr.core.methods import DENSE, SPARSE
-from d2sr.replay.core import ReplayCore, RequestError
 from d2sr.replay.ledger import OVERFLOW_ID, ActorLedger, ActorSequence
 from d2sr.replay.quality import episode_quality
 from d2sr.replay.rate_limiter import SampleToInsertRatio, default_error_buffer
 from d2sr.replay.sampler import HerSampler
+from d2sr.replay.state_machine import ReplayCore, RequestError
 from d2sr.replay.storage import EpisodeStorage, Shapes
 from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.replay_pb2 import SampleRequest, SetPhase

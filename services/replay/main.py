@@ -22,8 +22,8 @@ from d2sr.core.rewards import PluginReward, reward
 from d2sr.core.run_dir import CONFIG_FILE
 from d2sr.core.shutdown import stop_on_signals, stop_with_parent
 from d2sr.core.transport import Rivals, TransportError, open_session
-from d2sr.replay.core import ReplayCore
 from d2sr.replay.server import ReplayServer
+from d2sr.replay.state_machine import ReplayCore
 
 log = logging.getLogger("d2sr.replay")
 

@@ -24,7 +24,10 @@ def relabel_probability(her_k: int) -> float:
 
 
 @dataclass(frozen=True)
-class Batch:
+class HerBatch:
+    """A sampled batch of transitions, goals relabelled by HER and rewards computed on read, as
+    numpy arrays (`ReplayCore.sample` encodes it as a SampleBatch)."""
+
     observation: np.ndarray
     action: np.ndarray
     reward: np.ndarray
@@ -62,7 +65,7 @@ class HerSampler:
         self.reward_noise = reward_noise
         self.rng = np.random.default_rng(seed)
 
-    def sample(self, storage: EpisodeStorage, batch_size: int) -> Batch:
+    def sample(self, storage: EpisodeStorage, batch_size: int) -> HerBatch:
         if storage.episodes == 0:
             raise ValueError("cannot sample from an empty storage")
         rng = self.rng
@@ -79,7 +82,7 @@ class HerSampler:
         rewards = self.rewards(tr.next_observation, tr.next_achieved_goal, goal, tr.phase, storage.shapes)
         if self.reward_noise > 0:
             rewards += rng.uniform(-self.reward_noise, self.reward_noise, size=batch_size).astype(np.float32)
-        return Batch(
+        return HerBatch(
             observation=tr.observation,
             action=tr.action,
             reward=rewards,

@@ -30,7 +30,7 @@ import zenoh
 from d2sr.core.methods import phase_name
 from d2sr.core.plugins import PluginError
 from d2sr.core.transport import process_ident, reliable_publisher
-from d2sr.replay.core import ReplayCore, RequestError
+from d2sr.replay.state_machine import ReplayCore, RequestError
 
 log = logging.getLogger("d2sr.replay")
 

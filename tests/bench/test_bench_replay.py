@@ -24,8 +24,8 @@ from d2sr.core.config import ReplayConfig
 from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.transport import query_one
-from d2sr.replay.core import ReplayCore
 from d2sr.replay.sampler import HerSampler
+from d2sr.replay.state_machine import ReplayCore
 from d2sr.replay.storage import EpisodeStorage
 from d2sr.v1.replay_pb2 import SampleRequest
 

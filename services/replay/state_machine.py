@@ -45,7 +45,10 @@ class RequestError(ValueError):
 
 
 @dataclass(frozen=True)
-class EpisodeArrays:
+class DecodedEpisode:
+    """A wire episode's arrays, decoded and checked against the run's shapes (`decode_episode`):
+    what the replay stores."""
+
     observation: np.ndarray
     achieved_goal: np.ndarray
     desired_goal: np.ndarray
@@ -53,7 +56,7 @@ class EpisodeArrays:
     success: np.ndarray
 
 
-def decode_episode(episode: Episode, shapes: Shapes) -> EpisodeArrays:
+def decode_episode(episode: Episode, shapes: Shapes) -> DecodedEpisode:
     """The arrays of `episode`, checked against the run's shapes; CodecError otherwise."""
     t = shapes.steps
     f32 = np.float32
@@ -64,7 +67,7 @@ def decode_episode(episode: Episode, shapes: Shapes) -> EpisodeArrays:
     success = decode(episode.is_success, "is_success", dtype=f32, shape=(t,), finite=True)
     if not np.isin(success, (0.0, 1.0)).all():
         raise CodecError("is_success", "values other than 0 and 1", "bad_value")
-    return EpisodeArrays(obs, ag, goal, action, success.astype(np.uint8))
+    return DecodedEpisode(obs, ag, goal, action, success.astype(np.uint8))
 
 
 class ReplayCore:

@@ -32,11 +32,11 @@ train:
   torch_threads: 1
   branch_from: null
   runs_dir: /work/main/docs/results/pick-200
-  hub: tcp/127.0.0.1:45243
+  hub: tcp/127.0.0.1:45075
   track: null
   overrides: []
 replay:
-  start: 1
+  start: 2
   seed_stream: 0
   updates_per_episode: 40.0
   method: sparse
@@ -44,7 +44,7 @@ replay:
   zenoh_config: null
   mode: null
   connect:
-  - tcp/127.0.0.1:45243
+  - tcp/127.0.0.1:45075
   listen: []
   multicast: true
   run: sparse-s0
@@ -61,6 +61,7 @@ replay:
   max_payload_bytes: 16777216
   record: /work/main/docs/results/pick-200/sparse-s0/episodes.mcap
   load:
+  - /work/main/docs/results/pick-200/sparse-s0/episodes-1.mcap
   - /work/main/docs/results/pick-200/sparse-s0/episodes.mcap
   id: '0'
   seed: 0
@@ -84,7 +85,7 @@ learner:
   zenoh_config: null
   mode: null
   connect:
-  - tcp/127.0.0.1:45243
+  - tcp/127.0.0.1:45075
   listen: []
   multicast: true
   run: sparse-s0
@@ -118,12 +119,12 @@ learner:
   resume: true
   branch_from: null
 actor:
-  start: 1
+  start: 2
   seed_stream: 0
   zenoh_config: null
   mode: null
   connect:
-  - tcp/127.0.0.1:45243
+  - tcp/127.0.0.1:45075
   listen: []
   multicast: true
   run: sparse-s0
@@ -162,6 +163,26 @@ provenance:
   resumed: true
   branch_from: null
   started: 2026-12-22T06:34:29+0000
+  d2sr: 0.1.0
+  git_commit: 73cbf5fd94a5e65a1704e0c80ad46f9034eda615
+  git_dirty: false
+  python: 3.11.7
+  packages:
+    torch: 2.13.0+cpu
+    mujoco: 3.11.0
+    gymnasium-robotics: 1.4.2
+    gymnasium: 1.4.0
+    eclipse-zenoh: 1.10.2
+    numpy: 2.4.6
+  host: vm
+  cpu: AMD EPYC
+  cores: 2
+  device: cpu
+  gpu: null
+- start: 2
+  resumed: true
+  branch_from: null
+  started: 2026-12-22T08:52:28+0000
   d2sr: 0.1.0
   git_commit: 73cbf5fd94a5e65a1704e0c80ad46f9034eda615
   git_dirty: false

@@ -26,7 +26,7 @@ from d2sr.core.envs import EnvSpec, env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.methods import SPARSE, Method, method, phase_name
 from d2sr.core.normalizer import Normalizer
-from d2sr.core.transport import Rivals
+from d2sr.core.transport import DuplicateServiceWatch
 from d2sr.learner import resume_state
 from d2sr.learner.progress import Progress
 from d2sr.learner.replay_client import ReplayClient
@@ -77,20 +77,20 @@ def start(cfg: LearnerConfig, session: zenoh.Session, replay: ReplayClient, stop
             cfg.switch.reset_warmup_updates,
             cfg.rewards.method,
         )
-    rivals = Rivals(session, Keys(cfg.run), "learner")
+    duplicate_watch = DuplicateServiceWatch(session, Keys(cfg.run), "learner")
     try:
         state, branch = initial_state(cfg)
         stats = replay.wait_for_stats(stop)
         if stats is None:
             return None
         # Before anything that touches the replay or the run directory: one learner a run.
-        if others := rivals.wait(stop=stop):
-            raise RefusalError(rivals.refusal(cfg.run, others))
+        if others := duplicate_watch.wait(stop=stop):
+            raise RefusalError(duplicate_watch.refusal(cfg.run, others))
         check_replay(cfg, stats)
         progress, warmup, td3, obs_norm, goal_norm = build(cfg, env_spec(cfg.env), run_method, stats, state)
         min_epoch = agree_on_phase(cfg, stats, progress, run_method, replay.set_phase)
     finally:
-        rivals.close()
+        duplicate_watch.close()
     begun = Start(started, state, branch, stats, progress, warmup, td3, obs_norm, goal_norm, min_epoch)
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -21,7 +21,7 @@ from d2sr.core.plugins import probe_reward
 from d2sr.core.rewards import PluginReward, reward
 from d2sr.core.run_dir import CONFIG_FILE
 from d2sr.core.shutdown import stop_on_signals, stop_with_parent
-from d2sr.core.transport import Rivals, TransportError, open_session
+from d2sr.core.transport import DuplicateServiceWatch, TransportError, open_session
 from d2sr.replay.server import ReplayServer
 from d2sr.replay.state_machine import ReplayCore
 
@@ -51,13 +51,13 @@ def main(cfg: ReplayConfig, stop: threading.Event | None = None) -> int:
     try:
         # One replay a run: a second would take the episodes and answer the learner too. Checked
         # before the record file is made, so a refused replay leaves the run directory as it was.
-        rivals = Rivals(session, Keys(cfg.run), "replay")
+        duplicate_watch = DuplicateServiceWatch(session, Keys(cfg.run), "replay")
         try:
-            others = rivals.wait(stop=stop)
+            others = duplicate_watch.wait(stop=stop)
         finally:
-            rivals.close()
+            duplicate_watch.close()
         if others:
-            log.error("replay: refusing to start: %s", rivals.refusal(cfg.run, others))
+            log.error("replay: refusing to start: %s", duplicate_watch.refusal(cfg.run, others))
             return EXIT_REFUSED
         if stop.is_set():
             return 0

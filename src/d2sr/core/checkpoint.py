@@ -42,7 +42,7 @@ def save(path: Path, state: dict[str, Any]) -> None:
 def remove_leftovers(run_dir: Path) -> list[Path]:
     """Delete the temporary files of checkpoint writes that another process began and never
     renamed (it was killed mid-`save`), each up to a checkpoint's size. Only for the run's one
-    learner, once it knows it is that (`Rivals`). Returns them."""
+    learner, once it knows it is that (`DuplicateServiceWatch`). Returns them."""
     return atomic_file.remove_leftovers(path_in(run_dir))
 
 

@@ -165,7 +165,7 @@ def subscribe(session: zenoh.Session, key: str, callback: Callable[[zenoh.Sample
     return session.declare_subscriber(key, guarded)
 
 
-RIVAL_SETTLE_S = 2.0
+DUPLICATE_SETTLE_S = 2.0
 """How long a starting learner or replay watches for another one of its run before it goes on:
 peers meet one by one (gossip), so a token already on the bus may take a moment to show."""
 
@@ -177,7 +177,7 @@ def process_ident(base: str | None = None) -> str:
     return f"{base + '-' if base else ''}{host}-pid{os.getpid()}"
 
 
-class Rivals:
+class DuplicateServiceWatch:
     """The other live services of one role on a run, watched from before this one declares its
     own token (a liveliness subscriber with history, so tokens already there count).
 
@@ -205,7 +205,7 @@ class Rivals:
             else:
                 self._seen.discard(parsed[1])
 
-    def wait(self, settle_s: float = RIVAL_SETTLE_S, stop: threading.Event | None = None) -> list[str]:
+    def wait(self, settle_s: float = DUPLICATE_SETTLE_S, stop: threading.Event | None = None) -> list[str]:
         """Ids of the others alive once `settle_s` has passed since the watch began (a token
         that goes within it, e.g. a replay just killed before its restart, does not count)."""
         remaining = settle_s - (time.monotonic() - self._since)

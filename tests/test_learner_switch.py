@@ -231,7 +231,7 @@ def fired_by_schedule(
         elif due is not None:
             reset_networks(progress, StandInNetworks())  # type: ignore[arg-type]
             progress.record(f"reset {progress.resets}: {due.reason}")
-        if trigger := progress.take_fired():
+        if trigger := progress.take_trigger():
             fired.append((progress.epoch, trigger, progress.resets, progress.segment_start))
     return fired
 

@@ -242,7 +242,7 @@ class Learner:
             phase=phase_name(phase),
             switched=int(switched),
             resets=resets,
-            trigger=p.take_fired(),  # what fired at this epoch's end, or since the last one
+            trigger=p.take_trigger(),  # what fired at this epoch's end, or since the last one
             wall_time_s=self.wall_time_s(),
             test_s=test_s,
             weights_version=p.weights_version,

@@ -14,6 +14,10 @@ from d2sr.v1.replay_pb2 import PhaseQuality
 
 log = logging.getLogger(__name__)
 
+FILE_KEYS = {"pending_trigger": "fired"}
+"""The checkpoint's `progress` key of each field stored under another name: the file's layout is
+`d2sr.core.checkpoint.FORMAT`'s, whatever the fields are called."""
+
 REBASE_EPISODES = 8
 """Batches of queries in flight may arrive slightly out of order, so their inserted-episode
 totals can step back a little; a drop larger than this means the replay restarted."""
@@ -73,7 +77,7 @@ class Progress:
     """Mean final distance of every epoch."""
     segment_start: int = 0
     """Epochs finished when the current segment began (the start, the switch or the last reset)."""
-    fired: str = ""
+    pending_trigger: str = ""
     """What switched or reset since the last epoch's row, for the next row's `trigger` column
     (checkpointed: a switch between two epoch ends, an operator's or a branch's, is not lost)."""
     moved_at_epoch: int = -1
@@ -151,18 +155,20 @@ class Progress:
 
     def record(self, what: str) -> None:
         """Note a switch or reset for the next epoch's `trigger` column."""
-        self.fired = f"{self.fired}; {what}" if self.fired else what
+        self.pending_trigger = f"{self.pending_trigger}; {what}" if self.pending_trigger else what
 
-    def take_fired(self) -> str:
+    def take_trigger(self) -> str:
         """The `trigger` column of the epoch now ending: what switched or reset since the last row."""
-        fired, self.fired = self.fired, ""
-        return fired
+        trigger, self.pending_trigger = self.pending_trigger, ""
+        return trigger
 
     def state_dict(self) -> dict[str, Any]:
-        return {k: v for k, v in asdict(self).items() if not k.startswith("_") and k != "quality"}
+        return {FILE_KEYS.get(k, k): v for k, v in asdict(self).items() if not k.startswith("_") and k != "quality"}
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> Progress:
         """The counters of a checkpoint's `progress`; the warm-up keys that older checkpoints kept
-        there are the ledger's (`WarmupLedger.from_checkpoint` reads them)."""
-        return cls(**{k: v for k, v in state.items() if k not in PROGRESS_KEYS})
+        there are the ledger's (`WarmupLedger.from_checkpoint` reads them); `FILE_KEYS` name the
+        fields the file stores under another key."""
+        fields = {file_key: name for name, file_key in FILE_KEYS.items()}
+        return cls(**{fields.get(k, k): v for k, v in state.items() if k not in PROGRESS_KEYS})

@@ -29,7 +29,7 @@ from d2sr.core.run_dir import CHECKPOINT_FILE, locate_policy
 from d2sr.core.shipped_policy import ShippedPolicy, ShippedPolicyError, read_policy
 from d2sr.evaluation.config import EvaluateConfig, EvaluateError
 from d2sr.evaluation.episodes import evaluate_policy
-from d2sr.evaluation.policies import Loaded, worker_policy
+from d2sr.evaluation.policies import LoadedPolicy, worker_policy
 from d2sr.evaluation.rendering import make_env
 from d2sr.export.formats import EXPORTED
 
@@ -158,7 +158,7 @@ def evaluate(policy: TrainedPolicy, env_id: str | None = None, episodes: int = 1
         raise PolicyError(f"episodes must be > 0 and seed >= 0, got {episodes} and {seed}")
     cfg = EvaluateConfig(run_dir=policy.run_dir, episodes=episodes, seed=seed, env=policy.env_id)  # type: ignore[arg-type]
     source = "checkpoint" if policy.path.name == CHECKPOINT_FILE else "shipped"
-    loaded = Loaded(
+    loaded = LoadedPolicy(
         ENVS[policy.env_id], source, policy.shipped.obs_noise, policy._policy, policy.shipped, run_dir=policy.run_dir
     )
     env = make_env(loaded.spec, video=False)

@@ -17,7 +17,7 @@ from d2sr.core import tracking
 from d2sr.core.rollout import collect_episode
 from d2sr.core.run_dir import CONFIG_FILE, EVALUATION_FILE, POLICY_FILE
 from d2sr.evaluation.config import BASELINES, EvaluateConfig
-from d2sr.evaluation.policies import Loaded, actor_of
+from d2sr.evaluation.policies import LoadedPolicy, actor_of
 from d2sr.evaluation.rendering import FrameRecorder, write_video
 
 log = logging.getLogger("d2sr.evaluate")
@@ -55,7 +55,7 @@ def episode_seeds(seed: int, n: int) -> list[int]:
     return list(seeds)
 
 
-def evaluate_policy(cfg: EvaluateConfig, loaded: Loaded, env: gym.Env) -> dict[str, Any]:
+def evaluate_policy(cfg: EvaluateConfig, loaded: LoadedPolicy, env: gym.Env) -> dict[str, Any]:
     """Run the episodes; the result as the JSON object written to evaluation.json."""
     video_episodes = min(cfg.video_episodes, cfg.episodes) if cfg.video is not None else 0
     successes, distances = 0, []
@@ -118,7 +118,7 @@ def summary(result: dict[str, Any]) -> str:
     )
 
 
-def write_results(cfg: EvaluateConfig, loaded: Loaded, result: dict[str, Any]) -> list[str]:
+def write_results(cfg: EvaluateConfig, loaded: LoadedPolicy, result: dict[str, Any]) -> list[str]:
     """The evaluation's files: its JSON (where `cfg.result_path` says; a run trained with --track
     gets it too), with --ship the policy just evaluated as RUN_DIR/policy.pt, and the video
     `evaluate_policy` wrote; the paths written, in that order."""

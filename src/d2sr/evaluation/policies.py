@@ -25,8 +25,9 @@ ACTION_STREAM = 0x72616E64
 
 
 @dataclass(frozen=True)
-class Loaded:
-    """What evaluation needs: the env and who acts in it."""
+class LoadedPolicy:
+    """A policy loaded for evaluation (a run's, an exported file's or a baseline) with its env:
+    what evaluation needs, the env and who acts in it."""
 
     spec: EnvSpec
     source: str
@@ -62,13 +63,13 @@ class Loaded:
         return self.shipped.env_steps if self.shipped is not None else None
 
 
-def load_run(cfg: EvaluateConfig) -> Loaded:
+def load_run(cfg: EvaluateConfig) -> LoadedPolicy:
     """Who acts: the run's policy (checkpoint.pt or policy.pt) as a worker would hold it, or a
     baseline; EvaluateError naming the problem."""
     source = cfg.source
     if source in BASELINES:
         assert cfg.env is not None  # validate() made sure
-        return Loaded(ENVS[cfg.env], source, obs_noise=0.0)
+        return LoadedPolicy(ENVS[cfg.env], source, obs_noise=0.0)
     assert cfg.run_dir is not None
     if source == "exported":
         from d2sr.export.formats import runner
@@ -79,7 +80,9 @@ def load_run(cfg: EvaluateConfig) -> Loaded:
             raise EvaluateError(str(err)) from None
         if cfg.env is not None and meta["env_id"] != cfg.env:
             raise EvaluateError(f"{cfg.run_dir}: the exported policy is of {meta['env_id']}, not --env {cfg.env}")
-        return Loaded(ENVS[meta["env_id"]], source, float(meta.get("obs_noise", 0.0)), exported=act, exported_meta=meta)
+        return LoadedPolicy(
+            ENVS[meta["env_id"]], source, float(meta.get("obs_noise", 0.0)), exported=act, exported_meta=meta
+        )
     from d2sr.core.shipped_policy import ShippedPolicyError, read_policy  # torch: only to load
 
     try:
@@ -90,7 +93,7 @@ def load_run(cfg: EvaluateConfig) -> Loaded:
     if cfg.env is not None and shipped.env_id != cfg.env:
         raise EvaluateError(f"{file.path}: the {file.what} is of {shipped.env_id}, not --env {cfg.env}")
     policy = worker_policy(shipped, file.path, file.what, np.random.default_rng(cfg.seed))
-    return Loaded(ENVS[shipped.env_id], file.kind, shipped.obs_noise, policy, shipped, run_dir=file.run_dir)
+    return LoadedPolicy(ENVS[shipped.env_id], file.kind, shipped.obs_noise, policy, shipped, run_dir=file.run_dir)
 
 
 def worker_policy(shipped: ShippedPolicy, path: Path, what: str, rng: np.random.Generator) -> Policy:
@@ -124,7 +127,7 @@ def worker_policy(shipped: ShippedPolicy, path: Path, what: str, rng: np.random.
     return policy
 
 
-def actor_of(loaded: Loaded, episode_seed: int) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+def actor_of(loaded: LoadedPolicy, episode_seed: int) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """`act(observation, goal)` for one episode: the policy's deterministic action, zeros, or
     uniform random actions from a generator seeded by the episode's seed."""
     act_dim = loaded.spec.act_dim

@@ -80,10 +80,10 @@ import torch
 from d2sr.core import checkpoint, devices
 from d2sr.core.config import ConfigError, LearnerConfig, parse_command
 from d2sr.core.envs import ENVS, EnvSpec, env_spec
-from d2sr.core.logs import one_line
 from d2sr.core.methods import DENSE
 from d2sr.core.networks import actor_to_proto
 from d2sr.core.normalizer import Normalizer
+from d2sr.core.python_logging import one_line
 from d2sr.core.target_clip import TargetClip
 from d2sr.learner import resume_state
 from d2sr.learner.reporting import EpochStats

@@ -11,7 +11,7 @@ import threading
 
 from d2sr.actor.supervisor import Supervisor
 from d2sr.core.config import ActorConfig, parse_args
-from d2sr.core.logs import setup_logging
+from d2sr.core.python_logging import setup_logging
 from d2sr.core.shutdown import stop_on_signals, stop_with_parent
 from d2sr.core.transport import TransportError, zenoh_config
 

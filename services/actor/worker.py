@@ -27,8 +27,8 @@ from d2sr.core import codec
 from d2sr.core.config import ActorConfig
 from d2sr.core.envs import env_spec, make_env
 from d2sr.core.keys import Keys
-from d2sr.core.logs import RateLimitedLog, setup_logging
 from d2sr.core.plugins import load_env_spec
+from d2sr.core.python_logging import RateLimitedLogger, setup_logging
 from d2sr.core.rollout import EpisodeArrays, collect_episode
 from d2sr.core.seeding import Purpose, stream
 from d2sr.core.shutdown import stop_on_signals, stop_with_parent
@@ -108,7 +108,7 @@ class Rejections:
 
     def __init__(self, logger: logging.Logger) -> None:
         self._lock = threading.Lock()
-        self._log = RateLimitedLog(logger)
+        self._log = RateLimitedLogger(logger)
         self.counts: Counter[str] = Counter()
 
     def snapshot(self) -> dict[str, int]:

@@ -17,8 +17,8 @@ import zenoh
 from d2sr.core import codec
 from d2sr.core import run_dir as run_files
 from d2sr.core.config import LearnerConfig
-from d2sr.core.logs import RateLimitedLog
 from d2sr.core.methods import method
+from d2sr.core.python_logging import RateLimitedLogger
 from d2sr.learner.progress import Progress
 from d2sr.learner.switch import SwitchResult, refusal
 from d2sr.v1.learner_pb2 import ControlReply, ControlRequest
@@ -38,7 +38,7 @@ class Control:
         self.rejected = 0
         """Requests refused unread (unparsable or oversized)."""
         self._queue: queue.Queue[tuple[zenoh.Query, ControlRequest]] = queue.Queue()
-        self._rlog = RateLimitedLog(log)
+        self._rlog = RateLimitedLogger(log)
 
     def on_query(self, query: zenoh.Query) -> None:
         """Zenoh thread: parse and queue; the training thread answers."""

@@ -15,7 +15,7 @@ import zenoh
 
 from d2sr.core import codec
 from d2sr.core.keys import Keys
-from d2sr.core.logs import RateLimitedLog
+from d2sr.core.python_logging import RateLimitedLogger
 from d2sr.core.transport import reliable_publisher, subscribe
 from d2sr.v1.learner_pb2 import EvalRequest, EvalResult
 
@@ -59,7 +59,7 @@ class Evaluator:
         self._timeout_s = timeout_s
         self._results: queue.Queue[EvalResult] = queue.Queue()
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._rlog = RateLimitedLog(log)
+        self._rlog = RateLimitedLogger(log)
         self.rejected = 0
         self._subscriber = subscribe(session, keys.eval, self._on_result)
 

@@ -23,8 +23,8 @@ import zenoh
 
 from d2sr.core import codec
 from d2sr.core.envs import EnvSpec
-from d2sr.core.logs import RateLimitedLog
 from d2sr.core.methods import DENSE, SPARSE
+from d2sr.core.python_logging import RateLimitedLogger
 from d2sr.v1.replay_pb2 import PhaseQuality, SampleBatch, SampleRequest
 
 log = logging.getLogger(__name__)
@@ -119,7 +119,7 @@ class Feeder:
         self._stop = threading.Event()
         self._cancel = zenoh.CancellationToken()
         self._thread = threading.Thread(target=self._issue_loop, name="feeder", daemon=True)
-        self._rlog = RateLimitedLog(log)
+        self._rlog = RateLimitedLogger(log)
         self.counts: Counter[str] = Counter()
         """received, dropped_stale, phase_mismatch, timeout, error_reply, bad_batch, no_batch."""
         self.wait_s = 0.0

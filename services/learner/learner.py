@@ -28,10 +28,10 @@ from d2sr.core import run_dir as run_files
 from d2sr.core.config import LearnerConfig, to_dict
 from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
-from d2sr.core.logs import RateLimitedLog
 from d2sr.core.methods import SPARSE, method, phase_name
 from d2sr.core.networks import actor_to_proto
 from d2sr.core.normalizer import Normalizer
+from d2sr.core.python_logging import RateLimitedLogger
 from d2sr.core.target_clip import TargetClip
 from d2sr.core.transport import LatestValue, TransportError, process_ident
 from d2sr.learner import resume_state, startup
@@ -126,7 +126,7 @@ class Learner:
         # The token last: whoever sees the learner alive (`d2sr switch`, `d2sr status`) finds its
         # control queryable declared before it.
         self.token = session.liveliness().declare_token(keys.alive("learner", process_ident()))
-        self._rlog = RateLimitedLog(log)
+        self._rlog = RateLimitedLogger(log)
         self._session_start = begun.started
         self._last_reassert = -math.inf
 

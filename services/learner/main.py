@@ -10,7 +10,7 @@ import threading
 
 from d2sr.core import devices
 from d2sr.core.config import LearnerConfig, parse_args
-from d2sr.core.logs import setup_logging
+from d2sr.core.python_logging import setup_logging
 from d2sr.core.shutdown import stop_on_signals, stop_with_parent
 from d2sr.core.transport import TransportError, open_session
 

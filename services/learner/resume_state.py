@@ -15,7 +15,7 @@ import torch
 
 from d2sr.core import atomic_file, devices
 from d2sr.core.checkpoint import CheckpointError
-from d2sr.core.logs import one_line
+from d2sr.core.python_logging import one_line
 
 CUDA_RNG = "cuda_device"
 """Key of the learner's own CUDA generator in `rng_state`: {"index", "name", "state"}."""

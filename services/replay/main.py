@@ -15,9 +15,9 @@ from d2sr.core.config import ReplayConfig, parse_args, to_dict
 from d2sr.core.envs import make_env
 from d2sr.core.episode_log import CONFIG_METADATA, PLUGINS_METADATA, PROVENANCE_METADATA, EpisodeLog
 from d2sr.core.keys import Keys
-from d2sr.core.logs import setup_logging
 from d2sr.core.methods import phase_name
 from d2sr.core.plugins import probe_reward
+from d2sr.core.python_logging import setup_logging
 from d2sr.core.rewards import PluginReward, reward
 from d2sr.core.run_dir import CONFIG_FILE
 from d2sr.core.shutdown import stop_on_signals, stop_with_parent

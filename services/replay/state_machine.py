@@ -18,8 +18,8 @@ from d2sr.core.config import MAX_WARMUP_UPDATES, ReplayConfig
 from d2sr.core.envs import ENVS, EnvSpec, UnknownEnvError, env_spec
 from d2sr.core.episode_log import EpisodeLog, LoadResult, read_episodes
 from d2sr.core.keys import Keys
-from d2sr.core.logs import RateLimitedLog
 from d2sr.core.methods import DENSE, SPARSE, method, phase_name
+from d2sr.core.python_logging import RateLimitedLogger
 from d2sr.core.seeding import Purpose, stream
 from d2sr.replay.ledger import ActorLedger
 from d2sr.replay.quality import QualityCounts, episode_quality
@@ -113,7 +113,7 @@ class ReplayCore:
         --load restores as if sampled)."""
         self.sampled_transitions = 0
         self.started = time.monotonic()
-        self.bad_input = RateLimitedLog(log)
+        self.bad_input = RateLimitedLogger(log)
         self.record: EpisodeLog | None = None
 
     # -- episodes ------------------------------------------------------------------------

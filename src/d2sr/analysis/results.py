@@ -13,7 +13,7 @@ from typing import Any
 from d2sr.analysis.labels import display_name, group_order, run_label, run_seed
 from d2sr.core import provenance
 from d2sr.core import run_dir as run_files
-from d2sr.core.logs import one_line
+from d2sr.core.python_logging import one_line
 from d2sr.core.run_dir import CONFIG_FILE, EVALUATION_FILE, METRICS_FILE, Curve, read_config, read_run_curve
 
 log = logging.getLogger("d2sr.report")

@@ -8,7 +8,7 @@ import sys
 from typing import NoReturn
 
 from d2sr.core.config import parse_command
-from d2sr.core.logs import setup_logging
+from d2sr.core.python_logging import setup_logging
 from d2sr.evaluation.config import EvaluateConfig, EvaluateError
 from d2sr.evaluation.episodes import evaluate_policy, summary, write_results
 from d2sr.evaluation.policies import load_run

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 
 from d2sr.core.config import parse_args
-from d2sr.core.logs import setup_logging
+from d2sr.core.python_logging import setup_logging
 from d2sr.experiments.config import ExperimentConfig
 from d2sr.experiments.launch import run_experiment
 

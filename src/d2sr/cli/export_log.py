@@ -48,7 +48,7 @@ class ExportLogConfig:
     """The dense reward, of --reward dense and of episodes stored dense (default: the log's d2sr.config, else r3)."""
 
     def validate(self) -> None:
-        from d2sr.cli.logs import check_mcap_files
+        from d2sr.cli.episode_logs import check_mcap_files
 
         check_mcap_files(self.logs)
         if self.foxglove is None and self.minari is None:

@@ -14,7 +14,7 @@ from d2sr.analysis.plots import Reference, XAxis
 from d2sr.analysis.report import REPORT_FILE, report
 from d2sr.analysis.results import Selection, run_dirs
 from d2sr.core.config import ConfigError, parse_command
-from d2sr.core.logs import setup_logging
+from d2sr.core.python_logging import setup_logging
 from d2sr.core.run_dir import CONFIG_FILE
 
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import zenoh
 
 from d2sr.core.config import ConfigError, LogLevel, TransportSettings, parse_command
-from d2sr.core.logs import setup_logging
+from d2sr.core.python_logging import setup_logging
 from d2sr.router import run_router
 
 

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from d2sr.core.config import parse_args
-from d2sr.core.logs import setup_logging
+from d2sr.core.python_logging import setup_logging
 from d2sr.core.run_dir import CONFIG_FILE
 from d2sr.training.config import TrainConfig
 from d2sr.training.local import train

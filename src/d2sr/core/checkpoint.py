@@ -15,7 +15,7 @@ from typing import Any
 import torch
 
 from d2sr.core import atomic_file
-from d2sr.core.logs import one_line
+from d2sr.core.python_logging import one_line
 from d2sr.core.run_dir import CHECKPOINT_FILE
 
 FORMAT = 1

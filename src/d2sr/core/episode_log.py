@@ -27,7 +27,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
-from d2sr.core.logs import one_line
+from d2sr.core.python_logging import one_line
 from d2sr.v1.episode_pb2 import Episode
 
 log = logging.getLogger(__name__)

@@ -29,7 +29,7 @@ import gymnasium as gym
 import numpy as np
 
 from d2sr.core.envs import ENVS, EnvSpec
-from d2sr.core.logs import one_line
+from d2sr.core.python_logging import one_line
 
 REWARD_GROUP = "d2sr.rewards"
 ENV_GROUP = "d2sr.envs"

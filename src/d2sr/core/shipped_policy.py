@@ -25,9 +25,9 @@ from torch import nn
 
 from d2sr.core import atomic_file, checkpoint
 from d2sr.core.envs import ENVS
-from d2sr.core.logs import one_line
 from d2sr.core.networks import Actor, expected_shapes
 from d2sr.core.normalizer import Normalizer
+from d2sr.core.python_logging import one_line
 from d2sr.core.run_dir import CONFIG_FILE, POLICY_FILE, PolicyFile
 
 KIND = "d2sr-policy"

@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from d2sr.core.envs import ENVS, EnvSpec
-from d2sr.core.logs import one_line
+from d2sr.core.python_logging import one_line
 from d2sr.evaluation.config import BASELINES, EvaluateConfig, EvaluateError
 
 if TYPE_CHECKING:

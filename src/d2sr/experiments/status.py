@@ -57,7 +57,7 @@ EPOCHS_MEASURED = 5
 
 _BAR = re.compile(r"^\S+:\s+\d+%\|[^|]*\|[^\[\]]*\[[^\]]*\]")  # a tqdm bar's refresh; a log line may follow it
 _ENDED = ("stopped; ", "done: ")  # what `d2sr train` prints last when a start ends cleanly
-# d2sr.core.logs' format: "%H:%M:%S LEVEL [service] logger: message"
+# d2sr.core.python_logging' format: "%H:%M:%S LEVEL [service] logger: message"
 _LOG_ERROR = re.compile(r"^\S+ (?:ERROR|CRITICAL) (?:\S+ )?[\w.]+: ")
 _COMMAND_ERROR = ("d2sr train: ", "d2sr: error")  # `d2sr train`'s own messages are all errors
 _TRACEBACK = "Traceback (most recent call last):"

@@ -17,7 +17,7 @@ import numpy as np
 
 from d2sr.core import atomic_file
 from d2sr.core.envs import ENVS
-from d2sr.core.logs import one_line
+from d2sr.core.python_logging import one_line
 from d2sr.core.version import __version__
 
 if TYPE_CHECKING:

@@ -1,4 +1,5 @@
-"""Logging set-up and a rate-limited logger for floods of bad input."""
+"""Python's logging: its set-up, a rate-limited logger for floods of bad input, and `one_line`
+for an error quoted in a message. The replay's episode logs are `d2sr.core.episode_log`'s."""
 
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ def one_line(err: BaseException, limit: int = 300) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-class RateLimitedLog:
+class RateLimitedLogger:
     """Logs the first occurrence of each reason at once, then at most one summary per
     `interval_s`, so a flood of garbage cannot flood the log."""
 

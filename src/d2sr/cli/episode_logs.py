@@ -12,7 +12,7 @@ import tyro
 from mcap.writer import MCAP0_MAGIC
 
 from d2sr.core.config import ConfigError, ServiceConfig, parse_args, parse_command
-from d2sr.core.logs import setup_logging
+from d2sr.core.python_logging import setup_logging
 from d2sr.episode_logs.republish import republish
 from d2sr.episode_logs.summary import summarise
 

@@ -36,9 +36,8 @@ BACKSTOPPED_TRIGGERS: tuple[str, ...] = ("plateau", "samples")
 """The triggers that wait for `min_switch_epoch` and that `switch_epoch` backs up."""
 
 DEFAULT_SWITCH_SAMPLES = 300
-"""Episodes that moved the object: push-120's dense prefixes had stored 308, 314, 340 and 249
-(seeds 1-4) by the end of their 40 epochs, where that protocol switches (docs/design.md, "The
-samples trigger's default")."""
+"""The samples trigger's N by default (`--switch-samples`): 300 episodes that moved the object.
+Why 300: docs/design.md, "The samples trigger's default"."""
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ from d2sr.core.config import (
     ConfigError,
     LearnerConfig,
     MethodSettings,
+    RateSettings,
     ReplayConfig,
     ServiceConfig,
     StreamSettings,
@@ -27,6 +28,7 @@ from d2sr.core.config import (
     settings,
     to_dict,
 )
+from d2sr.experiments.config import ExperimentConfig, PlannedRewards, PlannedSwitch
 from d2sr.training.config import TrainConfig, service_configs
 
 REPO = Path(__file__).resolve().parent.parent
@@ -75,6 +77,51 @@ def test_d2sr_train_hands_its_flat_groups_on_whole(tmp_path: Path) -> None:
         service_configs(dataclasses.replace(train, overrides=("replay.method=dense",)), resuming=False)
     with pytest.raises(ConfigError, match=r"--set actor.start: d2sr train gives it; it comes from the run"):
         service_configs(dataclasses.replace(train, overrides=("actor.start=1",)), resuming=False)
+
+
+def _help(cls: type[ServiceConfig], *argv: str) -> str:
+    """`--help` of `cls`'s command as one line of words (tyro's boxes and wrapping gone)."""
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text), pytest.raises(SystemExit):
+        parse_args(cls, [*argv, "--help"], prog="d2sr")
+    return " ".join(text.getvalue().replace("│", " ").split())
+
+
+def test_train_and_experiment_hold_their_groups_nested_with_flat_flags(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    argv = ["--epochs", "6", "--switch-epoch", "3", "--updates-per-episode", "8", "--runs-dir", str(tmp_path)]
+    train = parse_args(TrainConfig, [*argv, "--method", "d2s", "--resets", "2"], prog="t")
+    assert train.switch == SwitchSettings(epochs=6, switch_epoch=3, resets=2)
+    assert train.rate == RateSettings(updates_per_episode=8.0) and train.rewards == MethodSettings(method="d2s")
+    assert settings(TrainConfig)["dense_reward"].group == "rewards" and settings(TrainConfig)["seed"].group is None
+    assert TrainConfig.flat(resets=3, seed=1).switch.resets == 3
+    flat = to_dict(train)  # a run's config.yaml
+    assert (flat["epochs"], flat["resets"], flat["updates_per_episode"], flat["method"]) == (6, 2, 8.0, "d2s")
+    assert not {"switch", "rate", "rewards"} & flat.keys()
+    with pytest.raises(SystemExit):
+        parse_args(TrainConfig, ["--switch.epochs", "4"], prog="t")
+
+    experiment = parse_args(ExperimentConfig, ["baselines", *argv, "--dry-run"], prog="t")
+    assert isinstance(experiment.switch, PlannedSwitch) and isinstance(experiment.rewards, PlannedRewards)
+    assert (experiment.switch.epochs, experiment.switch.switch_epoch, experiment.rate.updates_per_episode) == (6, 3, 8)
+    assert group_of(experiment, SwitchSettings) == SwitchSettings(epochs=6, switch_epoch=3)  # a plain one for a service
+    with pytest.raises(SystemExit):
+        parse_args(ExperimentConfig, ["baselines", *argv, "--resets", "2"], prog="t")
+    assert "--resets 2: the experiment gives each run its resets from its plan" in capsys.readouterr().err
+
+    # The same flat flags; the experiment's four planned ones with help of its own.
+    train_help, experiment_help = _help(TrainConfig), _help(ExperimentConfig, "baselines")
+    for text in (train_help, experiment_help):
+        assert "--epochs INT Epochs to train" in text and "--updates-per-episode FLOAT Learner updates" in text
+        assert not [word for word in text.split() if word.startswith(("--switch.", "--rate.", "--rewards."))]
+    assert "--method {dense,sparse,d2s,d2s-recompute,d2s-reset,d2sr} Method of the paper's table" in train_help
+    assert "--resets INT Most network resets" in train_help and "--dense-reward STR Dense reward" in train_help
+    planned = "Refused: the plan gives each run its own (see --dry-run)."
+    for flag in ("--method {dense,sparse,d2s,d2s-recompute,d2s-reset,d2sr}", "--dense-reward STR", "--resets INT"):
+        assert f"{flag} {planned}" in experiment_help
+    assert f"--switch-trigger {{epoch,plateau,samples,command}} {planned}" in experiment_help
+    assert "--switch-epoch INT Epoch after which" in experiment_help  # the rest of the group is d2sr train's
 
 
 def test_a_flat_file_sets_nested_settings_and_writes_back_the_same(tmp_path: Path) -> None:

@@ -508,8 +508,9 @@ def test_a_named_plan_brings_its_protocol_and_options_override_it(
     from d2sr.experiments import planned_settings, resolved_settings
 
     cfg = parse_args(ExperimentConfig, [name, "--runs-dir", str(tmp_path)], prog="t")
-    assert (cfg.env, cfg.epochs, cfg.switch_epoch, cfg.seeds, cfg.profile) == (env, epochs, 40, seeds, "cpu")
-    assert cfg.evaluate_episodes == 100 and cfg.updates_per_episode == 40 and cfg.target_clip == "reward"
+    assert (cfg.env, cfg.seeds, cfg.profile) == (env, seeds, "cpu")
+    assert (cfg.switch.epochs, cfg.switch.switch_epoch) == (epochs, 40)
+    assert cfg.evaluate_episodes == 100 and cfg.rate.updates_per_episode == 40 and cfg.switch.target_clip == "reward"
     runs = plan(cfg)
     assert {r.epochs for r in runs} == {40, epochs} and len({r.seed for r in runs}) == seeds
     resolved = resolved_settings(cfg, runs[-1])
@@ -523,7 +524,7 @@ def test_a_named_plan_brings_its_protocol_and_options_override_it(
         [name, "--runs-dir", str(tmp_path), "--epochs", "60", "--profile", "paper", "--config", str(given)],
         prog="t",
     )
-    assert (mine.epochs, mine.profile, mine.seeds, mine.switch_epoch) == (60, "paper", 2, 40)
+    assert (mine.switch.epochs, mine.profile, mine.seeds, mine.switch.switch_epoch) == (60, "paper", 2, 40)
     assert resolved_settings(mine, plan(mine)[-1])["learner"]["eval_episodes"] == 5
     assert resolved_settings(mine, plan(mine)[-1])["learner"]["batch_size"] == 2048
     set_ = parse_args(

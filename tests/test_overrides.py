@@ -78,12 +78,12 @@ def test_precedence_file_then_overrides_then_flags(tmp_path: Path) -> None:
     settings.write_text("[train]\nepochs = 30\nswitch_epoch = 10\n[learner]\npolyak = 0.9\ngamma = 0.97\n")
     argv = ["--config", str(settings), "--set", "train.epochs=20", "learner.polyak=0.99", "replay.her_k=8"]
     cfg = parse_args(TrainConfig, [*argv, "--epochs", "12", "--runs-dir", str(tmp_path)], prog="t")
-    assert cfg.epochs == 12  # the flag over the override over the file
+    assert cfg.switch.epochs == 12  # the flag over the override over the file
     assert cfg.overrides == ("train.epochs=20", "learner.polyak=0.99", "replay.her_k=8")
     services = service_configs(cfg, resuming=False)
     assert (services.learner.polyak, services.learner.gamma, services.learner.switch.epochs) == (0.99, 0.97, 12)
     assert services.replay.her_k == 8 and services.learner.batch_size == 256
-    assert parse_args(TrainConfig, argv, prog="t").epochs == 20
+    assert parse_args(TrainConfig, argv, prog="t").switch.epochs == 20
 
 
 @pytest.mark.parametrize(
@@ -136,7 +136,8 @@ def test_dry_run_lists_the_grid_and_each_runs_point(tmp_path: Path) -> None:
     out = d2sr("experiment", "baselines", "--seeds", "1", "--runs-dir", str(tmp_path), "--dry-run",
                "--sweep", "learner.polyak=0.95,0.99", "--sweep", "replay.her_k=4,8")  # fmt: skip
     assert out.returncode == 0, out.stderr
-    lines = out.stdout.splitlines()
+    settings, *lines = out.stdout.splitlines()
+    assert settings.startswith("# baselines on FetchPush-v4")  # what the runs train with, then the grid
     assert lines[0] == "grid: learner.polyak=0.95,0.99 x replay.her_k=4,8: 4 points"
     assert len(lines) == 1 + 4 * 5
     assert lines[1].endswith("epochs=150 set=learner.polyak=0.95,replay.her_k=4")

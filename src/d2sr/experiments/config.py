@@ -5,14 +5,26 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import tyro
 
 from d2sr.core import devices
-from d2sr.core.config import ConfigError, DenseReward, LearnerConfig, MethodName, Profile, ServiceConfig
+from d2sr.core.config import (
+    ConfigError,
+    DenseReward,
+    Flat,
+    LearnerConfig,
+    MethodName,
+    MethodSettings,
+    Profile,
+    ServiceConfig,
+    SwitchSettings,
+    settings,
+    to_dict,
+)
 from d2sr.core.trigger import SwitchTrigger
 from d2sr.experiments.tables import EXPERIMENTS, ExperimentName
 from d2sr.training.config import TrainConfig, service_configs
@@ -23,7 +35,7 @@ PLANNED_PER_RUN = ("run", "method", "dense_reward", "noise", "switch_trigger", "
 """`d2sr train` settings the plan gives each run: refused as the experiment's own."""
 PLANNED = (*PLANNED_PER_RUN, "seed", "epochs", "switch_epoch")
 """Settings the plan is made from: not for --sweep (a prefix is as long as the switch epoch)."""
-_TRAIN_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+_TRAIN_DEFAULTS = to_dict(TrainConfig())
 _GIVEN_BY_THE_PLAN = "Refused: the plan gives each run its own (see --dry-run)."
 
 
@@ -39,6 +51,26 @@ def split_values(text: str) -> list[str]:
             current += char
     values.append(current.strip())
     return [v for v in values if v]
+
+
+# d2sr train's settings that the experiment gives its runs itself: still flags, so that one given
+# is refused by name (validate), and --help says so instead of offering them. tyro takes a help
+# of its own on a field of the class that declares it, so the groups holding four of them are
+# subclassed for it (their defaults d2sr train's).
+@dataclass
+class PlannedRewards(MethodSettings):
+    """The run's method and dense reward: each run's own, from the plan."""
+
+    method: Annotated[MethodName, tyro.conf.arg(help=_GIVEN_BY_THE_PLAN)] = MethodSettings.method
+    dense_reward: Annotated[DenseReward, tyro.conf.arg(help=_GIVEN_BY_THE_PLAN)] = MethodSettings.dense_reward
+
+
+@dataclass
+class PlannedSwitch(SwitchSettings):
+    """d2sr train's switch settings; the trigger and the resets are each run's own, from the plan."""
+
+    switch_trigger: Annotated[SwitchTrigger, tyro.conf.arg(help=_GIVEN_BY_THE_PLAN)] = SwitchSettings.switch_trigger
+    resets: Annotated[int, tyro.conf.arg(help=_GIVEN_BY_THE_PLAN)] = SwitchSettings.resets
 
 
 @dataclass
@@ -64,14 +96,12 @@ class ExperimentConfig(TrainConfig):
 
     experiment: tyro.conf.Positional[ExperimentName] = "baselines"
     """Which comparison."""
-    # d2sr train's settings that the experiment gives its runs itself: still flags, so that one
-    # given is refused by name (validate), and --help says so instead of offering them.
+    # d2sr train's settings that the experiment gives its runs itself (four more in PlannedRewards
+    # and PlannedSwitch): refused by name where given (validate), and --help says so.
     run: Annotated[str, tyro.conf.arg(help="Refused: each run is <variant>-s<seed> under --root.")] = "default"
-    method: Annotated[MethodName, tyro.conf.arg(help=_GIVEN_BY_THE_PLAN)] = "d2sr"
-    dense_reward: Annotated[DenseReward, tyro.conf.arg(help=_GIVEN_BY_THE_PLAN)] = "r3"
     noise: Annotated[float, tyro.conf.arg(help=_GIVEN_BY_THE_PLAN)] = 0.0
-    switch_trigger: Annotated[SwitchTrigger, tyro.conf.arg(help=_GIVEN_BY_THE_PLAN)] = "epoch"
-    resets: Annotated[int, tyro.conf.arg(help=_GIVEN_BY_THE_PLAN)] = 1
+    switch: Annotated[PlannedSwitch, Flat] = field(default_factory=PlannedSwitch)
+    rewards: Annotated[PlannedRewards, Flat] = field(default_factory=PlannedRewards)
     resume: Annotated[Path | None, tyro.conf.arg(help="Refused: run the same command again to resume.")] = None
     branch_from: Annotated[
         Path | None, tyro.conf.arg(help="Refused: switching runs branch from their seed's prefix (see --branch).")
@@ -180,9 +210,10 @@ class ExperimentConfig(TrainConfig):
             raise ConfigError(
                 "an experiment resumes and branches its runs itself: --resume and --branch-from are d2sr train's"
             )
+        given = settings(type(self))
         for name in PLANNED_PER_RUN:  # from a flag, the --config file or --set: each would be lost
-            if getattr(self, name) != _TRAIN_DEFAULTS[name]:
-                flag = f"--{name.replace('_', '-')} {getattr(self, name)}"
+            if (value := given[name].get(self)) != _TRAIN_DEFAULTS[name]:
+                flag = f"--{name.replace('_', '-')} {value}"
                 what = "names each run (place them with --root)" if name == "run" else f"gives each run its {name}"
                 raise ConfigError(f"{flag}: the experiment {what} from its plan (see --dry-run); leave it out")
         super().validate()  # the services without a sweep
@@ -210,9 +241,9 @@ class ExperimentConfig(TrainConfig):
             raise ConfigError(f"--devices: {err}") from None
         if self.slurm_time_min <= 0 or self.slurm_cpus <= 0 or self.slurm_gpus < 0 or self.slurm_mem_gb <= 0:
             raise ConfigError("slurm time, cpus and memory must be > 0 and gpus >= 0")
-        if self.branch and not 0 < self.switch_epoch < self.epochs:
+        if self.branch and not 0 < self.switch.switch_epoch < self.switch.epochs:
             raise ConfigError(
-                f"branching needs 0 < switch_epoch < epochs (got {self.switch_epoch} and {self.epochs}); "
+                f"branching needs 0 < switch_epoch < epochs (got {self.switch.switch_epoch} and {self.switch.epochs}); "
                 "or give --no-branch"
             )
 

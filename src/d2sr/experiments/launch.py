@@ -78,8 +78,8 @@ def settings_line(cfg: ExperimentConfig, resolved: dict[str, dict[str, Any]]) ->
     services = [f"{t}.{k}={resolved[t][k]}" for t, values in protocol.items() if t != "train" for k in values]
     evaluated = f"; each finished run evaluated on {cfg.evaluate_episodes} episodes" if cfg.evaluate_episodes else ""
     return (
-        f"# {cfg.experiment} on {cfg.env}, profile {cfg.profile}: {cfg.epochs} epochs, switch after epoch "
-        f"{cfg.switch_epoch}, {cfg.seeds} seed{'s' if cfg.seeds != 1 else ''}{evaluated}"
+        f"# {cfg.experiment} on {cfg.env}, profile {cfg.profile}: {cfg.switch.epochs} epochs, switch after epoch "
+        f"{cfg.switch.switch_epoch}, {cfg.seeds} seed{'s' if cfg.seeds != 1 else ''}{evaluated}"
         + (f"; {' '.join(services)}" if services else "")
     )
 

@@ -52,7 +52,8 @@ class LocalPool:
         proc = start_train(train_argv(self.cfg, run, self.threads), plan_file(self.root, run, ".out"))
         # A resumed or branched run starts its bar where it is, so the rate is its own.
         curve = run_curve(self.root / run.name)
-        done = int(curve.epoch[-1]) if curve is not None else int(self.cfg.switch_epoch) if run.branch_from else 0
+        branched_at = int(self.cfg.switch.switch_epoch) if run.branch_from else 0
+        done = int(curve.epoch[-1]) if curve is not None else branched_at
         bar = self.tqdm(total=run.epochs, initial=done, desc=run.name, unit="epoch", dynamic_ncols=True, leave=True)
         self.running[run.name] = (run, proc, bar)
 
@@ -115,7 +116,7 @@ def run_local(cfg: ExperimentConfig, runs: list[PlannedRun]) -> int:
                     pending.remove(run)
                     failed.add(run.name)
                     continue
-                if run.branch_from and not finished(root / run.branch_from, cfg.switch_epoch):
+                if run.branch_from and not finished(root / run.branch_from, cfg.switch.switch_epoch):
                     continue  # its prefix is still training
                 pending.remove(run)
                 if (missing := prefix_missing(root, run)) is not None:

@@ -90,7 +90,7 @@ def _plan_point(cfg: ExperimentConfig, point: tuple[str, ...], suffix: str) -> l
         branched = {key: members for key, members in shared.items() if len(members) >= fewest and cfg.branch}
         names = {key: _prefix_name(key, seed, suffix, several=len(branched) > 1) for key in branched}
         for key, name in names.items():
-            prefixes.append(PlannedRun(name, "dense", key[0], key[1], seed, cfg.switch_epoch, settings=point))
+            prefixes.append(PlannedRun(name, "dense", key[0], key[1], seed, cfg.switch.switch_epoch, settings=point))
         for v in variants:
             shares = method(v.method).initial_phase == DENSE and v.switch_trigger == "epoch"
             prefix = names.get((v.dense_reward, v.noise)) if shares else None
@@ -99,7 +99,7 @@ def _plan_point(cfg: ExperimentConfig, point: tuple[str, ...], suffix: str) -> l
                 own += ("train.switch_samples_kind=reached",)  # nothing to move (FetchReach): said, not hidden
             runs.append(
                 PlannedRun(
-                    f"{v.label}{suffix}-s{seed}", v.method, v.dense_reward, v.noise, seed, cfg.epochs, prefix,
+                    f"{v.label}{suffix}-s{seed}", v.method, v.dense_reward, v.noise, seed, cfg.switch.epochs, prefix,
                     v.switch_trigger, v.resets, settings=point, variant_settings=own, backstop=v.backstop,
                 )
             )  # fmt: skip

@@ -14,15 +14,13 @@ from typing import Any
 import yaml
 
 from d2sr.core import devices
-from d2sr.core.config import ConfigError, plain, read_file, resolve, to_dict
+from d2sr.core.config import ConfigError, plain, read_file, resolve, settings, to_dict
 from d2sr.core.run_dir import CONFIG_FILE, read_config
 from d2sr.experiments.config import ExperimentConfig
 from d2sr.experiments.plans import PlannedRun
 from d2sr.training.config import TrainConfig, service_configs
 
-EXPERIMENT_ONLY = {f.name for f in dataclasses.fields(ExperimentConfig)} - {
-    f.name for f in dataclasses.fields(TrainConfig)
-}
+EXPERIMENT_ONLY = settings(ExperimentConfig).keys() - settings(TrainConfig).keys()
 """Settings of the experiment itself, not of its runs."""
 NOT_IN_FILE = {"config", "profile", "resume", "hub", "branch_from", "run", "runs_dir", "overrides"}
 
@@ -66,7 +64,7 @@ REUSE_IGNORES = NOT_IN_FILE - {"profile"} | {
 }  # fmt: skip
 """Settings a kept or resumed run may differ in from the plan: where, how long and on what it
 runs, not what it computes (a branch computes what its prefix would have)."""
-_TRAIN_DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
+_TRAIN_DEFAULTS = to_dict(TrainConfig())
 
 
 def resolved_settings(cfg: ExperimentConfig, run: PlannedRun) -> dict[str, dict[str, Any]]:
@@ -102,12 +100,12 @@ def reuse_conflicts(cfg: ExperimentConfig, run: PlannedRun, resolved: dict[str, 
         return []
     stored = read_config(run_dir)
     conflicts = []
-    for table, settings in planned_settings(cfg, run).items():
+    for table, planned in planned_settings(cfg, run).items():
         if table == "train":
             wanted = {k: v for k, v in resolved["train"].items() if k not in REUSE_IGNORES}
             have = {**_TRAIN_DEFAULTS, **(stored.get("train") or {})}  # a setting added later ran at its default
-        elif table in resolved and isinstance(settings, dict):
-            wanted = {k: resolved[table][k] for k in settings if k in resolved[table]}
+        elif table in resolved and isinstance(planned, dict):
+            wanted = {k: resolved[table][k] for k in planned if k in resolved[table]}
             have = stored.get(table) or {}
         else:
             continue  # e.g. a `common` table: spread over the services' tables when the run started

@@ -150,7 +150,7 @@ def submit_slurm(cfg: ExperimentConfig, runs: list[PlannedRun]) -> int:
             print(f"{run.name}: still queued as job {queued[run.name]}, not submitted again")
             continue
         after = jobs.get(run.branch_from) if run.branch_from else None
-        if run.branch_from and after is None and not finished(root / run.branch_from, cfg.switch_epoch):
+        if run.branch_from and after is None and not finished(root / run.branch_from, cfg.switch.switch_epoch):
             failed.append(run.name)
             print(f"{run.name}: not submitted, its prefix {run.branch_from} was not")
             continue
@@ -190,7 +190,7 @@ def run_submitit_local(cfg: ExperimentConfig, runs: list[PlannedRun]) -> int:
     failed: set[str] = set()
     pending = [r for r in runs if not kept(root, r)]
     while pending:
-        wave = [r for r in pending if not r.branch_from or finished(root / r.branch_from, cfg.switch_epoch)]
+        wave = [r for r in pending if not r.branch_from or finished(root / r.branch_from, cfg.switch.switch_epoch)]
         for run in list(wave):
             if (missing := prefix_missing(root, run)) is not None:
                 print(f"{run.name}: cannot start: {missing}")

@@ -190,7 +190,7 @@ def differences(cfg: ExperimentConfig, runs: Sequence[PlannedRun]) -> list[str]:
     planned: dict[str, dict[str, Any]] = {}
     for run in runs:
         settings = recorded(cfg.experiment_dir / run.name)
-        own = {"env": cfg.env, "epochs": run.epochs, "switch_epoch": cfg.switch_epoch * run.backstop}
+        own = {"env": cfg.env, "epochs": run.epochs, "switch_epoch": cfg.switch.switch_epoch * run.backstop}
         for key, value in settings.items():
             if key in own and value != own[key] and not (key == "switch_epoch" and run.method == "dense"):
                 planned.setdefault(key, {}).setdefault(f"{value} (options: {own[key]})", []).append(run.name)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -19,6 +19,7 @@ from d2sr.core.config import (
     ActorConfig,
     ConfigError,
     EnvId,
+    Flat,
     LearnerConfig,
     MethodSettings,
     ProfileChoice,
@@ -42,7 +43,7 @@ from d2sr.core.transport import LOCAL_HUB
 
 
 @dataclass
-class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
+class TrainConfig(ServiceConfig):
     """Train on this machine: one replay, one learner and `--actors` env workers.
 
     Examples:
@@ -54,11 +55,16 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
       d2sr train --branch-from runs/prefix --method d2s --run d2s-s0   # branch a dense prefix at the switch
     """
 
-    # The groups are inherited, flat, where the services hold theirs nested (`LearnerConfig.switch`):
-    # d2sr experiment's ExperimentConfig gives four of their fields help of its own, which tyro
-    # takes on a field of the class, not on one inside a nested group. `group_of` hands them on.
     section = "train"
 
+    # The settings groups it hands on to the services (`group_of`), flat like theirs: `--epochs`,
+    # `train.epochs` (d2sr experiment's own help for four of them: experiments.config.PlannedRewards).
+    switch: Annotated[SwitchSettings, Flat] = field(default_factory=SwitchSettings)
+    """How long the run trains, when it switches and resets, how it clips TD targets (the learner's)."""
+    rate: Annotated[RateSettings, Flat] = field(default_factory=RateSettings)
+    """The rate the replay holds the learner to."""
+    rewards: Annotated[MethodSettings, Flat] = field(default_factory=MethodSettings)
+    """The run's method and dense reward (the replay's and the learner's)."""
     profile: ProfileChoice = "auto"
     """Preset: `paper` (batch 2048), `cpu` (batch 256); `auto`: paper with --device cuda, else cpu."""
     env: EnvId = "FetchPush-v4"
@@ -98,8 +104,8 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
 
     def validate(self) -> None:
         super().validate()
-        self.validate_switch(self.env)
-        self.validate_rate()
+        self.switch.validate_switch(self.env)
+        self.rate.validate_rate()
         if self.actors <= 0 or self.noise < 0:
             raise ConfigError("actors must be > 0 and noise >= 0")
         if self.restart_budget < 0:
@@ -126,7 +132,7 @@ class TrainConfig(ServiceConfig, MethodSettings, RateSettings, SwitchSettings):
     def _probe_dense_reward(self) -> None:
         """A dense reward plug-in, called once on states from the env's own observation space
         before anything starts (ConfigError naming what is wrong with its result)."""
-        dense = reward(self.dense_reward)
+        dense = reward(self.rewards.dense_reward)
         if not isinstance(dense, PluginReward):
             return
         env = make_env(self.env)
@@ -177,11 +183,12 @@ def check_prefix(prefix: Path, cfg: TrainConfig) -> None:
     missing = run_files.missing_to_branch_from(prefix)
     if missing is not None:
         raise ConfigError(f"--branch-from {prefix}: {missing}; a branch needs a finished prefix with its large files")
-    if method(cfg.method).initial_phase != DENSE:
-        raise ConfigError(f"--branch-from: method {cfg.method!r} does not start dense, so it shares no prefix")
+    if method(cfg.rewards.method).initial_phase != DENSE:
+        raise ConfigError(f"--branch-from: method {cfg.rewards.method!r} does not start dense, so it shares no prefix")
     train = read_config(prefix).get("train") or {}
+    known = settings(type(cfg))
     for name in ("env", "dense_reward", "noise", "seed", "target_clip", "updates_per_episode"):
-        was, now = train.get(name), getattr(cfg, name)
+        was, now = train.get(name), known[name].get(cfg)
         if was is not None and was != now:
             raise ConfigError(f"--branch-from {prefix}: the prefix has {name}={was!r}, this run {name}={now!r}")
 
@@ -299,5 +306,5 @@ def service_configs(
 
 def _given_by_train(cfg: TrainConfig, section: str, name: str) -> str:
     """What to give instead of an override of a service setting `d2sr train` sets itself."""
-    flag = TRAIN_FLAGS.get(name) or (f"--{name.replace('_', '-')}" if hasattr(cfg, name) else None)
+    flag = TRAIN_FLAGS.get(name) or (f"--{name.replace('_', '-')}" if name in settings(type(cfg)) else None)
     return f"use {flag}" if flag else "it comes from the run (its directory, hub and start)"

@@ -60,7 +60,7 @@ def write_run_config(cfg: TrainConfig, services: Services, start: int, restart: 
 def plugins_of(cfg: TrainConfig) -> dict[str, dict[str, str]]:
     """The plug-ins a start trained with, for its record: where each lives and its package's version."""
     plugins = {}
-    if isinstance(dense := reward(cfg.dense_reward), PluginReward):
+    if isinstance(dense := reward(cfg.rewards.dense_reward), PluginReward):
         plugins["dense_reward"] = dense.plugin.found.provenance()
     if cfg.env_spec is not None:
         plugins["env_spec"] = find(cfg.env_spec, ENV_GROUP, "--env-spec").provenance()
@@ -74,7 +74,7 @@ class ProgressBar:
         from tqdm import tqdm
 
         self.cfg = cfg
-        self.bar = tqdm(total=cfg.epochs, initial=start_epoch, unit="epoch", dynamic_ncols=True, desc=cfg.run)
+        self.bar = tqdm(total=cfg.switch.epochs, initial=start_epoch, unit="epoch", dynamic_ncols=True, desc=cfg.run)
         self.lock = threading.Lock()
         self.last: LearnerMetrics | None = None
         self._t0 = time.monotonic()
@@ -88,7 +88,7 @@ class ProgressBar:
             return
         with self.lock:
             rate = (m.env_steps - self._steps0) / max(time.monotonic() - self._t0, 1e-6)
-            self.bar.n = min(m.epoch, self.cfg.epochs)
+            self.bar.n = min(m.epoch, self.cfg.switch.epochs)
             success = "n/a" if math.isnan(m.test_success) else f"{m.test_success:.2f}"
             self.bar.set_postfix_str(
                 f"steps {m.env_steps:,} ({rate:,.0f}/s) success {success} phase {phase_name(m.phase)}", refresh=True
@@ -103,7 +103,7 @@ class ProgressBar:
 def draw_curve(cfg: TrainConfig) -> None:
     """curve.png of the run from its metrics.csv; a failure is a warning, training goes on."""
     try:
-        plot_run(cfg.run_dir, cfg.run_dir / "curve.png", title=f"{cfg.run}: {cfg.method}")
+        plot_run(cfg.run_dir, cfg.run_dir / "curve.png", title=f"{cfg.run}: {cfg.rewards.method}")
     except (OSError, ValueError) as err:
         log.warning("could not draw curve.png: %s", err)
 
@@ -140,7 +140,7 @@ def train(cfg: TrainConfig, policy: RestartPolicy | None = None) -> int:
     metrics_sub = subscribe(hub, Keys(cfg.run).metrics, progress.on_metrics)
     threads = {"replay": 1, "learner": services.learner.torch_threads or 1, "actor": 1}
     print(
-        f"{cfg.run}: profile {cfg.profile} (batch {services.learner.batch_size}), {cfg.updates_per_episode:g} updates "
+        f"{cfg.run}: profile {cfg.profile} (batch {services.learner.batch_size}), {cfg.rate.updates_per_episode:g} updates "
         f"per episode, learner on {cfg.device} with {threads['learner']} torch thread(s) of {os.cpu_count()} cores"
     )
     processes = ServiceProcesses(run_dir / "logs", threads)

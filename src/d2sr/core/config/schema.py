@@ -307,13 +307,14 @@ Flat = tyro.conf.OmitArgPrefixes
 
 
 def group_of(cfg: object, group: type[G]) -> G:
-    """`cfg`'s settings group `group`: the one it holds, or one made of the fields of the same
-    names where `cfg` inherits them (`d2sr train`'s TrainConfig), to hand on to a service."""
-    held = [getattr(cfg, f.name) for f in dataclasses.fields(cfg)]  # type: ignore[arg-type]
-    own = next((value for value in held if type(value) is group), None)
-    if own is not None:
-        return dataclasses.replace(own)  # type: ignore[type-var]
-    return group(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(group)})  # type: ignore[arg-type]
+    """A copy of the settings group `group` that `cfg` holds, to hand on to a service: a `group`
+    itself where `cfg` holds a subclass of it (`d2sr experiment`'s, whose fields have help of
+    their own). TypeError where it holds none."""
+    held = (getattr(cfg, f.name) for f in dataclasses.fields(cfg))  # type: ignore[arg-type]
+    own = next((value for value in held if isinstance(value, group)), None)
+    if own is None:
+        raise TypeError(f"{type(cfg).__name__} holds no {group.__name__}")
+    return group(**{f.name: getattr(own, f.name) for f in dataclasses.fields(group)})  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True)

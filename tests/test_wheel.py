@@ -6,6 +6,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import sysconfig
+import tomllib
 import zipfile
 from pathlib import Path
 
@@ -63,3 +64,15 @@ def test_the_wheel_installs_into_a_fresh_venv_and_runs(tmp_path: Path) -> None:
     for script in ("d2sr-actor", "d2sr-learner", "d2sr-replay"):
         assert "usage" in run(venv / "bin" / script, "--help", cwd=tmp_path).stdout.lower()
     assert "Examples" in run(venv / "bin" / "d2sr", "experiment", "--help", cwd=tmp_path).stdout
+
+
+def test_every_package_is_in_pyproject() -> None:
+    """A package (a folder with an __init__.py) missing from pyproject's list is left out of the
+    wheel, and an installed d2sr fails on its first import of it."""
+    setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    found = set()
+    for package, folder in setuptools["package-dir"].items():
+        for init in (ROOT / folder).rglob("__init__.py"):
+            parts = init.parent.relative_to(ROOT / folder).parts
+            found.add(".".join([package, *parts]))
+    assert found - set(setuptools["packages"]) == set()

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import pytest
+import zenoh
 
 if TYPE_CHECKING:
     from d2sr.learner.reporting import EpochRow
@@ -96,3 +97,19 @@ def test_a_resumed_learner_drops_the_rows_after_its_checkpoint(tmp_path: Path) -
     before = path.read_text()
     drop_rows_after(path, 5)
     assert path.read_text() == before, "nothing after the checkpoint: left as it is"
+
+
+def test_the_trigger_of_an_epochs_row_is_read_back(tmp_path: Path, hub: zenoh.Session) -> None:
+    """What a resumed learner checks before it writes a checkpoint's pending trigger again."""
+    from d2sr.core.config import LearnerConfig
+    from d2sr.learner.reporting import CSV_FIELDS, Reporter
+
+    path = tmp_path / "metrics.csv"
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        writer.writeheader()
+        writer.writerows([_row(epoch=1, trigger="").csv_row(), _row(epoch=2, trigger="reset 2: plateau").csv_row()])
+    reporter = Reporter(LearnerConfig(out_dir=tmp_path), hub, "d2sr/r/metrics", fresh=False, resumed_epoch=2)
+    assert reporter.trigger_of(2) == "reset 2: plateau" and reporter.trigger_of(1) == ""
+    assert reporter.trigger_of(3) is None
+    reporter.close()

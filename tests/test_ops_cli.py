@@ -41,6 +41,9 @@ def test_status_then_switch_then_a_second_switch(
     assert any(line.startswith("replay ") and "phase dense" in line and "method d2sr/r3" in line for line in lines)
     assert any("batches/s, target 16 an episode" in line for line in lines), lines
     assert any(line.startswith("learner ") and f"d2sr on {ENV}" in line for line in lines)
+    assert any(re.match(r"epoch    \d+: test success \S+ \(distance \S+\), critic loss ", line) for line in lines), (
+        status.stdout
+    )
     assert any(line.startswith("actor    ops-0:") and "steps/s" in line for line in lines)
     # What the replay received from the actor, and that none of its episodes went missing.
     received = [line for line in lines if line.startswith("received ")]

@@ -74,8 +74,11 @@ def test_plateau_switch_then_a_second_reset_survives_kill_and_resume(tmp_path: P
     run_dir = tmp_path / "plateau"
     args = ["--env", "FetchReach-v4", "--profile", "cpu", "--actors", "1", "--no-multicast", "--config", str(settings),
             "--run", "plateau", "--runs-dir", str(tmp_path), "--epochs", "40", "--switch-epoch", "30", *PLATEAU]  # fmt: skip
+    # No restarts (--restart-budget 0): the learner killed below stops the run, and the resume is a command's.
     first = subprocess.Popen(
-        [str(BIN / "d2sr"), "train", *args, "--hub", hub], stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+        [str(BIN / "d2sr"), "train", *args, "--restart-budget", "0", "--hub", hub],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
     )
     # Listen on the bus as an outside client would: LearnerMetrics carry the resets and triggers.
     seen: list[LearnerMetrics] = []

@@ -21,7 +21,7 @@ from d2sr.core.methods import method
 from d2sr.core.python_logging import RateLimitedLogger
 from d2sr.learner.progress import Progress
 from d2sr.learner.switch import SwitchResult, refusal
-from d2sr.v1.learner_pb2 import ControlReply, ControlRequest
+from d2sr.v1.learner_pb2 import ControlReply, ControlRequest, LearnerMetrics
 
 log = logging.getLogger("d2sr.learner")
 
@@ -37,6 +37,8 @@ class Control:
         self.method = method(cfg.rewards.method)
         self.rejected = 0
         """Requests refused unread (unparsable or oversized)."""
+        self.last_epoch: LearnerMetrics | None = None
+        """The last epoch's row as published, for status replies (set by the learner)."""
         self._queue: queue.Queue[tuple[zenoh.Query, ControlRequest]] = queue.Queue()
         self._rlog = RateLimitedLogger(log)
 
@@ -101,9 +103,10 @@ class Control:
         return self._reply(progress, False, f"unknown command {request.command!r}; use 'switch' or 'status'")
 
     def _reply(self, progress: Progress, ok: bool, message: str, reset_done: bool | None = None) -> ControlReply:
-        """A ControlReply with the learner's state; `reset_done` defaults to whether a reset happened."""
+        """A ControlReply with the learner's state and its last epoch's row; `reset_done` defaults
+        to whether a reset happened."""
         p = progress
-        return ControlReply(
+        reply = ControlReply(
             ok=ok,
             message=message,
             phase=p.phase,  # type: ignore[arg-type]
@@ -118,3 +121,6 @@ class Control:
             switched=p.switched,
             service_restarts=len(run_files.service_restarts(self.cfg.run_dir)),
         )
+        if self.last_epoch is not None:
+            reply.last_epoch.CopyFrom(self.last_epoch)
+        return reply

@@ -116,6 +116,8 @@ class Learner:
         self.control = Control(keys.control, cfg)
         fresh = begun.state is None or begun.branch
         self.reporter = Reporter(cfg, session, keys.metrics, fresh=fresh, resumed_epoch=self.progress.epoch)
+        if (pending := self.progress.pending_trigger) and self.reporter.trigger_of(self.progress.epoch) == pending:
+            self.progress.take_trigger()  # a reset's checkpoint kept it pending; its epoch's row was written after
         self.feeder = Feeder(
             session, keys.replay_sample, self.spec, cfg.batch_size, cfg.prefetch, self.progress.phase,
             begun.min_phase_epoch,
@@ -250,7 +252,7 @@ class Learner:
             warmup_updates=self.warmups.ledger.updates,
             service_restarts=len(run_files.service_restarts(self.run_dir)),
         )
-        self.reporter.epoch(row, phase)
+        self.control.last_epoch = self.reporter.epoch(row, phase)
         self.save_checkpoint()
 
     def wall_time_s(self) -> float:

@@ -179,8 +179,16 @@ class Reporter:
         self._publisher = reliable_publisher(session, key)
         self._tb = _summary_writer(self.run_dir / "tb")
 
-    def epoch(self, row: EpochRow, phase: int) -> None:
-        """Write, publish and log one epoch's row; `phase` is the RewardPhase that `row` names."""
+    def trigger_of(self, epoch: int) -> str | None:
+        """The trigger column of epoch `epoch`'s row in metrics.csv (None: no such row)."""
+        if not self.csv_path.exists():
+            return None
+        with open(self.csv_path, newline="") as f:
+            return next((r.get("trigger", "") for r in csv.DictReader(f) if r.get("epoch") == str(epoch)), None)
+
+    def epoch(self, row: EpochRow, phase: int) -> LearnerMetrics:
+        """Write, publish and log one epoch's row; `phase` is the RewardPhase that `row` names.
+        The message published (`d2sr status` shows it too)."""
         new = not self.csv_path.exists() or self.csv_path.stat().st_size == 0
         with open(self.csv_path, "a", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
@@ -195,6 +203,7 @@ class Reporter:
         metrics = row.to_proto(phase, method=self.cfg.rewards.method, run=self.cfg.run)
         self._publisher.put(metrics.SerializeToString())
         self._log_line(row)  # last: who waits for this line finds the row written
+        return metrics
 
     def _log_line(self, row: EpochRow) -> None:
         log.info(

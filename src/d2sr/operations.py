@@ -17,7 +17,7 @@ from d2sr.core.config import ServiceConfig
 from d2sr.core.keys import Keys
 from d2sr.core.methods import phase_name
 from d2sr.core.transport import LOCAL_HUB, TransportError, alive, open_session, query_one
-from d2sr.v1.learner_pb2 import ActorStatus, ControlReply, ControlRequest
+from d2sr.v1.learner_pb2 import ActorStatus, ControlReply, ControlRequest, LearnerMetrics
 from d2sr.v1.replay_pb2 import ReplayStats
 
 
@@ -130,6 +130,16 @@ def received_lines(stats: ReplayStats) -> list[str]:
     return lines
 
 
+def last_epoch_line(e: LearnerMetrics) -> str:
+    """The learner's last epoch as `d2sr status` prints it: from the row metrics.csv holds too."""
+    success = "n/a" if math.isnan(e.test_success) else f"{e.test_success:.2f}"
+    return (
+        f"epoch    {e.epoch}: test success {success} (distance {e.test_final_distance:.3f}), critic loss "
+        f"{e.critic_loss:.4f}, mean Q {e.mean_q:.3f}, {e.updates_per_episode:.1f} updates an episode, "
+        f"waited {e.wait_share:.0%} for batches"
+    )
+
+
 def status(cfg: OperatorConfig) -> int:
     keys = Keys(cfg.run)
     session = open_operator_session(cfg)
@@ -177,6 +187,8 @@ def status(cfg: OperatorConfig) -> int:
                     f"weights v{r.weights_version}, {r.method} on {r.env_id}"
                     + (f", {r.service_restarts} service restart(s) in this run" if r.service_restarts else "")
                 )
+                if r.HasField("last_epoch"):
+                    lines.append(last_epoch_line(r.last_epoch))
             else:
                 lines.append("learner  alive, but control did not answer")
 

@@ -52,7 +52,7 @@ class ControlRequest(_message.Message):
     def __init__(self, command: _Optional[str] = ...) -> None: ...
 
 class ControlReply(_message.Message):
-    __slots__ = ("ok", "message", "phase", "env_steps", "updates", "reset_done", "epoch", "test_success", "weights_version", "method", "env_id", "switched", "service_restarts")
+    __slots__ = ("ok", "message", "phase", "env_steps", "updates", "reset_done", "epoch", "test_success", "weights_version", "method", "env_id", "switched", "service_restarts", "last_epoch")
     OK_FIELD_NUMBER: _ClassVar[int]
     MESSAGE_FIELD_NUMBER: _ClassVar[int]
     PHASE_FIELD_NUMBER: _ClassVar[int]
@@ -66,6 +66,7 @@ class ControlReply(_message.Message):
     ENV_ID_FIELD_NUMBER: _ClassVar[int]
     SWITCHED_FIELD_NUMBER: _ClassVar[int]
     SERVICE_RESTARTS_FIELD_NUMBER: _ClassVar[int]
+    LAST_EPOCH_FIELD_NUMBER: _ClassVar[int]
     ok: bool
     message: str
     phase: _tensor_pb2.RewardPhase
@@ -79,7 +80,8 @@ class ControlReply(_message.Message):
     env_id: str
     switched: bool
     service_restarts: int
-    def __init__(self, ok: _Optional[bool] = ..., message: _Optional[str] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., reset_done: _Optional[bool] = ..., epoch: _Optional[int] = ..., test_success: _Optional[float] = ..., weights_version: _Optional[int] = ..., method: _Optional[str] = ..., env_id: _Optional[str] = ..., switched: _Optional[bool] = ..., service_restarts: _Optional[int] = ...) -> None: ...
+    last_epoch: LearnerMetrics
+    def __init__(self, ok: _Optional[bool] = ..., message: _Optional[str] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., reset_done: _Optional[bool] = ..., epoch: _Optional[int] = ..., test_success: _Optional[float] = ..., weights_version: _Optional[int] = ..., method: _Optional[str] = ..., env_id: _Optional[str] = ..., switched: _Optional[bool] = ..., service_restarts: _Optional[int] = ..., last_epoch: _Optional[_Union[LearnerMetrics, _Mapping]] = ...) -> None: ...
 
 class EvalRequest(_message.Message):
     __slots__ = ("request_id", "weights_version", "episodes", "epoch")

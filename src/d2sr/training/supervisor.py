@@ -146,9 +146,6 @@ class ServiceProcesses:
             if name in self.procs:
                 _stop(name, self.procs[name], STOP_TIMEOUT_S)
 
-    def pid(self, name: str) -> int:
-        return self.procs[name].pid
-
 
 def _spawn(module: str, config_path: Path, threads: int, log_path: Path) -> subprocess.Popen:
     log_file = open(log_path, "ab")  # noqa: SIM115 - handed to the child

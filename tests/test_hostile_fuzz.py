@@ -180,7 +180,7 @@ def test_sample_requests_match_the_oracle(replay_core: ReplayCore, payload: byte
             want = "unparsable"
     before = dict(core.rejected)
     try:
-        got: str | int = core.parse_sample_request(payload)
+        got: str | int = core.parse_sample_request(payload).batch_size
     except RequestError as err:
         got = err.reason
         assert core.rejected[f"sample_{err.reason}"] == before.get(f"sample_{err.reason}", 0) + 1

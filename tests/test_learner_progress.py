@@ -84,3 +84,25 @@ def test_epochs_count_from_after_the_replays_prefill() -> None:
         and not resumed.epoch_done(10)
         and Progress.from_state({**old, "episodes": 30}).epoch_done(10)
     )
+
+
+def test_a_resumed_learner_counts_what_the_replay_stored_after_its_checkpoint_and_redoes_its_updates() -> None:
+    """Killed after its checkpoint, the learner lost the updates since; the replay kept the
+    episodes. The next start counts them (the run's env steps) and ends no epoch before their
+    updates, and the warm-up still owed, are trained again."""
+    run = Progress(phase=DENSE, prefill_episodes=2)
+    run.catch_up(2, 100, 40.0, owed=0)  # a fresh run: the prefill is not counted
+    run.observe_replay(52, 2600)
+    run.updates, run.epoch = 2000, 1
+    resumed = Progress.from_state(run.state_dict())
+    assert resumed.catch_up(62, 3100, 40.0, owed=30) == 10
+    assert (resumed.episodes, resumed.env_steps) == (60, 3000)
+    resumed.observe_replay(104, 5200)  # the next epoch's episodes are all stored: 102 after the prefill
+    assert not resumed.epoch_done(50)
+    resumed.updates = 2000 + 30 + 400 - 1
+    assert not resumed.epoch_done(50)
+    resumed.updates += 1
+    assert resumed.epoch_done(50)
+    # A replay restarted without the run's log has fewer episodes: nothing to count, nothing held.
+    fresh_replay = Progress.from_state(run.state_dict())
+    assert fresh_replay.catch_up(3, 150, 40.0, owed=0) == 0 and fresh_replay.episodes == 50

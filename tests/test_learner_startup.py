@@ -76,7 +76,9 @@ def test_a_checkpoint_from_before_the_ledger_resumes_with_its_warmup_debt(tmp_pa
     }
     progress, ledger, *_ = startup.build(cfg, spec, method("d2sr"), ReplayStats(), state)
     assert ledger == WarmupLedger(updates=700, owed=300, grant=1, lost=2)
+    # The replay's totals seen are the start's to catch up with (none in a checkpoint this old).
     kept = {k: v for k, v in TODAYS_PROGRESS.items() if not k.startswith("warmup_")}
+    kept |= {"replay_episodes_seen": None, "replay_transitions_seen": None}
     assert progress.state_dict() == kept
     # Written again, it keeps its ledger apart; a checkpoint from before grants were numbered has none.
     assert WarmupLedger.from_checkpoint({"progress": progress.state_dict(), "warmup": ledger.state_dict()}) == ledger

@@ -32,8 +32,11 @@ def start_replay(
     return service("d2sr.replay.main", "--run", run, *connect_args, *args)
 
 
-def sample(session: zenoh.Session, run: str, size: int, timeout_s: float = 10.0) -> SampleBatch:
-    payload = SampleRequest(batch_size=size).SerializeToString()
+def sample(
+    session: zenoh.Session, run: str, size: int, timeout_s: float = 10.0, *, start: int = 0, trained: int = 0
+) -> SampleBatch:
+    """One batch; `start` and `trained`: the learner start asking and its updates at the ratio."""
+    payload = SampleRequest(batch_size=size, learner_start=start, ratio_updates=trained).SerializeToString()
     return SampleBatch.FromString(query_one(session, Keys(run).replay_sample, payload, timeout_s=timeout_s))
 
 
@@ -242,14 +245,14 @@ class FlowWatch:
 class HeldQuery:
     """A sample request in a background thread, so the test can see that it waits."""
 
-    def __init__(self, session: zenoh.Session, run: str, size: int) -> None:
+    def __init__(self, session: zenoh.Session, run: str, size: int, start: int = 0) -> None:
         self.result: SampleBatch | Exception | None = None
-        self._thread = threading.Thread(target=self._run, args=(session, run, size), daemon=True)
+        self._thread = threading.Thread(target=self._run, args=(session, run, size, start), daemon=True)
         self._thread.start()
 
-    def _run(self, session: zenoh.Session, run: str, size: int) -> None:
+    def _run(self, session: zenoh.Session, run: str, size: int, start: int) -> None:
         try:
-            self.result = sample(session, run, size, timeout_s=25.0)
+            self.result = sample(session, run, size, timeout_s=25.0, start=start)
         except Exception as err:
             self.result = err
 
@@ -331,6 +334,37 @@ def test_rate_limiter_holds_samples_and_pauses_actors(
     wait_until(lambda: flow.paused() is False, 5, "collection resumes after the warm-up")
     stats = replay_stats(hub, run_name)
     assert (stats.warmup_batches, stats.warmup_left, stats.sampled_batches) == (12, 0, 21)
+    pub.undeclare()
+    assert proc.terminate() == 0
+
+
+def test_a_new_learner_start_takes_over_the_count_and_drops_its_predecessors_held_query(
+    service: Callable[..., ServiceProcess], connect_args: list[str], hub: zenoh.Session, run_name: str
+) -> None:
+    """Learner start 1 takes three batches, its fourth is held; it dies having trained one since
+    its checkpoint. Start 2 asks with that count: the two batches lost are given back (diff 7),
+    start 1's held query is answered with an error, not served, and start 2 is served at once."""
+    proc = start_replay(
+        service, connect_args, run_name, "--env", "FetchPush-v4", "--updates-per-episode", "4",
+        "--min-size-to-sample", "100", "--error-buffer", "3", "--max-batch-size", "100",
+    )  # fmt: skip
+    proc.wait_for_log("replay ready")
+    pub = reliable_publisher(hub, Keys(run_name).episodes("h-0"))
+    wait_until(lambda: pub.matching_status.matching, 10, "the replay's subscriber")
+    rng = np.random.default_rng(4)
+    for _ in range(2):
+        pub.put(make_episode(random_arrays(rng), actor_id="h-0").SerializeToString())
+    wait_inserted(hub, run_name, 2)  # diff 8, min_diff 5
+    for trained in range(3):
+        sample(hub, run_name, 10, start=1, trained=trained)
+    held = HeldQuery(hub, run_name, 10, start=1)
+    wait_until(lambda: replay_stats(hub, run_name).sample_waits == 1, 10, "start 1's request held")
+    assert replay_stats(hub, run_name).ratio_batches == 3
+    sample(hub, run_name, 10, start=2, trained=1)
+    wait_until(held.done, 10, "start 1's held request answered")
+    assert isinstance(held.result, TransportError) and "superseded" in str(held.result)
+    stats = replay_stats(hub, run_name)
+    assert (stats.ratio_batches, stats.sampled_batches, stats.rejected["sample_superseded"]) == (2, 4, 1)
     pub.undeclare()
     assert proc.terminate() == 0
 

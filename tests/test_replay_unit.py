@@ -399,6 +399,57 @@ def test_a_warmup_grant_serves_beyond_the_ratio_with_actors_paused() -> None:
         lim.grant_warmup(-1)
 
 
+def test_the_count_of_sampled_batches_follows_each_learner_start() -> None:
+    """A learner killed after its checkpoint comes back with the count the checkpoint kept: the
+    batches served since are given back to re-do; a request without a start changes nothing."""
+    lim = SampleToInsertRatio(2.0, 100, 3.0, steps=50)
+    for _ in range(4):
+        lim.insert()
+    assert lim.follow(11, 0, run_buffer=False) == 0 and lim.frame == 0  # a fresh run
+    for _ in range(5):
+        lim.sample()
+    assert lim.follow(11, 3, run_buffer=False) == 0 and lim.sampled_batches == 5  # the same start
+    assert lim.follow(0, 0, run_buffer=False) == 0 and lim.sampled_batches == 5  # one that does not say
+    assert lim.follow(12, 2, run_buffer=False) == -3 and lim.sampled_batches == 2  # killed after update 2
+    assert lim.diff == 4 * 2.0 - 2
+
+
+def test_a_restarted_replay_counts_the_learners_updates_not_a_neutral_guess() -> None:
+    """With the run's log reloaded, the learner's count is the debt its predecessor held; a fresh
+    learner owes nothing for episodes loaded before it, nor a learner for a buffer without the log."""
+    reloaded = SampleToInsertRatio(2.0, 100, 3.0, steps=50)
+    reloaded.restore_neutral(10)  # (10 - 2 prefill episodes) * 2 = 16: neutral
+    assert reloaded.sampled_batches == 16
+    assert reloaded.follow(7, 12, run_buffer=True) == -4 and reloaded.sampled_batches == 12
+    assert reloaded.follow(8, 10, run_buffer=True) == -2 and reloaded.sampled_batches == 10
+    fresh_learner = SampleToInsertRatio(2.0, 100, 3.0, steps=50)
+    fresh_learner.restore_neutral(10)
+    assert fresh_learner.follow(7, 0, run_buffer=True) == 0 and fresh_learner.sampled_batches == 16
+    no_log = SampleToInsertRatio(2.0, 100, 3.0, steps=50)
+    assert no_log.follow(7, 5000, run_buffer=False) == 0 and no_log.frame == -5000
+    for _ in range(3):
+        no_log.sample()
+    assert no_log.follow(8, 5001, run_buffer=False) == -2 and no_log.sampled_batches == 1
+
+
+def test_a_replay_that_reloaded_its_log_takes_the_learners_count_from_its_request(tmp_path: Path) -> None:
+    rng = np.random.default_rng(3)
+    first = ReplayCore(replay_cfg(rate_limit=True, updates_per_episode=4.0, min_size_to_sample=50))
+    first.record = EpisodeLog(tmp_path / "r.mcap", flush_interval_s=0.0)
+    for i in range(6):
+        assert ingest(first, make_episode(random_arrays(rng), index=i))
+    first.record.close()
+    core = ReplayCore(replay_cfg(rate_limit=True, updates_per_episode=4.0, min_size_to_sample=50))
+    core.load((tmp_path / "r.mcap",))
+    assert core.logged_episodes == 6 and core.limiter.sampled_batches == 20  # neutral: (6 - 1) * 4
+    ask = core.parse_sample_request(SampleRequest(batch_size=8, ratio_updates=9, learner_start=5).SerializeToString())
+    assert ask == (8, 5) and core.stats().ratio_batches == 9
+    while core.can_sample():
+        core.sample(8)
+    # 24 episodes' worth less the 9 trained, less the offset's 4, plus the error buffer's 17
+    assert core.stats().ratio_batches == 9 + (24 - 9 - 4 + 17)
+
+
 def test_sample_quality_indicators_on_hand_made_episodes() -> None:
     spec = env_spec("FetchPush-v4")
     still = pushed_episode((1.3, 0.7, 0.42), (1.3, 0.7, 0.42), (1.4, 0.8, 0.42))

@@ -1,8 +1,9 @@
 """`d2sr train` heals itself: its replay, then its learner, then its actor service are killed
 with SIGKILL a few epochs apart and the run ends by itself with every epoch done once (exit
 status 0, no command typed in between), `d2sr status` and metrics.csv counting the restarts; a
-service that refuses its settings (exit 2) is never started again; the restart policy's budget
-and backoff (d2sr.training.supervisor)."""
+learner killed in the middle of an epoch re-does the updates lost since its checkpoint, so the
+run's updates per episode hold; a service that refuses its settings (exit 2) is never started
+again; the restart policy's budget and backoff (d2sr.training.supervisor)."""
 
 from __future__ import annotations
 
@@ -18,10 +19,16 @@ import pytest
 import yaml
 from support import SMALL_RUN, descendants, free_port, wait_until
 
+from d2sr.core import checkpoint, codec
 from d2sr.core import run_dir as run_files
+from d2sr.core.config import ServiceConfig
 from d2sr.core.episode_log import read_episodes
+from d2sr.core.keys import Keys
+from d2sr.core.transport import TransportError, open_session, query_one
+from d2sr.replay.rate_limiter import default_error_buffer
 from d2sr.training.supervisor import RestartLedger, RestartPolicy, describe_exit, judge
 from d2sr.v1.episode_pb2 import Episode
+from d2sr.v1.learner_pb2 import ControlReply, ControlRequest
 
 BIN = Path(sys.executable).parent
 EPOCHS = 12
@@ -108,6 +115,63 @@ def test_replay_learner_and_actor_killed_in_turn_and_the_run_ends_whole(tmp_path
     seeds = [e.seed for e in episodes]
     assert len(set(seeds)) == len(seeds), "no env seed used twice"
     assert len(episodes) >= EPOCHS * 4, "every epoch's episodes are in the logs"
+
+
+@pytest.mark.slow
+def test_a_learner_killed_mid_epoch_redoes_the_updates_lost_since_its_checkpoint(tmp_path: Path) -> None:
+    """The learner checkpoints at every epoch's end; killed 150 updates after one (of an epoch's
+    187.5), it comes back with the checkpoint's count, the replay gives those updates back, and
+    the run's updates at the ratio are the target's for every episode stored after the prefill,
+    within the rate limiter's error buffer (without the give-back they fall 150 short: more than it)."""
+    upe, per_epoch, epochs = 15.625, 12, 6
+    settings = tmp_path / "small.toml"
+    settings.write_text(SMALL_RUN.replace("episodes_per_epoch = 4", f"episodes_per_epoch = {per_epoch}"))
+    run_dir = tmp_path / "redo"
+    hub = f"tcp/127.0.0.1:{free_port()}"
+    argv = [str(BIN / "d2sr"), "train", "--env", "FetchReach-v4", "--profile", "cpu", "--actors", "1",
+            "--no-multicast", "--hub", hub, "--config", str(settings),
+            "--run", "redo", "--runs-dir", str(tmp_path), "--epochs", str(epochs)]  # fmt: skip
+    train = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    session = open_session(ServiceConfig(connect=(hub,), multicast=False))
+
+    def live_updates() -> int | None:
+        try:
+            reply = query_one(session, Keys("redo").control, ControlRequest(command="status").SerializeToString())
+        except TransportError:
+            return None
+        return int(codec.parse(ControlReply, reply).updates)
+
+    try:
+        wait_until(lambda: len(rows(run_dir)) >= 2, 240, "epoch 2")
+        checkpointed = int(rows(run_dir)[-1]["updates"])
+        wait_until(lambda: (live_updates() or 0) >= checkpointed + 150, 120, "150 updates past the checkpoint")
+        assert len(rows(run_dir)) == 2, "killed within epoch 3"
+        pid = wait_until(lambda: service_pid(train.pid, "learner"), 60, "the learner process")
+        assert isinstance(pid, int)
+        os.kill(pid, signal.SIGKILL)
+        out, _ = train.communicate(timeout=600)
+    finally:
+        session.close()
+        if train.poll() is None:
+            train.kill()
+            train.wait()
+    assert train.returncode == 0, out + logs(run_dir)
+    table = rows(run_dir)
+    assert [int(r["epoch"]) for r in table] == list(range(1, epochs + 1))
+    assert "given back, to re-do" in (run_dir / "logs" / "replay.log").read_text()
+    learner_log = (run_dir / "logs" / "learner.log").read_text()
+    assert "episodes after the checkpoint: counted" in learner_log, learner_log[-3000:]
+
+    prefill = checkpoint.load(checkpoint.path_in(run_dir))["progress"]["prefill_episodes"]
+    last = table[-1]
+    at_ratio = int(last["updates"]) - int(last["warmup_updates"] or 0)
+    owed = upe * (int(last["episodes"]) - prefill)
+    assert abs(at_ratio - owed) <= default_error_buffer(upe) + upe, (at_ratio, owed)
+    stored = sum(1 for log in run_files.episode_logs(run_dir) for _ in read_episodes(log))
+    # Counted: all but the prefill and what the actors stored after the learner's last batch (the
+    # rate limiter lets them run ahead by its error buffer); uncounted, the ~10 since the checkpoint.
+    ahead = default_error_buffer(upe) / upe + 2
+    assert int(last["episodes"]) <= stored <= int(last["episodes"]) + prefill + ahead, (stored, last["episodes"])
 
 
 @pytest.mark.slow

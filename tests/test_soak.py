@@ -33,12 +33,13 @@ import pytest
 import zenoh
 from support import descendants, free_port
 
-from d2sr.core import codec
+from d2sr.core import checkpoint, codec
 from d2sr.core import run_dir as run_files
 from d2sr.core.config import ServiceConfig
 from d2sr.core.episode_log import read_episodes
 from d2sr.core.keys import Keys
 from d2sr.core.transport import TransportError, open_session, query_one, subscribe
+from d2sr.replay.rate_limiter import default_error_buffer
 from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.learner_pb2 import ActorStatus, ControlReply, ControlRequest
 from d2sr.v1.replay_pb2 import ReplayStats
@@ -51,12 +52,14 @@ SEED = int(os.environ.get("D2SR_SOAK_SEED", "0"))
 KILL_EVERY_S = (60.0, 120.0)
 TARGETS = ("actor worker", "actor", "replay", "learner")
 RECOVERY_LIMIT_S = 300.0
-SETTINGS = """
+EPISODES_PER_EPOCH = 25
+UPDATES_PER_EPISODE = 40.0
+SETTINGS = f"""
 [learner]
-episodes_per_epoch = 25
+episodes_per_epoch = {EPISODES_PER_EPOCH}
 eval_episodes = 10
 [train]
-updates_per_episode = 40
+updates_per_episode = {UPDATES_PER_EPISODE}
 """
 """FetchReach with the cpu profile's batch and networks, epochs of 25 episodes."""
 
@@ -188,9 +191,12 @@ def figures_of(run_dir: Path, calm_dir: Path, watch: Watch, kills: list[Kill]) -
     chaos, calm = rows(run_dir), rows(calm_dir)
     epochs = [int(r["epoch"]) for r in chaos]
 
-    def per_episode(table: list[dict[str, str]]) -> float:
+    def per_episode(table: list[dict[str, str]], run: Path) -> float:
+        """Updates at the ratio per episode counted after the prefill (owed none): the target's 40
+        less the rate limiter's lag at the end (its error buffer at most)."""
         last = table[-1]
-        return (int(last["updates"]) - int(last["warmup_updates"] or 0)) / max(int(last["episodes"]), 1)
+        prefill = checkpoint.load(checkpoint.path_in(run))["progress"]["prefill_episodes"]
+        return (int(last["updates"]) - int(last["warmup_updates"] or 0)) / max(int(last["episodes"]) - prefill, 1)
 
     return Figures(
         kills=kills,
@@ -202,10 +208,10 @@ def figures_of(run_dir: Path, calm_dir: Path, watch: Watch, kills: list[Kill]) -
         epochs_missing=len(set(range(1, EPOCHS + 1)) - set(epochs)),
         seeds_repeated=len(seeds) - len(set(seeds)),
         service_restarts=len(run_files.service_restarts(run_dir)),
-        updates_per_episode=per_episode(chaos),
+        updates_per_episode=per_episode(chaos, run_dir),
         final_test_success=float(chaos[-1]["test_success"]),
         calm_final_test_success=float(calm[-1]["test_success"]),
-        calm_updates_per_episode=per_episode(calm),
+        calm_updates_per_episode=per_episode(calm, calm_dir),
         wall_min=float(chaos[-1]["wall_time_s"]) / 60,
         calm_wall_min=float(calm[-1]["wall_time_s"]) / 60,
     )
@@ -281,3 +287,8 @@ def test_chaos_soak(tmp_path: Path) -> None:
     assert figures.seeds_repeated == 0 and figures.stored_twice == 0, text
     targets_restarted = sum(k.target != "actor worker" for k in figures.kills)
     assert figures.service_restarts == targets_restarted, text
+    # The ratio holds over the run: short of the target by at most the rate limiter's error buffer
+    # at the end, plus an episode in flight at each kill, over the run's episodes.
+    lag = default_error_buffer(UPDATES_PER_EPISODE) + UPDATES_PER_EPISODE * (len(figures.kills) + 1)
+    slack = lag / (EPOCHS * EPISODES_PER_EPOCH)
+    assert abs(figures.updates_per_episode - UPDATES_PER_EPISODE) <= slack, text

@@ -16,6 +16,7 @@ import queue
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -103,12 +104,18 @@ class Feeder:
         phase: int,
         min_phase_epoch: int = 0,
         timeout_s: float = SAMPLE_TIMEOUT_S,
+        *,
+        learner_start: int = 0,
+        ratio_updates: Callable[[], int] = lambda: 0,
     ) -> None:
+        """`learner_start` and `ratio_updates` (the updates at the ratio trained so far) go with
+        every request, so the replay's rate limiter counts what this learner trained."""
         self._session = session
         self._key = key
         self._spec = spec
         self._batch_size = batch_size
-        self._request = SampleRequest(batch_size=batch_size).SerializeToString()
+        self._learner_start = learner_start
+        self._ratio_updates = ratio_updates
         self._timeout_s = timeout_s
         self._prefetch = prefetch
         self._credits: queue.Queue[float] = queue.Queue()  # each item: not-before monotonic time
@@ -206,6 +213,11 @@ class Feeder:
 
     # -- Zenoh side --
 
+    def _request(self) -> bytes:
+        return SampleRequest(
+            batch_size=self._batch_size, ratio_updates=self._ratio_updates(), learner_start=self._learner_start
+        ).SerializeToString()
+
     def _issue_loop(self) -> None:
         while not self._stop.is_set():
             try:
@@ -265,7 +277,7 @@ class Feeder:
             self._session.get(
                 self._key,
                 zenoh.handlers.Callback(on_reply, on_done),
-                payload=self._request,
+                payload=self._request(),
                 timeout=self._timeout_s,
                 cancellation_token=self._cancel,
             )

@@ -120,7 +120,8 @@ class Learner:
             self.progress.take_trigger()  # a reset's checkpoint kept it pending; its epoch's row was written after
         self.feeder = Feeder(
             session, keys.replay_sample, self.spec, cfg.batch_size, cfg.prefetch, self.progress.phase,
-            begun.min_phase_epoch,
+            begun.min_phase_epoch, learner_start=begun.learner_start,
+            ratio_updates=lambda: self.progress.updates - self.warmups.ledger.updates,
         )  # fmt: skip
         self.weights = LatestValue(session, keys.weights)
         self.evaluator = Evaluator(session, keys, cfg.eval_timeout_s)
@@ -130,6 +131,8 @@ class Learner:
         self.token = session.liveliness().declare_token(keys.alive("learner", process_ident()))
         self._rlog = RateLimitedLogger(log)
         self._session_start = begun.started
+        self._first_epoch_episodes = self.progress.episodes - begun.caught_up
+        """Where the first epoch row of this start counts its episodes from: the checkpoint's count."""
         self._last_reassert = -math.inf
 
     # --- the run -------------------------------------------------------------------------
@@ -164,7 +167,7 @@ class Learner:
 
     def _train(self) -> None:
         cfg, p = self.cfg, self.progress
-        epoch = EpochStats(self.feeder.wait_s, p.episodes)
+        epoch = EpochStats(self.feeder.wait_s, self._first_epoch_episodes)
         while not self.stop.is_set() and p.epoch < cfg.switch.epochs:
             self._serve_control(allow_switch=True)
             self._maybe_auto_switch()

@@ -84,32 +84,50 @@ class Progress:
     """The replay's episodes that moved the object at the last epoch's end (-1: not seen yet)."""
     reached_at_epoch: int = -1
     """The replay's episodes that reached the goal at the last epoch's end (-1: not seen yet)."""
-    # The replay's totals last seen: not checkpointed, re-based at every (re)start.
-    _seen_episodes: int | None = field(default=None, repr=False)
-    _seen_transitions: int | None = field(default=None, repr=False)
+    replay_episodes_seen: int | None = None
+    """The replay's inserted-episode total last counted (None: none yet). Checkpointed: a resumed
+    learner counts the episodes the replay stored after the checkpoint (`catch_up`)."""
+    replay_transitions_seen: int | None = None
+    """The replay's inserted-transition total last counted."""
+    _redo_until: int = field(default=0, repr=False)
+    """`updates` the next epoch end waits for (not checkpointed: `catch_up` sets it at a resume)."""
     quality: ReplayQuality = field(default_factory=ReplayQuality, repr=False)
     """The replay's sample-quality counts last seen (not checkpointed: the replay has them)."""
 
     def rebase(self, inserted_episodes: int, inserted_transitions: int) -> None:
         """Count from the replay's current totals on (count only what is inserted from now on)."""
-        self._seen_episodes, self._seen_transitions = inserted_episodes, inserted_transitions
+        self.replay_episodes_seen, self.replay_transitions_seen = inserted_episodes, inserted_transitions
 
     def observe_replay(self, inserted_episodes: int, inserted_transitions: int) -> None:
         """Add what the replay inserted since the totals last seen."""
-        if self._seen_episodes is None or self._seen_transitions is None:
+        seen_episodes, seen_transitions = self.replay_episodes_seen, self.replay_transitions_seen
+        if seen_episodes is None or seen_transitions is None:
             self.rebase(inserted_episodes, inserted_transitions)
             return
-        if inserted_episodes >= self._seen_episodes:
-            self.episodes += inserted_episodes - self._seen_episodes
-            self.env_steps += max(0, inserted_transitions - self._seen_transitions)
-            self.rebase(inserted_episodes, max(inserted_transitions, self._seen_transitions))
-        elif self._seen_episodes - inserted_episodes > REBASE_EPISODES:
+        if inserted_episodes >= seen_episodes:
+            self.episodes += inserted_episodes - seen_episodes
+            self.env_steps += max(0, inserted_transitions - seen_transitions)
+            self.rebase(inserted_episodes, max(inserted_transitions, seen_transitions))
+        elif seen_episodes - inserted_episodes > REBASE_EPISODES:
             log.warning(
-                "replay's inserted-episode total fell from %d to %d (replay restarted?): counting from there",
-                self._seen_episodes,
+                "replay's inserted-episode total fell from %d to %d (replay restarted without the run's log?): "
+                "counting from there",
+                seen_episodes,
                 inserted_episodes,
             )
             self.rebase(inserted_episodes, inserted_transitions)
+
+    def catch_up(self, inserted_episodes: int, inserted_transitions: int, updates_per_episode: float, owed: int) -> int:
+        """At the start: count the episodes the replay stored since the totals the checkpoint saw
+        (none for a fresh run, or where the replay's totals fell), and hold the next epoch end
+        until their updates and the `owed` warm-up ones are trained: the rate limiter gives back
+        the updates lost since the checkpoint, and this learner re-does them. Returns the
+        episodes counted."""
+        before = self.episodes
+        self.observe_replay(inserted_episodes, inserted_transitions)
+        counted = self.episodes - before
+        self._redo_until = self.updates + owed + round(counted * updates_per_episode) if counted else 0
+        return counted
 
     def start_prefill(self, min_size_to_sample: int, stored_transitions: int, episode_steps: int) -> int:
         """A fresh run's prefill: the episodes the replay still needs before its first batch
@@ -120,8 +138,10 @@ class Progress:
 
     def epoch_done(self, episodes_per_epoch: int) -> bool:
         """Whether the episodes inserted so far end the next epoch: `episodes_per_epoch` of them
-        after the prefill, so every epoch is trained at the rate limiter's ratio."""
-        return self.episodes >= self.prefill_episodes + (self.epoch + 1) * episodes_per_epoch
+        after the prefill, so every epoch is trained at the rate limiter's ratio (after a resume,
+        once the updates lost since the checkpoint are re-done: `catch_up`)."""
+        episodes = self.episodes >= self.prefill_episodes + (self.epoch + 1) * episodes_per_epoch
+        return episodes and self.updates >= self._redo_until
 
     def observe_quality(self, entries: Sequence[PhaseQuality]) -> None:
         """The replay's sample-quality counts, from a batch or its stats; the first ones seen

@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import random
+import secrets
 import threading
 import time
 from dataclasses import dataclass
@@ -62,6 +63,10 @@ class Start:
     obs_norm: Normalizer
     goal_norm: Normalizer
     min_phase_epoch: int
+    learner_start: int
+    """This start's random number, sent with every sample request (SampleRequest.learner_start)."""
+    caught_up: int
+    """Episodes the replay stored after the checkpoint, counted at the start (`Progress.catch_up`)."""
 
 
 def start(cfg: LearnerConfig, session: zenoh.Session, replay: ReplayClient, stop: threading.Event) -> Start | None:
@@ -88,10 +93,21 @@ def start(cfg: LearnerConfig, session: zenoh.Session, replay: ReplayClient, stop
             raise RefusalError(duplicate_watch.refusal(cfg.run, others))
         check_replay(cfg, stats)
         progress, warmup, td3, obs_norm, goal_norm = build(cfg, env_spec(cfg.env), run_method, stats, state)
+        if caught_up := progress.catch_up(
+            stats.inserted_episodes, stats.inserted_transitions, stats.updates_per_episode, warmup.owed
+        ):
+            log.info(
+                "the replay stored %d episodes after the checkpoint: counted, and the next epoch ends once the "
+                "updates owed for them (lost with the last learner) are trained again",
+                caught_up,
+            )
         min_epoch = agree_on_phase(cfg, stats, progress, run_method, replay.set_phase)
     finally:
         duplicate_watch.close()
-    begun = Start(started, state, branch, stats, progress, warmup, td3, obs_norm, goal_norm, min_epoch)
+    begun = Start(
+        started, state, branch, stats, progress, warmup, td3, obs_norm, goal_norm, min_epoch,
+        learner_start=secrets.randbits(64) or 1, caught_up=caught_up,
+    )  # fmt: skip
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     if leftovers := checkpoint.remove_leftovers(run_dir):
@@ -105,7 +121,7 @@ def build(
     cfg: LearnerConfig, spec: EnvSpec, run_method: Method, stats: ReplayStats, state: dict[str, Any] | None
 ) -> tuple[Progress, WarmupLedger, TD3, Normalizer, Normalizer]:
     """Counters, warm-up ledger, networks and normalisers: fresh from the seed, or as `state` holds
-    them; the counters count from the replay's current totals."""
+    them (the counters catch up with the replay's totals after: `Progress.catch_up`)."""
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     random.seed(cfg.seed)
@@ -122,7 +138,6 @@ def build(
     # Versions published after the last checkpoint (a kill -9), or by an earlier learner of
     # this run directory that actors still remember, stay below the ones published now.
     progress.weights_version = max(progress.weights_version, resume_state.read_version(Path(cfg.run_dir)))
-    progress.rebase(stats.inserted_episodes, stats.inserted_transitions)
     progress.observe_quality(stats.quality)
     if not state and (
         prefill := progress.start_prefill(int(stats.min_size_to_sample), int(stats.transitions), spec.episode_steps)

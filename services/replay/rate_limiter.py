@@ -22,6 +22,13 @@ the ratio where it stood. A grant carries the learner's number for it (`warmup_g
 every batch served from then on carries too: a batch at the ratio (not a warm-up one) with the
 learner's latest number tells it that grant is spent.
 
+The learner's count is the durable one (its checkpoint keeps it), so the count of sampled
+batches follows it (`follow`): each learner start sends its updates at the ratio with every
+request, and the first request of a start this limiter has not seen sets `sampled_batches` to
+that count (plus `frame`, 0 when the buffer continues the learner's run). A learner killed
+after its checkpoint gets back the batches it lost and re-does them; a restarted replay that
+reloaded the run's log keeps the debt its predecessor held instead of starting neutral.
+
 Deadlock freedom: at any diff one side must be able to proceed, i.e. no diff may satisfy
 diff < min_diff + 1 and diff > max_diff - upe at once. That holds iff
 2 * error_buffer >= upe + 1; weaker settings are refused. The default error buffer is four
@@ -89,6 +96,11 @@ class SampleToInsertRatio:
         """Batches served by warm-up grants."""
         self.warmup_grant = 0
         """The learner's number of the current (or last) grant; 0: none since the start."""
+        self.learner_start = 0
+        """The learner start whose count `sampled_batches` follows (0: none has said)."""
+        self.frame = 0
+        """sampled_batches minus the learner's count, fixed at the first learner start met: 0 when
+        the buffer continues that learner's run, else the count where it stood then."""
         self.stats = RateLimiterStats()
         self._paused = False
 
@@ -142,10 +154,27 @@ class SampleToInsertRatio:
 
     def restore_neutral(self, inserted_episodes: int) -> None:
         """Count `inserted_episodes` (loaded from a log) as if sampled at the target ratio, so a
-        restarted replay neither floods the learner nor stalls the actors."""
+        restarted replay neither floods the learner nor stalls the actors until the learner's
+        first request tells the count it trained (`follow`)."""
         self.inserted_episodes = inserted_episodes
         min_episodes = self.min_size_to_sample / self.steps
         self.sampled_batches = round(max(0.0, inserted_episodes - min_episodes) * self.updates_per_episode)
+
+    def follow(self, learner_start: int, ratio_updates: int, *, run_buffer: bool) -> int:
+        """The first request of learner start `learner_start` (0: a learner that does not say,
+        ignored) sets the count of sampled batches to its `ratio_updates` plus `frame`. The first
+        start met fixes `frame`: 0 if `run_buffer` (the storage holds the run's logged episodes)
+        and the learner has trained, else the count's distance to it then (a fresh learner owes
+        nothing for episodes loaded before it; a fresh buffer without the log owes it nothing).
+        Returns the change of the count (negative: batches given back to re-do)."""
+        if learner_start == 0 or learner_start == self.learner_start:
+            return 0
+        if self.learner_start == 0:
+            self.frame = 0 if run_buffer and ratio_updates > 0 else self.sampled_batches - ratio_updates
+        before = self.sampled_batches
+        self.sampled_batches = max(0, ratio_updates + self.frame)
+        self.learner_start = learner_start
+        return self.sampled_batches - before
 
     def update_pause(self, stored: int) -> bool:
         """The pause signal for actors now; counts flips to true. Returns whether it flipped."""

@@ -47,6 +47,8 @@ class _Pending:
     query: zenoh.Query
     batch_size: int
     since: float
+    learner_start: int
+    """The learner start that asked (0: one that does not say)."""
 
 
 # The worker's events: what each Zenoh callback hands over (NamedTuples: cheap to build on the
@@ -256,15 +258,30 @@ class ReplayServer:
         """A serialised SampleBatch to reply now, or None: refused (error replied) or held for
         the rate limiter (in `_pending`, served by the worker). Caller holds the core lock."""
         try:
-            size = self.core.parse_sample_request(payload)
+            ask = self.core.parse_sample_request(payload)
         except RequestError as err:
             self._reply_err(query, str(err))
             return None
+        if ask.learner_start and self._pending:
+            self._drop_superseded(ask.learner_start)
         if self._pending or not self.core.can_sample():
             self.core.limiter.stats.sample_waits += 1
-            self._pending.append(_Pending(query, size, since))
+            self._pending.append(_Pending(query, ask.batch_size, since, ask.learner_start))
             return None
-        return self.core.sample(size).SerializeToString()
+        return self.core.sample(ask.batch_size).SerializeToString()
+
+    def _drop_superseded(self, learner_start: int) -> None:
+        """Held queries of an earlier learner start (a learner since restarted: nobody waits for
+        them) are answered with an error, not served: a batch served to them would count as
+        trained by the learner that follows."""
+        kept: deque[_Pending] = deque()
+        for pending in self._pending:
+            if pending.learner_start and pending.learner_start != learner_start:
+                self.core.rejected["sample_superseded"] += 1
+                self._reply_err(pending.query, "superseded: a new start of the learner asks now")
+            else:
+                kept.append(pending)
+        self._pending = kept
 
     def _serve(self, query: zenoh.Query, size: int) -> None:
         batch = self.core.sample(size)

@@ -9,7 +9,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TypeVar
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 
@@ -34,6 +34,14 @@ log = logging.getLogger("d2sr.replay")
 MAX_REQUEST_BYTES = 4096
 R = TypeVar("R", SampleRequest, SetPhase, Warmup)
 """Sample and phase requests are a few bytes; anything larger is hostile."""
+
+
+class SampleAsk(NamedTuple):
+    """A sample request, checked: the batch size and the learner start that sent it."""
+
+    batch_size: int
+    learner_start: int
+    """SampleRequest.learner_start (0: a learner that does not say)."""
 
 
 class RequestError(ValueError):
@@ -112,6 +120,8 @@ class ReplayCore:
         """Batches served since this replay started (the limiter's count also holds the ones a
         --load restores as if sampled)."""
         self.sampled_transitions = 0
+        self.logged_episodes = 0
+        """Episodes stored from the run's logs at start (`load`): the buffer continues the run."""
         self.started = time.monotonic()
         self.bad_input = RateLimitedLogger(log)
         self.record: EpisodeLog | None = None
@@ -219,6 +229,7 @@ class ReplayCore:
                 key = self.keys.as_own_episode_key(topic)
                 self.ingest(key, data, stored_phase=int(recorded) or self.phase, source=f"logged ({path})")
             loaded = (self.storage.inserted_episodes if self.storage else 0) - before
+            self.logged_episodes += loaded
             if result.truncated:
                 log.warning("load %s: stopped early (%s), as after a crash", path, result.truncated)
             log.info("loaded %d of %d episodes from %s", loaded, result.episodes, path)
@@ -227,8 +238,9 @@ class ReplayCore:
 
     # -- sampling ------------------------------------------------------------------------
 
-    def parse_sample_request(self, payload: bytes) -> int:
-        """The batch size of a sample request, or RequestError (counted)."""
+    def parse_sample_request(self, payload: bytes) -> SampleAsk:
+        """A sample request checked, or RequestError (counted); the first request of a learner
+        start sets the rate limiter's count to that learner's (`SampleToInsertRatio.follow`)."""
         self.sample_requests += 1
         request = self._request(SampleRequest, payload, "sample")
         size = int(request.batch_size)
@@ -236,7 +248,19 @@ class ReplayCore:
             details = f"batch_size {size} outside [1, {self.cfg.max_batch_size}]"
             self.reject("sample_bad_batch_size", "sample request: %s", details)
             raise RequestError("bad_batch_size", details)
-        return size
+        start, trained = int(request.learner_start), int(request.ratio_updates)
+        if start and start != self.limiter.learner_start:
+            change = self.limiter.follow(start, trained, run_buffer=self.logged_episodes > 0)
+            log.info(
+                "learner start %016x with %d updates at the ratio: the rate limiter counts %d batches at the "
+                "ratio (%+d%s)",
+                start,
+                trained,
+                self.limiter.sampled_batches,
+                change,
+                ": given back, to re-do" if change < 0 else ": owed from before this replay" if change else "",
+            )
+        return SampleAsk(size, start)
 
     @property
     def stored_transitions(self) -> int:
@@ -375,6 +399,7 @@ class ReplayCore:
             samples_per_insert=self.samples_per_insert_equivalent(),
             updates_per_episode=limiter.updates_per_episode,
             sampled_batches=self.sampled_batches,
+            ratio_batches=limiter.sampled_batches,
             warmup_batches=limiter.warmup_batches,
             warmup_left=limiter.warmup_left,
             min_size_to_sample=limiter.min_size_to_sample,

@@ -8,10 +8,14 @@ from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 DESCRIPTOR: _descriptor.FileDescriptor
 
 class SampleRequest(_message.Message):
-    __slots__ = ("batch_size",)
+    __slots__ = ("batch_size", "ratio_updates", "learner_start")
     BATCH_SIZE_FIELD_NUMBER: _ClassVar[int]
+    RATIO_UPDATES_FIELD_NUMBER: _ClassVar[int]
+    LEARNER_START_FIELD_NUMBER: _ClassVar[int]
     batch_size: int
-    def __init__(self, batch_size: _Optional[int] = ...) -> None: ...
+    ratio_updates: int
+    learner_start: int
+    def __init__(self, batch_size: _Optional[int] = ..., ratio_updates: _Optional[int] = ..., learner_start: _Optional[int] = ...) -> None: ...
 
 class SampleBatch(_message.Message):
     __slots__ = ("observation", "action", "reward", "next_observation", "goal", "next_achieved_goal", "relabeled", "phase", "phase_epoch", "inserted_episodes", "inserted_transitions", "reward_phase", "quality", "warmup", "warmup_grant")
@@ -76,7 +80,7 @@ class PhaseQuality(_message.Message):
     def __init__(self, phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., episodes: _Optional[int] = ..., moved: _Optional[int] = ..., reached: _Optional[int] = ...) -> None: ...
 
 class ReplayStats(_message.Message):
-    __slots__ = ("episodes", "transitions", "inserted_episodes", "sampled_transitions", "rejected", "phase", "phase_epoch", "dense_reward", "method", "capacity_transitions", "evicted_episodes", "bytes_per_transition", "sample_waits", "sample_wait_s", "insert_pauses", "samples_per_insert", "min_size_to_sample", "env_id", "inserted_transitions", "sample_requests", "inserts_paused", "uptime_s", "actors", "updates_per_episode", "sampled_batches", "quality", "warmup_batches", "warmup_left")
+    __slots__ = ("episodes", "transitions", "inserted_episodes", "sampled_transitions", "rejected", "phase", "phase_epoch", "dense_reward", "method", "capacity_transitions", "evicted_episodes", "bytes_per_transition", "sample_waits", "sample_wait_s", "insert_pauses", "samples_per_insert", "min_size_to_sample", "env_id", "inserted_transitions", "sample_requests", "inserts_paused", "uptime_s", "actors", "updates_per_episode", "sampled_batches", "quality", "warmup_batches", "warmup_left", "ratio_batches")
     class RejectedEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -119,6 +123,7 @@ class ReplayStats(_message.Message):
     QUALITY_FIELD_NUMBER: _ClassVar[int]
     WARMUP_BATCHES_FIELD_NUMBER: _ClassVar[int]
     WARMUP_LEFT_FIELD_NUMBER: _ClassVar[int]
+    RATIO_BATCHES_FIELD_NUMBER: _ClassVar[int]
     episodes: int
     transitions: int
     inserted_episodes: int
@@ -147,7 +152,8 @@ class ReplayStats(_message.Message):
     quality: _containers.RepeatedCompositeFieldContainer[PhaseQuality]
     warmup_batches: int
     warmup_left: int
-    def __init__(self, episodes: _Optional[int] = ..., transitions: _Optional[int] = ..., inserted_episodes: _Optional[int] = ..., sampled_transitions: _Optional[int] = ..., rejected: _Optional[_Mapping[str, int]] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., phase_epoch: _Optional[int] = ..., dense_reward: _Optional[str] = ..., method: _Optional[str] = ..., capacity_transitions: _Optional[int] = ..., evicted_episodes: _Optional[int] = ..., bytes_per_transition: _Optional[float] = ..., sample_waits: _Optional[int] = ..., sample_wait_s: _Optional[float] = ..., insert_pauses: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., env_id: _Optional[str] = ..., inserted_transitions: _Optional[int] = ..., sample_requests: _Optional[int] = ..., inserts_paused: _Optional[bool] = ..., uptime_s: _Optional[float] = ..., actors: _Optional[_Mapping[str, ActorCounts]] = ..., updates_per_episode: _Optional[float] = ..., sampled_batches: _Optional[int] = ..., quality: _Optional[_Iterable[_Union[PhaseQuality, _Mapping]]] = ..., warmup_batches: _Optional[int] = ..., warmup_left: _Optional[int] = ...) -> None: ...
+    ratio_batches: int
+    def __init__(self, episodes: _Optional[int] = ..., transitions: _Optional[int] = ..., inserted_episodes: _Optional[int] = ..., sampled_transitions: _Optional[int] = ..., rejected: _Optional[_Mapping[str, int]] = ..., phase: _Optional[_Union[_tensor_pb2.RewardPhase, str]] = ..., phase_epoch: _Optional[int] = ..., dense_reward: _Optional[str] = ..., method: _Optional[str] = ..., capacity_transitions: _Optional[int] = ..., evicted_episodes: _Optional[int] = ..., bytes_per_transition: _Optional[float] = ..., sample_waits: _Optional[int] = ..., sample_wait_s: _Optional[float] = ..., insert_pauses: _Optional[int] = ..., samples_per_insert: _Optional[float] = ..., min_size_to_sample: _Optional[int] = ..., env_id: _Optional[str] = ..., inserted_transitions: _Optional[int] = ..., sample_requests: _Optional[int] = ..., inserts_paused: _Optional[bool] = ..., uptime_s: _Optional[float] = ..., actors: _Optional[_Mapping[str, ActorCounts]] = ..., updates_per_episode: _Optional[float] = ..., sampled_batches: _Optional[int] = ..., quality: _Optional[_Iterable[_Union[PhaseQuality, _Mapping]]] = ..., warmup_batches: _Optional[int] = ..., warmup_left: _Optional[int] = ..., ratio_batches: _Optional[int] = ...) -> None: ...
 
 class ActorCounts(_message.Message):
     __slots__ = ("episodes", "gaps", "restarts", "next_index", "out_of_order", "sequence_restarts")

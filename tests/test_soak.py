@@ -44,7 +44,7 @@ from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.learner_pb2 import ActorStatus, ControlReply, ControlRequest
 from d2sr.v1.replay_pb2 import ReplayStats
 
-pytestmark = pytest.mark.soak
+pytestmark = [pytest.mark.soak, pytest.mark.timeout(3 * 3600)]  # two runs of ~20 min, not the suite's 600 s
 
 BIN = Path(sys.executable).parent
 EPOCHS = int(os.environ.get("D2SR_SOAK_EPOCHS", "24"))

@@ -30,7 +30,7 @@ from d2sr.core.methods import DENSE, SPARSE
 from d2sr.core.networks import Actor, actor_to_proto
 from d2sr.learner.control import MAX_CONTROL_BYTES, Control
 from d2sr.learner.feeder import decode_batch
-from d2sr.replay.state_machine import MAX_REQUEST_BYTES, ReplayCore, RequestError
+from d2sr.replay.state_machine import MAX_REQUEST_BYTES, ReplayStateMachine, RequestError
 from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.learner_pb2 import ControlReply, ControlRequest, NormalizerState, PolicyWeights
 from d2sr.v1.replay_pb2 import SampleBatch, SampleRequest, SetPhase
@@ -106,7 +106,7 @@ def episode_payload(seed: int, mutations: list[tuple], how: tuple | None) -> byt
     return damaged(ep.SerializeToString(), how)
 
 
-def storage_digest(core: ReplayCore) -> str:
+def storage_digest(core: ReplayStateMachine) -> str:
     s = core.storage
     assert s is not None
     h = hashlib.sha256()
@@ -116,11 +116,11 @@ def storage_digest(core: ReplayCore) -> str:
 
 
 @pytest.fixture(scope="module")
-def replay_core() -> ReplayCore:
+def replay_core() -> ReplayStateMachine:
     cfg = ReplayConfig(
         run="fuzz", env=ENV, capacity=20 * T, min_size_to_sample=0, rate_limit=False, max_payload_bytes=40_000
     )
-    return ReplayCore(cfg)
+    return ReplayStateMachine(cfg)
 
 
 @FUZZ
@@ -132,7 +132,7 @@ def replay_core() -> ReplayCore:
     pad=st.sampled_from([0] * 7 + [50_000]),
 )
 def test_replay_ingest_matches_the_contract_oracle(
-    replay_core: ReplayCore, seed: int, mutations: list[tuple], how: tuple | None, key_actor: str, pad: int
+    replay_core: ReplayStateMachine, seed: int, mutations: list[tuple], how: tuple | None, key_actor: str, pad: int
 ) -> None:
     core = replay_core
     payload = episode_payload(seed, mutations, how)
@@ -168,7 +168,7 @@ request_bytes = st.one_of(
 
 @FUZZ
 @given(payload=request_bytes)
-def test_sample_requests_match_the_oracle(replay_core: ReplayCore, payload: bytes) -> None:
+def test_sample_requests_match_the_oracle(replay_core: ReplayStateMachine, payload: bytes) -> None:
     core = replay_core
     if len(payload) > MAX_REQUEST_BYTES:
         want: str | int = "oversized"
@@ -201,7 +201,9 @@ def test_sample_requests_match_the_oracle(replay_core: ReplayCore, payload: byte
     )
 )
 def test_phase_requests_match_the_oracle(payload: bytes) -> None:
-    core = ReplayCore(ReplayConfig(run="fuzz-phase", env=ENV, capacity=4 * T, min_size_to_sample=0, rate_limit=False))
+    core = ReplayStateMachine(
+        ReplayConfig(run="fuzz-phase", env=ENV, capacity=4 * T, min_size_to_sample=0, rate_limit=False)
+    )
     if len(payload) > MAX_REQUEST_BYTES:
         want: str | int = "oversized"
     else:

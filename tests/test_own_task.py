@@ -26,7 +26,7 @@ from d2sr.core.target_clip import TargetClip
 from d2sr.learner.feeder import decode_batch
 from d2sr.learner.learner import train_step
 from d2sr.learner.td3 import TD3, TD3Params
-from d2sr.replay.state_machine import ReplayCore
+from d2sr.replay.state_machine import ReplayStateMachine
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "own-task"
 CONSTANT = """
@@ -46,7 +46,7 @@ def mean_q_after_training(dense_reward: str, updates: int = 150) -> tuple[float,
     """Mean Q of the last of `updates` TD3 updates on batches the replay rewards by
     `dense_reward` (FetchPush, batch 64), and the rewards of the last batch."""
     env = "FetchPush-v4"
-    replay = ReplayCore(ReplayConfig.flat(run="own", env=env, dense_reward=dense_reward, min_size_to_sample=0,
+    replay = ReplayStateMachine(ReplayConfig.flat(run="own", env=env, dense_reward=dense_reward, min_size_to_sample=0,
                                      rate_limit=False, capacity=10_000))  # fmt: skip
     rng = np.random.default_rng(0)
     for i in range(4):

@@ -29,7 +29,7 @@ from d2sr.replay.ledger import OVERFLOW_ID, ActorLedger, ActorSequence
 from d2sr.replay.quality import episode_quality
 from d2sr.replay.rate_limiter import SampleToInsertRatio, default_error_buffer
 from d2sr.replay.sampler import HerSampler
-from d2sr.replay.state_machine import ReplayCore, RequestError
+from d2sr.replay.state_machine import ReplayStateMachine, RequestError
 from d2sr.replay.storage import EpisodeStorage, Shapes
 from d2sr.v1.episode_pb2 import Episode
 from d2sr.v1.replay_pb2 import SampleRequest, SetPhase
@@ -42,11 +42,11 @@ def replay_cfg(**kw: object) -> ReplayConfig:
     return ReplayConfig.flat(**{**base, **kw})
 
 
-def ingest(core: ReplayCore, ep: Episode, actor: str | None = None) -> bool:
+def ingest(core: ReplayStateMachine, ep: Episode, actor: str | None = None) -> bool:
     return core.ingest(Keys(core.cfg.run).episodes(actor or ep.actor_id), ep.SerializeToString())
 
 
-def batch_of(core: ReplayCore, size: int) -> dict[str, np.ndarray]:
+def batch_of(core: ReplayStateMachine, size: int) -> dict[str, np.ndarray]:
     return decode_batch(core.sample(size))
 
 
@@ -158,7 +158,7 @@ def test_her_property_future_goal_in_same_episode(steps: int, episodes: int, k: 
 @pytest.mark.parametrize("env_id", ["FetchPush-v4", "FetchReach-v4"])
 @pytest.mark.parametrize("name", ["r1", "r2", "r3", "r4"])
 def test_rewards_on_read_match_independent_formula(env_id: str, name: str) -> None:
-    core = ReplayCore(replay_cfg(env=env_id, dense_reward=name, method="d2sr"))
+    core = ReplayStateMachine(replay_cfg(env=env_id, dense_reward=name, method="d2sr"))
     rng = np.random.default_rng(3)
     for i in range(6):
         assert ingest(core, make_episode(random_arrays(rng, env_id), env_id=env_id, index=i))
@@ -189,7 +189,7 @@ def test_a_plugin_dense_reward_is_what_the_replay_computes_on_read_of_relabelled
 ) -> None:
     (tmp_path / "replay_rewards.py").write_text(PLUGIN)
     monkeypatch.syspath_prepend(str(tmp_path))
-    core = ReplayCore(replay_cfg(dense_reward="replay_rewards:weighted", method="d2sr"))
+    core = ReplayStateMachine(replay_cfg(dense_reward="replay_rewards:weighted", method="d2sr"))
     rng = np.random.default_rng(4)
     for i in range(6):
         assert ingest(core, make_episode(random_arrays(rng, "FetchPush-v4"), env_id="FetchPush-v4", index=i))
@@ -223,7 +223,7 @@ def test_sampler_takes_gripper_columns_and_threshold_from_the_env_facts() -> Non
 
 
 def test_reward_noise_is_fresh_uniform_and_bounded() -> None:
-    core = ReplayCore(replay_cfg(reward_noise=0.01, her_k=0))
+    core = ReplayStateMachine(replay_cfg(reward_noise=0.01, her_k=0))
     assert ingest(core, make_episode(random_arrays(np.random.default_rng(0))))
     b = batch_of(core, 5000)
     clean = independent_reward("r3", b["next_observation"][:, :3], b["next_achieved_goal"], b["goal"], True)
@@ -235,8 +235,8 @@ def test_reward_noise_is_fresh_uniform_and_bounded() -> None:
 # -- phases --------------------------------------------------------------------------------
 
 
-def _switch_case(recompute: bool) -> tuple[ReplayCore, dict[str, np.ndarray]]:
-    core = ReplayCore(replay_cfg(method="d2sr" if recompute else "d2s", dense_reward="r3"))
+def _switch_case(recompute: bool) -> tuple[ReplayStateMachine, dict[str, np.ndarray]]:
+    core = ReplayStateMachine(replay_cfg(method="d2sr" if recompute else "d2s", dense_reward="r3"))
     rng = np.random.default_rng(5)
     for i in range(4):
         ingest(core, make_episode(random_arrays(rng, marker=0.0), index=i))
@@ -264,14 +264,14 @@ def test_d2s_keeps_old_rewards_d2sr_recomputes(recompute: bool) -> None:
 
 
 def test_set_phase_epoch_only_on_change_and_bad_requests() -> None:
-    core = ReplayCore(replay_cfg(method="d2s"))
+    core = ReplayStateMachine(replay_cfg(method="d2s"))
     assert core.set_phase(SetPhase(phase=DENSE).SerializeToString()).phase_epoch == 0
     assert core.set_phase(SetPhase(phase=SPARSE).SerializeToString()).phase_epoch == 1
     assert core.set_phase(SetPhase(phase=DENSE).SerializeToString()).phase_epoch == 2
     for payload in (SetPhase(phase=0).SerializeToString(), b"\xff\xff\xff"):
         with pytest.raises(RequestError):
             core.set_phase(payload)
-    fixed = ReplayCore(replay_cfg(method="dense"))
+    fixed = ReplayStateMachine(replay_cfg(method="dense"))
     with pytest.raises(RequestError, match="refused"):
         fixed.set_phase(SetPhase(phase=SPARSE).SerializeToString())
     assert fixed.phase == DENSE and fixed.phase_epoch == 0
@@ -279,9 +279,9 @@ def test_set_phase_epoch_only_on_change_and_bad_requests() -> None:
 
 
 def test_initial_phase_follows_method() -> None:
-    assert ReplayCore(replay_cfg(method="sparse")).phase == SPARSE
+    assert ReplayStateMachine(replay_cfg(method="sparse")).phase == SPARSE
     for m in ("dense", "d2s", "d2s-recompute", "d2s-reset", "d2sr"):
-        assert ReplayCore(replay_cfg(method=m)).phase == DENSE
+        assert ReplayStateMachine(replay_cfg(method=m)).phase == DENSE
 
 
 # -- rate limiter --------------------------------------------------------------------------
@@ -300,9 +300,9 @@ def test_rate_limiter_refuses_deadlocking_settings_with_numbers() -> None:
 
 def test_core_refuses_deadlock_and_unreachable_min_size() -> None:
     with pytest.raises(ValueError, match="deadlock"):
-        ReplayCore(replay_cfg(rate_limit=True, updates_per_episode=10.0, error_buffer=5.0))
+        ReplayStateMachine(replay_cfg(rate_limit=True, updates_per_episode=10.0, error_buffer=5.0))
     with pytest.raises(ValueError, match="min_size_to_sample"):
-        ReplayCore(replay_cfg(min_size_to_sample=20_000, capacity=10_000))
+        ReplayStateMachine(replay_cfg(min_size_to_sample=20_000, capacity=10_000))
 
 
 def test_rate_limiter_blocks_and_releases_both_sides() -> None:
@@ -328,7 +328,7 @@ def test_rate_limiter_blocks_and_releases_both_sides() -> None:
 def test_the_target_is_updates_per_episode_whatever_the_batch_size() -> None:
     """The paper's 40 updates per episode hold for a learner of batch 256 and one of 2048 alike:
     the replay needs no batch size, and its stats say how many transitions that made."""
-    core = ReplayCore(replay_cfg(rate_limit=True, updates_per_episode=4.0, min_size_to_sample=50))
+    core = ReplayStateMachine(replay_cfg(rate_limit=True, updates_per_episode=4.0, min_size_to_sample=50))
     rng = np.random.default_rng(0)
     for i in range(10):
         assert ingest(core, make_episode(random_arrays(rng), index=i))
@@ -434,12 +434,12 @@ def test_a_restarted_replay_counts_the_learners_updates_not_a_neutral_guess() ->
 
 def test_a_replay_that_reloaded_its_log_takes_the_learners_count_from_its_request(tmp_path: Path) -> None:
     rng = np.random.default_rng(3)
-    first = ReplayCore(replay_cfg(rate_limit=True, updates_per_episode=4.0, min_size_to_sample=50))
+    first = ReplayStateMachine(replay_cfg(rate_limit=True, updates_per_episode=4.0, min_size_to_sample=50))
     first.record = EpisodeLog(tmp_path / "r.mcap", flush_interval_s=0.0)
     for i in range(6):
         assert ingest(first, make_episode(random_arrays(rng), index=i))
     first.record.close()
-    core = ReplayCore(replay_cfg(rate_limit=True, updates_per_episode=4.0, min_size_to_sample=50))
+    core = ReplayStateMachine(replay_cfg(rate_limit=True, updates_per_episode=4.0, min_size_to_sample=50))
     core.load((tmp_path / "r.mcap",))
     assert core.logged_episodes == 6 and core.limiter.sampled_batches == 20  # neutral: (6 - 1) * 4
     ask = core.parse_sample_request(SampleRequest(batch_size=8, ratio_updates=9, learner_start=5).SerializeToString())
@@ -465,7 +465,7 @@ def test_sample_quality_indicators_on_hand_made_episodes() -> None:
         quality = episode_quality(ag, success, spec)
         assert (quality.moved, quality.reached) == expected[name], name
     # Counted by the phase they were inserted in, loaded ones too, and published per phase.
-    core = ReplayCore(replay_cfg(method="d2sr"))
+    core = ReplayStateMachine(replay_cfg(method="d2sr"))
     for i, ep in enumerate(episodes.values()):
         ep.episode_index = i
         assert ingest(core, ep)
@@ -478,7 +478,7 @@ def test_sample_quality_indicators_on_hand_made_episodes() -> None:
 
 
 def test_fetch_reach_has_no_moved_indicator() -> None:
-    core = ReplayCore(replay_cfg(env="FetchReach-v4"))
+    core = ReplayStateMachine(replay_cfg(env="FetchReach-v4"))
     rng = np.random.default_rng(4)
     assert ingest(core, make_episode(random_arrays(rng, "FetchReach-v4"), env_id="FetchReach-v4"))
     (quality,) = core.stats().quality
@@ -489,7 +489,7 @@ def test_fetch_reach_has_no_moved_indicator() -> None:
 
 
 def test_every_bad_input_is_rejected_by_reason_and_touches_nothing() -> None:
-    core = ReplayCore(replay_cfg(max_payload_bytes=200_000))
+    core = ReplayStateMachine(replay_cfg(max_payload_bytes=200_000))
     rng = np.random.default_rng(1)
     assert ingest(core, make_episode(random_arrays(rng)))
     before = [a.copy() for a in (core.storage.records, core.storage.success, core.storage.phase)]
@@ -512,7 +512,7 @@ def test_every_bad_input_is_rejected_by_reason_and_touches_nothing() -> None:
 
 
 def test_env_and_shapes_from_the_first_valid_episode() -> None:
-    core = ReplayCore(replay_cfg(env=None))
+    core = ReplayStateMachine(replay_cfg(env=None))
     assert core.storage is None and core.stats().env_id == ""
     rng = np.random.default_rng(2)
     assert ingest(core, make_episode(random_arrays(rng, "FetchReach-v4"), env_id="FetchReach-v4"))
@@ -591,7 +591,7 @@ def test_ledger_tracks_a_bounded_number_of_actor_ids() -> None:
 
 
 def test_core_counts_wire_episodes_per_actor_not_logged_ones(tmp_path: Path) -> None:
-    core = ReplayCore(replay_cfg())
+    core = ReplayStateMachine(replay_cfg())
     rng = np.random.default_rng(12)
     for actor, restarts, index in (("a-0", 0, 0), ("a-0", 0, 1), ("a-1", 0, 0), ("a-0", 1, 0), ("a-1", 0, 3)):
         assert ingest(core, make_episode(random_arrays(rng), actor_id=actor, index=index, restarts=restarts))
@@ -615,7 +615,7 @@ def test_core_counts_wire_episodes_per_actor_not_logged_ones(tmp_path: Path) -> 
         ep.stored_phase = DENSE
         log.write(core.keys.episodes("a-9"), ep)
     log.close()
-    loaded = ReplayCore(replay_cfg())
+    loaded = ReplayStateMachine(replay_cfg())
     loaded.load((tmp_path / "l.mcap",))
     assert loaded.storage is not None and loaded.storage.episodes == 2 and len(loaded.stats().actors) == 0
 
@@ -660,7 +660,9 @@ def test_mcap_log_round_trip_truncation_and_no_overwrite(tmp_path: Path) -> None
     ]
     assert decoded[25][3].stored_phase == SPARSE and list(decoded[0][3].observation.shape) == [51, 25]
     # A replay loads it with the recorded phases.
-    core = ReplayCore(replay_cfg(method="d2s", rate_limit=True, updates_per_episode=2.0, min_size_to_sample=500))
+    core = ReplayStateMachine(
+        replay_cfg(method="d2s", rate_limit=True, updates_per_episode=2.0, min_size_to_sample=500)
+    )
     core.load((cut,))
     assert core.storage.episodes == 30 and stored_phases(core.storage) == {DENSE: 20, SPARSE: 10}
     # The limiter restarts at its neutral point: both sides may go, neither floods.
@@ -671,7 +673,7 @@ def test_mcap_log_round_trip_truncation_and_no_overwrite(tmp_path: Path) -> None
 
 
 def test_core_records_accepted_episodes_only(tmp_path: Path) -> None:
-    core = ReplayCore(replay_cfg())
+    core = ReplayStateMachine(replay_cfg())
     core.record = EpisodeLog(tmp_path / "r.mcap", flush_interval_s=0.0)
     rng = np.random.default_rng(6)
     ingest(core, make_episode(random_arrays(rng), index=1))

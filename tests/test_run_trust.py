@@ -249,10 +249,10 @@ def test_streams_are_fixed_length_so_trailing_zeros_count() -> None:
 
 def test_the_replay_sampler_draws_a_new_stream_each_start() -> None:
     from d2sr.core.config import ReplayConfig
-    from d2sr.replay.state_machine import ReplayCore
+    from d2sr.replay.state_machine import ReplayStateMachine
 
     def draws(**streams: int) -> np.ndarray:
-        return ReplayCore(ReplayConfig.flat(env="FetchReach-v4", **streams)).sampler.rng.integers(2**62, size=8)
+        return ReplayStateMachine(ReplayConfig.flat(env="FetchReach-v4", **streams)).sampler.rng.integers(2**62, size=8)
 
     assert not np.array_equal(draws(start=0), draws(start=1))
     assert not np.array_equal(draws(start=0), draws(seed_stream=40))

@@ -23,7 +23,7 @@ from d2sr.core.run_dir import CONFIG_FILE
 from d2sr.core.shutdown import stop_on_signals, stop_with_parent
 from d2sr.core.transport import DuplicateServiceWatch, TransportError, open_session
 from d2sr.replay.server import ReplayServer
-from d2sr.replay.state_machine import ReplayCore
+from d2sr.replay.state_machine import ReplayStateMachine
 
 log = logging.getLogger("d2sr.replay")
 
@@ -38,7 +38,7 @@ def main(cfg: ReplayConfig, stop: threading.Event | None = None) -> int:
     stop_on_signals(stop, log)
     stop_with_parent(stop, log)
     try:
-        core = ReplayCore(cfg)
+        core = ReplayStateMachine(cfg)
         probe_dense_reward(cfg)
     except ValueError as err:  # PluginError included
         log.error("replay: refusing to start: %s", err)
@@ -79,7 +79,7 @@ def probe_dense_reward(cfg: ReplayConfig) -> None:
         log.info("dense reward %s (%s) passed its probe", dense.name, dense.formula)
 
 
-def _serve(cfg: ReplayConfig, core: ReplayCore, session: zenoh.Session, stop: threading.Event) -> int:
+def _serve(cfg: ReplayConfig, core: ReplayStateMachine, session: zenoh.Session, stop: threading.Event) -> int:
     if cfg.load:
         core.load(cfg.load)
     if cfg.record is not None:

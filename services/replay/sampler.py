@@ -26,7 +26,7 @@ def relabel_probability(her_k: int) -> float:
 @dataclass(frozen=True)
 class HerBatch:
     """A sampled batch of transitions, goals relabelled by HER and rewards computed on read, as
-    numpy arrays (`ReplayCore.sample` encodes it as a SampleBatch)."""
+    numpy arrays (`ReplayStateMachine.sample` encodes it as a SampleBatch)."""
 
     observation: np.ndarray
     action: np.ndarray

@@ -1,4 +1,4 @@
-"""The replay service on Zenoh: one worker thread owns the ReplayCore; Zenoh callbacks only
+"""The replay service on Zenoh: one worker thread owns the ReplayStateMachine; Zenoh callbacks only
 copy payloads into a queue (docs/design.md §5; the wire contract is §7). One
 exception, for latency: a sample query that finds the core idle is answered on the Zenoh
 thread at once (a few hundred microseconds; see `_on_sample`), under the lock the worker holds
@@ -30,7 +30,7 @@ import zenoh
 from d2sr.core.methods import phase_name
 from d2sr.core.plugins import PluginError
 from d2sr.core.transport import process_ident, reliable_publisher
-from d2sr.replay.state_machine import ReplayCore, RequestError
+from d2sr.replay.state_machine import ReplayStateMachine, RequestError
 
 log = logging.getLogger("d2sr.replay")
 
@@ -94,7 +94,7 @@ def _payload(query: zenoh.Query) -> bytes:
 
 
 class ReplayServer:
-    def __init__(self, core: ReplayCore, session: zenoh.Session) -> None:
+    def __init__(self, core: ReplayStateMachine, session: zenoh.Session) -> None:
         self.core = core
         self.session = session
         self.keys = core.keys

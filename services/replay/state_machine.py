@@ -78,7 +78,7 @@ def decode_episode(episode: Episode, shapes: Shapes) -> DecodedEpisode:
     return DecodedEpisode(obs, ag, goal, action, success.astype(np.uint8))
 
 
-class ReplayCore:
+class ReplayStateMachine:
     """Everything the replay knows. Not thread-safe: one thread drives it."""
 
     def __init__(self, cfg: ReplayConfig) -> None:

@@ -25,7 +25,7 @@ from d2sr.core.envs import env_spec
 from d2sr.core.keys import Keys
 from d2sr.core.transport import query_one
 from d2sr.replay.sampler import HerSampler
-from d2sr.replay.state_machine import ReplayCore
+from d2sr.replay.state_machine import ReplayStateMachine
 from d2sr.replay.storage import EpisodeStorage
 from d2sr.v1.replay_pb2 import SampleRequest
 
@@ -103,7 +103,9 @@ def _fill(storage: EpisodeStorage, rng: np.random.Generator) -> None:
 
 
 def test_bench_sample_latency_in_process() -> None:
-    core = ReplayCore(ReplayConfig(env="FetchPush-v4", rate_limit=False, min_size_to_sample=0, capacity=CAPACITY))
+    core = ReplayStateMachine(
+        ReplayConfig(env="FetchPush-v4", rate_limit=False, min_size_to_sample=0, capacity=CAPACITY)
+    )
     assert core.storage is not None
     _fill(core.storage, np.random.default_rng(0))
     assert core.stored_transitions == CAPACITY

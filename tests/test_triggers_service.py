@@ -223,14 +223,15 @@ def test_the_warmup_pauses_the_actors_goes_on_after_a_stop_then_collection_resum
     (left,) = [int(line.split(": ")[-1].split()[0]) for line in log.splitlines() if "warm-up goes on after" in line]
     assert 0 < left < warmup  # the rest, not all of it again (the rows below: the two parts make U)
     assert max(b for _, _, _, b in polls["resumed"]) == left  # what the fresh replay granted
-    assert "not received" not in log  # on loopback no warm-up batch is lost: the debt is paid, not ended
     replay_log = (run_dir / "logs" / "replay.log").read_text()
     assert f"warm-up grant 1: {warmup} updates" in replay_log and f"warm-up grant 2: {left} updates" in replay_log
     table = rows(run_dir)
     (switch,) = [r for r in table if r["trigger"].startswith("switch")]
     assert switch["epoch"] == "2" and switch["warmup_updates"] == "0"
     after = table[table.index(switch) + 1 :]
-    assert after and after[-1]["warmup_updates"] == str(warmup)  # before the stop and after it: U in all
+    # Before the stop and after it: U in all. On loopback no warm-up batch is lost; one whose reply
+    # was overtaken by the first batch at the ratio is logged as "not received" and counted when it comes.
+    assert after and after[-1]["warmup_updates"] == str(warmup)
     assert int(after[-1]["updates"]) - int(switch["updates"]) >= warmup  # in `updates` too
     assert int(table[-1]["episodes"]) > int(after[0]["episodes"])  # collection went on
     assert {r["moved_episodes"] for r in table} == {""}  # FetchReach has no object: left out, not 0

@@ -32,11 +32,11 @@ train:
   torch_threads: 1
   branch_from: /work/main/docs/results/pick-200/prefix-s0
   runs_dir: /work/main/docs/results/pick-200
-  hub: tcp/127.0.0.1:36607
+  hub: tcp/127.0.0.1:51305
   track: null
   overrides: []
 replay:
-  start: 1
+  start: 2
   seed_stream: 40
   updates_per_episode: 40.0
   method: d2sr
@@ -44,7 +44,7 @@ replay:
   zenoh_config: null
   mode: null
   connect:
-  - tcp/127.0.0.1:36607
+  - tcp/127.0.0.1:51305
   listen: []
   multicast: true
   run: d2sr-s0
@@ -63,6 +63,7 @@ replay:
   load:
   - /work/main/docs/results/pick-200/prefix-s0/episodes-1.mcap
   - /work/main/docs/results/pick-200/prefix-s0/episodes.mcap
+  - /work/main/docs/results/pick-200/d2sr-s0/episodes-1.mcap
   - /work/main/docs/results/pick-200/d2sr-s0/episodes.mcap
   id: '0'
   seed: 0
@@ -86,7 +87,7 @@ learner:
   zenoh_config: null
   mode: null
   connect:
-  - tcp/127.0.0.1:36607
+  - tcp/127.0.0.1:51305
   listen: []
   multicast: true
   run: d2sr-s0
@@ -120,12 +121,12 @@ learner:
   resume: true
   branch_from: /work/main/docs/results/pick-200/prefix-s0
 actor:
-  start: 1
+  start: 2
   seed_stream: 40
   zenoh_config: null
   mode: null
   connect:
-  - tcp/127.0.0.1:36607
+  - tcp/127.0.0.1:51305
   listen: []
   multicast: true
   run: d2sr-s0
@@ -164,6 +165,26 @@ provenance:
   resumed: true
   branch_from: /work/main/docs/results/pick-200/prefix-s0
   started: 2026-12-22T08:52:28+0000
+  d2sr: 0.1.0
+  git_commit: 73cbf5fd94a5e65a1704e0c80ad46f9034eda615
+  git_dirty: false
+  python: 3.11.7
+  packages:
+    torch: 2.13.0+cpu
+    mujoco: 3.11.0
+    gymnasium-robotics: 1.4.2
+    gymnasium: 1.4.0
+    eclipse-zenoh: 1.10.2
+    numpy: 2.4.6
+  host: vm
+  cpu: AMD EPYC
+  cores: 2
+  device: cpu
+  gpu: null
+- start: 2
+  resumed: true
+  branch_from: /work/main/docs/results/pick-200/prefix-s0
+  started: 2026-12-22T11:51:46+0000
   d2sr: 0.1.0
   git_commit: 73cbf5fd94a5e65a1704e0c80ad46f9034eda615
   git_dirty: false

@@ -32,11 +32,11 @@ train:
   torch_threads: 1
   branch_from: null
   runs_dir: /work/main/docs/results/pick-200
-  hub: tcp/127.0.0.1:45075
+  hub: tcp/127.0.0.1:45529
   track: null
   overrides: []
 replay:
-  start: 2
+  start: 3
   seed_stream: 0
   updates_per_episode: 40.0
   method: sparse
@@ -44,7 +44,7 @@ replay:
   zenoh_config: null
   mode: null
   connect:
-  - tcp/127.0.0.1:45075
+  - tcp/127.0.0.1:45529
   listen: []
   multicast: true
   run: sparse-s0
@@ -62,6 +62,7 @@ replay:
   record: /work/main/docs/results/pick-200/sparse-s0/episodes.mcap
   load:
   - /work/main/docs/results/pick-200/sparse-s0/episodes-1.mcap
+  - /work/main/docs/results/pick-200/sparse-s0/episodes-2.mcap
   - /work/main/docs/results/pick-200/sparse-s0/episodes.mcap
   id: '0'
   seed: 0
@@ -85,7 +86,7 @@ learner:
   zenoh_config: null
   mode: null
   connect:
-  - tcp/127.0.0.1:45075
+  - tcp/127.0.0.1:45529
   listen: []
   multicast: true
   run: sparse-s0
@@ -119,12 +120,12 @@ learner:
   resume: true
   branch_from: null
 actor:
-  start: 2
+  start: 3
   seed_stream: 0
   zenoh_config: null
   mode: null
   connect:
-  - tcp/127.0.0.1:45075
+  - tcp/127.0.0.1:45529
   listen: []
   multicast: true
   run: sparse-s0
@@ -183,6 +184,26 @@ provenance:
   resumed: true
   branch_from: null
   started: 2026-12-22T08:52:28+0000
+  d2sr: 0.1.0
+  git_commit: 73cbf5fd94a5e65a1704e0c80ad46f9034eda615
+  git_dirty: false
+  python: 3.11.7
+  packages:
+    torch: 2.13.0+cpu
+    mujoco: 3.11.0
+    gymnasium-robotics: 1.4.2
+    gymnasium: 1.4.0
+    eclipse-zenoh: 1.10.2
+    numpy: 2.4.6
+  host: vm
+  cpu: AMD EPYC
+  cores: 2
+  device: cpu
+  gpu: null
+- start: 3
+  resumed: true
+  branch_from: null
+  started: 2026-12-22T11:51:46+0000
   d2sr: 0.1.0
   git_commit: 73cbf5fd94a5e65a1704e0c80ad46f9034eda615
   git_dirty: false

@@ -408,8 +408,8 @@ def test_the_count_of_sampled_batches_follows_each_learner_start() -> None:
     assert lim.follow(11, 0, run_buffer=False) == 0 and lim.frame == 0  # a fresh run
     for _ in range(5):
         lim.sample()
-    assert lim.follow(11, 3, run_buffer=False) == 0 and lim.sampled_batches == 5  # the same start
-    assert lim.follow(0, 0, run_buffer=False) == 0 and lim.sampled_batches == 5  # one that does not say
+    assert lim.follow(11, 3, run_buffer=False) is None and lim.sampled_batches == 5  # the same start
+    assert lim.follow(0, 0, run_buffer=False) is None and lim.sampled_batches == 5  # one that does not say
     assert lim.follow(12, 2, run_buffer=False) == -3 and lim.sampled_batches == 2  # killed after update 2
     assert lim.diff == 4 * 2.0 - 2
 
@@ -443,7 +443,9 @@ def test_a_replay_that_reloaded_its_log_takes_the_learners_count_from_its_reques
     core.load((tmp_path / "r.mcap",))
     assert core.logged_episodes == 6 and core.limiter.sampled_batches == 20  # neutral: (6 - 1) * 4
     ask = core.parse_sample_request(SampleRequest(batch_size=8, ratio_updates=9, learner_start=5).SerializeToString())
-    assert ask == (8, 5) and core.stats().ratio_batches == 9
+    assert ask == (8, 5, True) and core.stats().ratio_batches == 9
+    again = core.parse_sample_request(SampleRequest(batch_size=8, ratio_updates=9, learner_start=5).SerializeToString())
+    assert not again.new_start and core.stats().ratio_batches == 9
     while core.can_sample():
         core.sample(8)
     # 24 episodes' worth less the 9 trained, less the offset's 4, plus the error buffer's 17

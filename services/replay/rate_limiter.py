@@ -160,15 +160,16 @@ class SampleToInsertRatio:
         min_episodes = self.min_size_to_sample / self.steps
         self.sampled_batches = round(max(0.0, inserted_episodes - min_episodes) * self.updates_per_episode)
 
-    def follow(self, learner_start: int, ratio_updates: int, *, run_buffer: bool) -> int:
+    def follow(self, learner_start: int, ratio_updates: int, *, run_buffer: bool) -> int | None:
         """The first request of learner start `learner_start` (0: a learner that does not say,
         ignored) sets the count of sampled batches to its `ratio_updates` plus `frame`. The first
         start met fixes `frame`: 0 if `run_buffer` (the storage holds the run's logged episodes)
         and the learner has trained, else the count's distance to it then (a fresh learner owes
         nothing for episodes loaded before it; a fresh buffer without the log owes it nothing).
-        Returns the change of the count (negative: batches given back to re-do)."""
+        Returns the change of the count (negative: batches given back to re-do), None where the
+        request is not a new start's."""
         if learner_start == 0 or learner_start == self.learner_start:
-            return 0
+            return None
         if self.learner_start == 0:
             self.frame = 0 if run_buffer and ratio_updates > 0 else self.sampled_batches - ratio_updates
         before = self.sampled_batches

@@ -262,7 +262,7 @@ class ReplayServer:
         except RequestError as err:
             self._reply_err(query, str(err))
             return None
-        if ask.learner_start and self._pending:
+        if ask.new_start and self._pending:
             self._drop_superseded(ask.learner_start)
         if self._pending or not self.core.can_sample():
             self.core.limiter.stats.sample_waits += 1

@@ -42,6 +42,8 @@ class SampleAsk(NamedTuple):
     batch_size: int
     learner_start: int
     """SampleRequest.learner_start (0: a learner that does not say)."""
+    new_start: bool
+    """The first request of that start: the rate limiter follows it from now on."""
 
 
 class RequestError(ValueError):
@@ -249,8 +251,8 @@ class ReplayStateMachine:
             self.reject("sample_bad_batch_size", "sample request: %s", details)
             raise RequestError("bad_batch_size", details)
         start, trained = int(request.learner_start), int(request.ratio_updates)
-        if start and start != self.limiter.learner_start:
-            change = self.limiter.follow(start, trained, run_buffer=self.logged_episodes > 0)
+        change = self.limiter.follow(start, trained, run_buffer=self.logged_episodes > 0)
+        if change is not None:
             log.info(
                 "learner start %016x with %d updates at the ratio: the rate limiter counts %d batches at the "
                 "ratio (%+d%s)",
@@ -260,7 +262,7 @@ class ReplayStateMachine:
                 change,
                 ": given back, to re-do" if change < 0 else ": owed from before this replay" if change else "",
             )
-        return SampleAsk(size, start)
+        return SampleAsk(size, start, new_start=change is not None)
 
     @property
     def stored_transitions(self) -> int:
